@@ -1,0 +1,42 @@
+# spinereport: set-up, demo and tests. `make demo` and `make test` each run `make setup`
+# first, so on a fresh Debian 12 machine they are the only commands needed.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+APT_PACKAGES := libosmesa6 libgl1 libglu1-mesa libpango-1.0-0 libpangoft2-1.0-0 \
+                libharfbuzz0b fonts-dejavu-core poppler-utils chromium
+STAMP  := $(VENV)/.installed
+
+.PHONY: setup system-packages demo test bench clean
+
+setup: system-packages $(STAMP)
+
+system-packages:
+	@missing=""; for p in $(APT_PACKAGES); do \
+	  dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q "install ok installed" || missing="$$missing $$p"; \
+	done; \
+	if ! $(PYTHON) -c 'import ensurepip, venv' >/dev/null 2>&1; then missing="$$missing python3-venv"; fi; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing system packages:$$missing"; \
+	  SUDO=""; [ "$$(id -u)" -ne 0 ] && SUDO=sudo; \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq --no-install-recommends $$missing; \
+	fi
+
+$(STAMP): requirements.lock pyproject.toml
+	@[ -x $(PY) ] || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -r requirements.lock
+	$(PY) -m pip install -q --no-deps -e .
+	@touch $(STAMP)
+
+demo: setup
+	PYOPENGL_PLATFORM=osmesa $(VENV)/bin/spinereport batch cases --out out/demo
+
+test: setup
+	PYOPENGL_PLATFORM=osmesa $(PY) -m pytest -q -n 2 tests
+
+bench: setup
+	$(PY) benchmarks/accuracy.py ../shared/examples/lumbar-eos ../shared/examples/lumbar-conv
+
+clean:
+	rm -rf $(VENV) out

@@ -1,0 +1,276 @@
+"""Acquisition geometry: camera models, DLT calibration and triangulation.
+
+Conventions (``CASE_FORMAT.md``, "World frames and projection"):
+
+* World points are ``(n, 3)`` float64 arrays in millimetres.
+* Pixel coordinates are ``(n, 2)`` arrays ``[column, row]``, 0-based, pixel centres at
+  integers, row 0 the top row of the stored image.
+* Every camera maps world points to pixels with :meth:`project`, and gives a depth along
+  its beam (larger is farther from the source) with :meth:`depth`, so the rest of the
+  pipeline never needs to know which kind of camera it holds.
+
+Two camera models:
+
+``EOSView``
+    Slot scanning: parallel vertically (the tube and detector move together), fan-shaped
+    horizontally from a focal point on the image's centre column. Not a pinhole camera.
+``PinholeView``
+    A 3×4 projection matrix ``P``, ``[c*w, r*w, w]^T = P [X, Y, Z, 1]^T``, found by a
+    Hartley-normalised DLT from marker correspondences (:func:`dlt`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from scipy.optimize import least_squares
+
+__all__ = [
+    "Camera",
+    "EOSView",
+    "PinholeView",
+    "DLTResult",
+    "dlt",
+    "triangulate",
+    "Triangulation",
+]
+
+
+def _points3(points) -> np.ndarray:
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim == 1:
+        p = p[None]
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"points must be (n, 3), got shape {p.shape}")
+    return p
+
+
+class Camera(Protocol):
+    """What the pipeline needs of one view's camera."""
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """World points ``(n, 3)`` mm -> pixels ``(n, 2)`` ``[column, row]``."""
+
+    def depth(self, points: np.ndarray) -> np.ndarray:
+        """Distance-like depth along the beam, ``(n,)``; larger is farther from the source."""
+
+
+@dataclass(frozen=True)
+class EOSView:
+    """One view of a slot-scanning (EOS) acquisition.
+
+    Parameters
+    ----------
+    view : {"frontal", "lateral"}
+        Frontal: beam along world +Y, column grows with +X. Lateral: tube on the -X
+        side, beam along +X, column grows with +Y.
+    source_to_detector_mm, source_to_isocenter_mm : float
+        ``SDD`` and ``d`` of the contract.
+    center_column : float
+        Column of the horizontal focal point (pixels).
+    height : int
+        Number of image rows ``H``; world Z = 0 is the bottom row.
+    spacing_mm : (float, float)
+        ``[s_row, s_col]`` at the detector, mm per pixel.
+
+    Notes
+    -----
+    frontal: ``column = c + SDD * X / (d + Y) / s_col``; lateral:
+    ``column = c + SDD * Y / (d + X) / s_col``; both: ``row = (H - 1) - Z / s_row``.
+    """
+
+    view: str
+    source_to_detector_mm: float
+    source_to_isocenter_mm: float
+    center_column: float
+    height: int
+    spacing_mm: tuple[float, float]
+
+    def __post_init__(self):
+        if self.view not in ("frontal", "lateral"):
+            raise ValueError(f"view must be 'frontal' or 'lateral', got {self.view!r}")
+
+    def _axes(self):
+        # (index of the in-plane horizontal axis, index of the beam axis)
+        return (0, 1) if self.view == "frontal" else (1, 0)
+
+    def project(self, points) -> np.ndarray:
+        p = _points3(points)
+        h, b = self._axes()
+        s_row, s_col = self.spacing_mm
+        col = self.center_column + self.source_to_detector_mm * p[:, h] / (
+            self.source_to_isocenter_mm + p[:, b]) / s_col
+        row = (self.height - 1) - p[:, 2] / s_row
+        return np.column_stack([col, row])
+
+    def depth(self, points) -> np.ndarray:
+        p = _points3(points)
+        return self.source_to_isocenter_mm + p[:, self._axes()[1]]
+
+
+@dataclass(frozen=True)
+class PinholeView:
+    """A pinhole (DLT) camera: ``[c*w, r*w, w]^T = P [X, Y, Z, 1]^T``.
+
+    ``P`` is 3×4, world mm to pixels, scaled so that ``w > 0`` in front of the source.
+    """
+
+    P: np.ndarray
+
+    def __post_init__(self):
+        P = np.asarray(self.P, dtype=np.float64)
+        if P.shape != (3, 4):
+            raise ValueError(f"P must be 3x4, got {P.shape}")
+        object.__setattr__(self, "P", P)
+
+    def project(self, points) -> np.ndarray:
+        p = _points3(points)
+        h = p @ self.P[:, :3].T + self.P[:, 3]
+        return h[:, :2] / h[:, 2:3]
+
+    def depth(self, points) -> np.ndarray:
+        p = _points3(points)
+        return p @ self.P[2, :3] + self.P[2, 3]
+
+    @property
+    def center(self) -> np.ndarray:
+        """The source (camera centre) in world mm: the null vector of ``P``."""
+        return -np.linalg.solve(self.P[:, :3], self.P[:, 3])
+
+
+@dataclass(frozen=True)
+class DLTResult:
+    """A calibrated view: the camera, and how well it explains its markers.
+
+    ``residuals_px`` is ``(n,)``, the reprojection distance of each marker in pixels, in
+    the order of ``ids``.
+    """
+
+    camera: PinholeView
+    ids: tuple[str, ...]
+    residuals_px: np.ndarray
+
+    @property
+    def rms_px(self) -> float:
+        return float(np.sqrt(np.mean(self.residuals_px ** 2)))
+
+
+def _similarity_normaliser(x: np.ndarray) -> np.ndarray:
+    """Hartley's normalising similarity: centroid to 0, RMS distance sqrt(dim)."""
+    dim = x.shape[1]
+    mean = x.mean(axis=0)
+    rms = np.sqrt(((x - mean) ** 2).sum(axis=1).mean())
+    if rms <= 0:
+        raise ValueError("points are all identical")
+    s = np.sqrt(dim) / rms
+    T = np.eye(dim + 1)
+    T[:dim, :dim] *= s
+    T[:dim, dim] = -s * mean
+    return T
+
+
+def dlt(world, pixels, *, ids=None, min_points: int = 6, planarity_tol: float = 1e-3) -> DLTResult:
+    """Direct linear transform with Hartley normalisation.
+
+    Parameters
+    ----------
+    world : (n, 3) array
+        Marker centres in world mm.
+    pixels : (n, 2) array
+        Their detections ``[column, row]``.
+    ids : sequence of str, optional
+        Marker names, kept in the result.
+    min_points : int
+        At least 6 correspondences are needed for the 11 degrees of freedom.
+    planarity_tol : float
+        The markers are coplanar (a degenerate DLT) when the smallest principal extent
+        of their cloud is below ``planarity_tol`` times the largest.
+
+    Returns
+    -------
+    DLTResult
+
+    Raises
+    ------
+    ValueError
+        Fewer than ``min_points`` markers, coplanar markers, or mismatched arrays.
+
+    References
+    ----------
+    Hartley RI. In defense of the eight-point algorithm. IEEE TPAMI 1997;19:580-593.
+    doi:10.1109/34.601246
+    """
+    X = np.asarray(world, dtype=np.float64)
+    x = np.asarray(pixels, dtype=np.float64)
+    if X.ndim != 2 or X.shape[1] != 3 or x.ndim != 2 or x.shape[1] != 2 or len(X) != len(x):
+        raise ValueError(f"need (n, 3) world and (n, 2) pixel points, got {X.shape} and {x.shape}")
+    if not (np.isfinite(X).all() and np.isfinite(x).all()):
+        raise ValueError("marker coordinates must be finite")
+    n = len(X)
+    if n < min_points:
+        raise ValueError(f"{n} markers; the DLT needs at least {min_points}")
+    sv = np.linalg.svd(X - X.mean(0), compute_uv=False)
+    if sv[-1] < planarity_tol * sv[0]:
+        raise ValueError("the markers are coplanar; the DLT needs markers in more than one plane")
+    T3 = _similarity_normaliser(X)
+    T2 = _similarity_normaliser(x)
+    Xn = np.c_[X, np.ones(n)] @ T3.T
+    xn = np.c_[x, np.ones(n)] @ T2.T
+    A = np.zeros((2 * n, 12))
+    A[0::2, 0:4] = Xn
+    A[0::2, 8:12] = -xn[:, 0:1] * Xn
+    A[1::2, 4:8] = Xn
+    A[1::2, 8:12] = -xn[:, 1:2] * Xn
+    Pn = np.linalg.svd(A)[2][-1].reshape(3, 4)
+    P = np.linalg.inv(T2) @ Pn @ T3
+    # Sign so that w > 0 for the markers (they are in front of the source).
+    if np.median(np.c_[X, np.ones(n)] @ P[2]) < 0:
+        P = -P
+    P = P / np.linalg.norm(P[2, :3])
+    cam = PinholeView(P)
+    res = np.linalg.norm(cam.project(X) - x, axis=1)
+    return DLTResult(cam, tuple(ids) if ids is not None else tuple(str(i) for i in range(n)), res)
+
+
+@dataclass(frozen=True)
+class Triangulation:
+    """A point triangulated from two views.
+
+    ``point`` is world mm; ``residual_mm`` the RMS over both views of the reprojection
+    distance at the detector, in mm (``spacing_mm`` scaled).
+    """
+
+    point: np.ndarray
+    residual_mm: float
+
+
+def triangulate(cameras, pixels, spacing_mm=(1.0, 1.0), *, x0=None) -> Triangulation:
+    """Least-squares intersection of the rays through one pixel in each view.
+
+    Minimises the reprojection error in mm at the detector through the views' own
+    camera models (so it works for the EOS model as well as for pinholes).
+
+    Parameters
+    ----------
+    cameras : sequence of Camera
+        Two or more views.
+    pixels : (n_views, 2) array
+        ``[column, row]`` in each view.
+    spacing_mm : (float, float)
+        ``[s_row, s_col]`` to express residuals in mm.
+    x0 : (3,) array, optional
+        Starting point; default the world origin moved along the first view's beam.
+    """
+    uv = np.asarray(pixels, dtype=np.float64)
+    if uv.shape != (len(cameras), 2) or not np.isfinite(uv).all():
+        raise ValueError(f"pixels must be finite, one [column, row] per view; got {uv.tolist()}")
+    mm = np.array([spacing_mm[1], spacing_mm[0]], dtype=np.float64)
+
+    def resid(X):
+        return np.concatenate([(c.project(X[None])[0] - p) * mm for c, p in zip(cameras, uv)])
+
+    start = np.zeros(3) if x0 is None else np.asarray(x0, dtype=np.float64)
+    sol = least_squares(resid, start, method="lm", xtol=1e-12, ftol=1e-12)
+    r = resid(sol.x).reshape(len(cameras), 2)
+    return Triangulation(sol.x, float(np.sqrt((r ** 2).sum(axis=1).mean())))

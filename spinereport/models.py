@@ -1,0 +1,203 @@
+"""Vertebral surface models and their local frames.
+
+A model arrives in CT space (mm, RAS or LPS axes). The pipeline works with it in its
+**local frame** (origin at the vertebral-body centroid, X right, Y anterior, Z cranial),
+so a pose ``T`` (4×4, local → world) places it by ``x_world = T[:3, :3] @ x_local + T[:3, 3]``.
+
+Transform convention, stated once for the package: 4×4 float64 homogeneous matrices,
+column vectors, translation in ``M[:3, 3]``, composition by matrix product.
+
+Where a case gives no frame for a level, :func:`body_frame` builds one: axes parallel
+to the RAS patient axes, origin at the centroid of the vertebral-body part, found as the
+largest thick part of the solid. The solid is voxelised (``voxel_mm``), its inner
+distance map computed, and the solid *opened* by a ball of radius ``0.6 · R_max``
+(``R_max`` the radius of the largest inscribed ball, which lies in the body): the thin
+posterior elements, pedicles and processes vanish, the body stays. The origin is the
+centroid of the largest connected part of that opening.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+
+__all__ = ["LPS_TO_RAS", "VertebraModel", "body_frame", "mesh_edges", "load_mesh"]
+
+#: diag(-1, -1, 1, 1): LPS <-> RAS, its own inverse (a rotation of 180° about Z).
+LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
+
+
+class MeshError(ValueError):
+    """A model file that cannot serve as a closed vertebral surface."""
+
+
+def load_mesh(path):
+    """Read an STL/PLY/OBJ surface with trimesh and check it.
+
+    Returns ``(vertices (n, 3) float64, faces (m, 3) int64)`` in the file's own axes, mm.
+
+    Raises
+    ------
+    MeshError
+        Unreadable, empty, non-finite or open (not watertight) meshes, with the reason.
+    """
+    import trimesh
+
+    try:
+        mesh = trimesh.load(str(path), force="mesh", process=True)
+    except Exception as exc:  # trimesh raises many kinds for garbage files
+        raise MeshError(f"cannot read the mesh: {exc}") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise MeshError("the file holds no triangles")
+    V = np.asarray(mesh.vertices, dtype=np.float64)
+    F = np.asarray(mesh.faces, dtype=np.int64)
+    if not np.isfinite(V).all():
+        raise MeshError("the mesh has non-finite vertex coordinates")
+    if not mesh.is_watertight:
+        raise MeshError(
+            f"the surface is not closed ({len(mesh.faces)} triangles, "
+            f"{int(len(trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1)))} open edges); "
+            "export a closed (watertight) surface")
+    if mesh.volume <= 0:
+        # Inside-out surfaces have negative volume; turn them the right way.
+        F = F[:, ::-1].copy()
+    return V, F
+
+
+def mesh_edges(faces: np.ndarray):
+    """Unique edges of a closed triangle mesh with the two faces beside each.
+
+    Returns
+    -------
+    edges : (k, 2) int64
+        Vertex indices.
+    edge_faces : (k, 2) int64
+        The two faces sharing each edge.
+
+    Raises
+    ------
+    MeshError
+        When an edge is not shared by exactly two faces.
+    """
+    F = np.asarray(faces, dtype=np.int64)
+    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    fid = np.tile(np.arange(len(F)), 3)
+    key = np.sort(e, axis=1)
+    order = np.lexsort((key[:, 1], key[:, 0]))
+    key, fid = key[order], fid[order]
+    same = (key[1:] == key[:-1]).all(axis=1)
+    starts = np.flatnonzero(np.r_[True, ~same])
+    counts = np.diff(np.r_[starts, len(key)])
+    if (counts != 2).any():
+        raise MeshError(f"{int((counts != 2).sum())} edges are not shared by exactly two triangles")
+    return key[starts], np.column_stack([fid[starts], fid[starts + 1]])
+
+
+@dataclass
+class VertebraModel:
+    """One vertebra's closed surface in its local frame.
+
+    Attributes
+    ----------
+    level : str
+    vertices : (n, 3) float64
+        Local-frame coordinates, mm.
+    faces : (m, 3) int64
+        Outward-oriented triangles.
+    frame_ct : (4, 4) float64
+        The local frame in CT space (RAS), local → CT.
+    """
+
+    level: str
+    vertices: np.ndarray
+    faces: np.ndarray
+    frame_ct: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    @cached_property
+    def edges(self):
+        """``(edges (k, 2), edge_faces (k, 2))`` as :func:`mesh_edges` gives them."""
+        return mesh_edges(self.faces)
+
+    @cached_property
+    def radius_mm(self) -> float:
+        """Largest distance of a vertex from the local origin, mm."""
+        return float(np.sqrt((self.vertices ** 2).sum(axis=1).max()))
+
+    def decimated(self, target_faces: int) -> "VertebraModel":
+        """A coarser copy (quadric decimation) for the first stages of a fit."""
+        if len(self.faces) <= target_faces:
+            return self
+        import fast_simplification
+
+        V, F = fast_simplification.simplify(
+            self.vertices.astype(np.float32), self.faces.astype(np.int32),
+            target_reduction=1.0 - target_faces / len(self.faces))
+        V = np.asarray(V, dtype=np.float64)
+        F = np.asarray(F, dtype=np.int64)
+        try:
+            mesh_edges(F)
+        except MeshError:
+            # Decimation can leave the odd non-manifold edge; weld and keep the
+            # surface closed, else fall back to the full model.
+            import trimesh
+
+            m = trimesh.Trimesh(V, F, process=True)
+            m.merge_vertices()
+            m.update_faces(m.nondegenerate_faces())
+            m.remove_unreferenced_vertices()
+            V, F = np.asarray(m.vertices, float), np.asarray(m.faces, np.int64)
+            try:
+                mesh_edges(F)
+            except MeshError:
+                return self
+        return VertebraModel(self.level, V, F, self.frame_ct)
+
+    def world_vertices(self, pose: np.ndarray) -> np.ndarray:
+        """Vertices at ``pose`` (local → world), ``(n, 3)`` mm."""
+        return self.vertices @ pose[:3, :3].T + pose[:3, 3]
+
+
+def body_frame(vertices, faces, *, voxel_mm: float = 0.75) -> np.ndarray:
+    """Local frame of a vertebra whose case gives none (see the module docstring).
+
+    Parameters
+    ----------
+    vertices : (n, 3) array
+        RAS model coordinates, mm.
+    faces : (m, 3) array
+    voxel_mm : float
+        Voxel size of the solid used to find the body.
+
+    Returns
+    -------
+    (4, 4) float64
+        Local → model (RAS): identity rotation, origin at the body centroid.
+    """
+    import trimesh
+    from scipy import ndimage
+
+    V = np.asarray(vertices, dtype=np.float64)
+    mesh = trimesh.Trimesh(V, np.asarray(faces), process=False)
+    vox = mesh.voxelized(pitch=voxel_mm).fill()
+    solid = np.asarray(vox.matrix, dtype=bool)
+    solid = np.pad(solid, 2)
+    inner = ndimage.distance_transform_edt(solid)
+    r = 0.6 * inner.max()
+    seeds = inner >= r
+    opened = ndimage.distance_transform_edt(~seeds) <= r
+    opened &= solid
+    lab, n = ndimage.label(opened)
+    if n == 0:
+        part = solid
+    else:
+        sizes = ndimage.sum(opened, lab, index=np.arange(1, n + 1))
+        part = lab == (1 + int(np.argmax(sizes)))
+    idx = np.argwhere(part).astype(np.float64) - 2.0
+    centre_vox = idx.mean(axis=0)
+    # voxel index -> model coordinates through the voxel grid's own transform
+    T = np.asarray(vox.transform, dtype=np.float64)
+    centre = T[:3, :3] @ centre_vox + T[:3, 3]
+    F = np.eye(4)
+    F[:3, 3] = centre
+    return F

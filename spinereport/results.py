@@ -1,0 +1,193 @@
+"""Result records and ``results.json`` (``CASE_FORMAT.md``, "Output contract").
+
+Records are dataclasses with a fixed set of fields; a value that does not apply is NaN
+(numbers), None (matrices) or empty (collections), never a missing key. JSON keys follow
+the contract, and add to it (``d_mean_views_mm``, ``evaluations``, ``seconds``, ...).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["FORMAT", "LevelResult", "RelativePose", "RegionStats", "ViewCalibration",
+           "CaseResult", "write_json_atomic"]
+
+FORMAT = "spinereport-results/1"
+NAN = float("nan")
+
+
+def _num(x):
+    """JSON number or null for NaN/inf."""
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _mat(M):
+    return None if M is None else [[float(v) for v in row] for row in np.asarray(M)]
+
+
+def _vec(v):
+    return [_num(x) for x in v]
+
+
+@dataclass
+class LevelResult:
+    """One level's fit.
+
+    ``pose`` is the fitted local → world 4×4 (None when failed); ``d_mean_mm`` the
+    paper's D_mean at the optimum (sum of both views' means, mm at the detector);
+    ``doubtful`` marks an optimum whose D_mean is well above its neighbours'.
+    """
+
+    level: str
+    status: str                       # "ok" or "failed"
+    reason: str = ""
+    pose: np.ndarray | None = None
+    d_mean_mm: float = NAN
+    d_mean_views_mm: tuple[float, float] = (NAN, NAN)   # frontal, lateral
+    evaluations: int = 0
+    seconds: float = NAN
+    start_pose: np.ndarray | None = None
+    start_residual_mm: float = NAN    # triangulation residual of the body centres
+    doubtful: bool = False
+    doubt_reason: str = ""
+
+    def to_json(self) -> dict:
+        d = {"status": self.status}
+        if self.status == "ok":
+            d.update({
+                "pose": _mat(self.pose),
+                "d_mean_mm": _num(self.d_mean_mm),
+                "d_mean_views_mm": {"frontal": _num(self.d_mean_views_mm[0]),
+                                    "lateral": _num(self.d_mean_views_mm[1])},
+                "evaluations": int(self.evaluations),
+                "seconds": _num(self.seconds),
+                "start_pose": _mat(self.start_pose),
+                "centre_triangulation_residual_mm": _num(self.start_residual_mm),
+                "doubtful": bool(self.doubtful),
+            })
+            if self.doubtful:
+                d["doubt_reason"] = self.doubt_reason
+        else:
+            d["reason"] = self.reason
+        return d
+
+
+@dataclass
+class RelativePose:
+    """Pose of ``level`` in its region's ``reference`` frame: rotation (intrinsic XYZ
+    Euler, degrees) and translation (mm)."""
+
+    level: str
+    reference: str
+    rotation_deg: np.ndarray
+    translation_mm: np.ndarray
+
+    @property
+    def components(self) -> np.ndarray:
+        """``(6,)``: rx, ry, rz (deg), tx, ty, tz (mm)."""
+        return np.r_[self.rotation_deg, self.translation_mm]
+
+    def to_json(self) -> dict:
+        return {"reference": self.reference, "rotation_deg": _vec(self.rotation_deg),
+                "translation_mm": _vec(self.translation_mm)}
+
+
+@dataclass
+class RegionStats:
+    """Error statistics of one region: ``mean``, ``sd`` (n − 1) and ``rmse``, each
+    ``(6,)`` in the order rx, ry, rz (deg), tx, ty, tz (mm); NaN where undefined."""
+
+    region: str
+    reference: str
+    levels: list[str]
+    mean: np.ndarray
+    sd: np.ndarray
+    rmse: np.ndarray
+
+    def to_json(self) -> dict:
+        return {"reference": self.reference, "levels": list(self.levels),
+                "mean": _vec(self.mean), "sd": _vec(self.sd), "rmse": _vec(self.rmse)}
+
+
+@dataclass
+class ViewCalibration:
+    """How one view's camera was obtained (conventional system)."""
+
+    view: str
+    rms_px: float
+    n_markers: int
+    source: str             # "case" (detections in calibration.json) or "detected"
+    max_px: float = NAN
+
+    def to_json(self) -> dict:
+        return {"reprojection_rms_px": _num(self.rms_px), "reprojection_max_px": _num(self.max_px),
+                "markers": int(self.n_markers), "detections": self.source}
+
+
+@dataclass
+class CaseResult:
+    """Everything ``results.json`` holds for one case."""
+
+    case: str
+    modality: str
+    levels: dict                          # level -> LevelResult, cranial first
+    relative: dict = field(default_factory=dict)      # level -> RelativePose
+    errors: dict = field(default_factory=dict)        # level -> (6,) estimate − truth
+    regions: dict = field(default_factory=dict)       # region -> RegionStats
+    calibration: dict = field(default_factory=dict)   # view -> ViewCalibration
+    geometry: dict = field(default_factory=dict)      # modality parameters, image sizes, spacing
+    truth_source: str = ""                            # "truth.json", "ct", or ""
+    software_version: str = ""
+    created: str = ""                                 # ISO 8601, UTC
+    seconds: float = NAN
+    warnings: list = field(default_factory=list)
+
+    @property
+    def all_ok(self) -> bool:
+        return all(r.status == "ok" for r in self.levels.values())
+
+    def to_json(self) -> dict:
+        d = {
+            "format": FORMAT,
+            "case": self.case,
+            "modality": self.modality,
+            "software": {"name": "spinereport", "version": self.software_version},
+            "created": self.created,
+            "seconds": _num(self.seconds),
+            "geometry": self.geometry,
+            "levels": {lv: r.to_json() for lv, r in self.levels.items()},
+            "relative": {lv: r.to_json() for lv, r in self.relative.items()},
+            "warnings": list(self.warnings),
+        }
+        if self.calibration:
+            d["calibration"] = {v: c.to_json() for v, c in self.calibration.items()}
+        if self.truth_source:
+            d["truth"] = self.truth_source
+            d["errors"] = {lv: {"rotation_deg": _vec(e[:3]), "translation_mm": _vec(e[3:])}
+                           for lv, e in self.errors.items()}
+            d["regions"] = {k: r.to_json() for k, r in self.regions.items()}
+        return d
+
+
+def write_json_atomic(path, data) -> Path:
+    """Write JSON to ``path`` through a temporary file in the same directory and a rename,
+    so a reader never sees a half-written file."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(data, fh, indent=1, allow_nan=False)
+            fh.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
