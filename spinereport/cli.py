@@ -1,0 +1,84 @@
+"""Command line: ``spinereport run|batch|simulate|models``.
+
+``main(argv=None)`` parses, builds the options, hands them to the pipeline and maps
+failures to the contract's exit codes: ``run`` 0 (every level fitted), 1 (a level
+failed), 2 (usage error or unreadable case). Messages go to stderr, one line each, with
+no traceback for a problem in the input.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from . import __version__
+
+__all__ = ["main"]
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # usage errors exit 2, as the contract says
+        self.print_usage(sys.stderr)
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _run(args) -> int:
+    from .case import CaseError
+    from .pipeline import RunOptions, run_to_dir
+
+    def log(msg):
+        if args.verbose:
+            print(msg, file=sys.stderr)
+
+    try:
+        status = run_to_dir(args.case, args.out, options=RunOptions(report=not args.no_report), log=log)
+    except CaseError as exc:
+        print(f"spinereport: {args.case}: {exc}", file=sys.stderr)
+        return 2
+    print(os.path.join(args.out, "results.json"))
+    if status:
+        print(f"spinereport: {args.case}: some levels failed; see results.json", file=sys.stderr)
+    return status
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="spinereport", description=__doc__.splitlines()[0])
+    p.add_argument("--version", action="version", version=f"spinereport {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    r = sub.add_parser("run", help="fit one case and write results.json and the report")
+    r.add_argument("case", help="case directory (holding case.toml)")
+    r.add_argument("--out", required=True, help="output directory")
+    r.add_argument("--no-report", action="store_true", help="write results.json only")
+    r.add_argument("-v", "--verbose", action="store_true", help="log each level to stderr")
+    r.set_defaults(func=_run)
+
+    for name, module, text in (
+        ("batch", "batch", "run every case under a directory, with an index and summary"),
+        ("simulate", "sim.simulate", "write a simulated case with ground truth"),
+        ("models", "ctmodels", "make per-level models and frames from a CT and its labels"),
+    ):
+        try:
+            mod = __import__(f"spinereport.{module}", fromlist=["add_arguments", "run"])
+        except ModuleNotFoundError as exc:
+            if exc.name != f"spinereport.{module}":
+                raise
+            continue
+        s = sub.add_parser(name, help=text)
+        mod.add_arguments(s)
+        s.set_defaults(func=mod.run)
+    return p
+
+
+def main(argv=None) -> int:
+    os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except KeyboardInterrupt:
+        print("spinereport: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

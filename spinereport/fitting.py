@@ -1,0 +1,268 @@
+"""Pose of one vertebra by minimising D_mean (the paper's equation 1) with Nelder–Mead.
+
+The optimiser is handed a cost (:class:`PoseCost`: a model, its views, a pose
+parameterisation) and implements none of them.
+
+Parameterisation: ``p = (rx, ry, rz, tx, ty, tz)`` (degrees, mm) about a base pose
+``T0`` (local → world): ``R = Rx(rx) Ry(ry) Rz(rz) · R0`` (world axes, rotation about the
+vertebra's local origin, the body centroid) and ``t = t0 + (tx, ty, tz)``. The paper's
+start is ``R0 = I`` at the body centre triangulated from the two views.
+
+Search (:func:`fit_vertebra`):
+
+1. *starts* — the paper's zero rotation; the in-plane angles read from the picked
+   contours (principal axis of the picked points against that of the model's outline,
+   per view: the frontal view gives the rotation about Y, the lateral about X); any
+   poses handed in (e.g. an already-fitted neighbour's orientation); each also turned
+   axially by ±``axial_probe_deg``. Every start is scored on the coarse model after a
+   short translation-only search, and the best ``n_starts`` go on.
+2. *coarse* — Nelder–Mead in 6-D on a decimated model, restarted from the best point
+   with a fresh simplex until a restart improves D_mean by less than ``restart_tol_mm``.
+3. *fine* — the same on the full model, with a smaller simplex. The reported D_mean is
+   the full model's, at the optimum.
+
+Tolerances (:class:`FitOptions`): simplex ``xatol`` 0.005 (deg, mm), ``fatol`` 1e-5 mm;
+restarts stop below ``restart_tol_mm`` = 1e-4 mm improvement, or after ``max_restarts``.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import minimize
+from scipy.spatial.transform import Rotation
+
+from .models import VertebraModel
+from .silhouette import outer_segments, point_segment_distances
+
+__all__ = ["FitOptions", "ViewData", "PoseCost", "FitResult", "fit_vertebra", "pose_from_params",
+           "contour_angle_start"]
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    """Knobs of the search; defaults are the product's settings."""
+
+    coarse_faces: int = 4000
+    coarse_up: int = 2
+    fine_up: int = 4
+    coarse_simplex: tuple = (4.0, 4.0, 4.0, 2.0, 2.0, 2.0)
+    fine_simplex: tuple = (1.0, 1.0, 1.0, 0.5, 0.5, 0.5)
+    xatol: float = 0.005
+    fatol: float = 1e-5
+    restart_tol_mm: float = 1e-4
+    max_restarts: int = 8
+    max_evaluations: int = 6000
+    n_starts: int = 2
+    axial_probe_deg: float = 12.0
+    use_contour_angles: bool = True
+
+
+@dataclass(frozen=True)
+class ViewData:
+    """One view's camera and the contour points picked on it.
+
+    ``contour`` is ``(p, 2)`` pixels ``[column, row]``; ``spacing_mm`` ``(s_row, s_col)``.
+    """
+
+    name: str
+    camera: object
+    contour: np.ndarray
+    spacing_mm: tuple
+
+
+def pose_from_params(params, base: np.ndarray) -> np.ndarray:
+    """4×4 local → world pose for parameters ``(rx, ry, rz, tx, ty, tz)`` about ``base``."""
+    p = np.asarray(params, dtype=np.float64)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", p[:3], degrees=True).as_matrix() @ base[:3, :3]
+    T[:3, 3] = base[:3, 3] + p[3:]
+    return T
+
+
+class PoseCost:
+    """D_mean of a model at a pose over a set of views (equation 1), mm at the detector.
+
+    Calling it with parameters counts an evaluation. ``per_view(pose)`` gives the terms.
+    """
+
+    def __init__(self, model: VertebraModel, views, *, up: int):
+        self.model = model
+        self.views = list(views)
+        self.up = up
+        self.edges, self.edge_faces = model.edges
+        self.evaluations = 0
+        self.base = np.eye(4)
+        self._scales = [(v.spacing_mm[1], v.spacing_mm[0]) for v in self.views]
+
+    def per_view(self, pose: np.ndarray) -> list[float]:
+        W = self.model.world_vertices(pose)
+        out = []
+        for v, scale in zip(self.views, self._scales):
+            uv = v.camera.project(W)
+            seg = outer_segments(uv, self.model.faces, self.edges, self.edge_faces, up=self.up)
+            out.append(float(point_segment_distances(v.contour, seg, scale).mean()))
+        return out
+
+    def __call__(self, params) -> float:
+        self.evaluations += 1
+        return float(sum(self.per_view(pose_from_params(params, self.base))))
+
+
+@dataclass
+class FitResult:
+    """A fitted pose and how it was reached."""
+
+    pose: np.ndarray
+    d_mean_mm: float
+    d_mean_views_mm: tuple
+    evaluations: int
+    seconds: float
+    start_label: str = ""
+    starts: list = field(default_factory=list)    # (label, coarse D_mean) tried
+
+
+def _simplex(x0, steps):
+    S = np.tile(np.asarray(x0, float), (7, 1))
+    for i, s in enumerate(steps):
+        S[i + 1, i] += s
+    return S
+
+
+def _nelder_mead(cost, x0, steps, opts: FitOptions, budget: int):
+    """Nelder–Mead restarted from its best point until it stops improving."""
+    x, f = np.asarray(x0, float), cost(x0)
+    steps = np.asarray(steps, float)
+    for _ in range(opts.max_restarts):
+        before = cost.evaluations
+        res = minimize(cost, x, method="Nelder-Mead",
+                       options={"initial_simplex": _simplex(x, steps), "xatol": opts.xatol,
+                                "fatol": opts.fatol, "maxfev": max(budget, 50), "adaptive": False})
+        budget -= cost.evaluations - before
+        improved = f - res.fun
+        if res.fun < f:
+            x, f = res.x, float(res.fun)
+        if improved < opts.restart_tol_mm or budget <= 0:
+            break
+        steps = steps * 0.5
+    return x, f
+
+
+def _principal_angle(points, weights=None) -> float:
+    """Orientation in degrees of the principal axis of 2D points (mm), in (-90, 90]."""
+    P = np.asarray(points, float)
+    w = np.ones(len(P)) if weights is None else np.asarray(weights, float)
+    c = (P * w[:, None]).sum(0) / w.sum()
+    d = P - c
+    C = (d * w[:, None]).T @ d
+    evals, evecs = np.linalg.eigh(C)
+    v = evecs[:, 1]
+    return float(np.degrees(np.arctan2(v[1], v[0])))
+
+
+def _wrap90(a):
+    return (a + 90.0) % 180.0 - 90.0
+
+
+def contour_angle_start(model: VertebraModel, views, base: np.ndarray, *, up: int = 2) -> np.ndarray:
+    """Rotation parameters read from the picked contours (see the module docstring).
+
+    For each view the principal axis of the picked points is compared with that of the
+    model's projected outline at ``base``; the difference is an in-plane turn: about
+    world Y for the frontal view, about world X for the lateral view. Returns ``(6,)``
+    parameters (rotations only; translations zero).
+    """
+    edges, edge_faces = model.edges
+    W = model.world_vertices(base)
+    p = np.zeros(6)
+    for v in views:
+        uv = v.camera.project(W)
+        seg = outer_segments(uv, model.faces, edges, edge_faces, up=up)
+        if len(seg) < 3 or len(v.contour) < 3:
+            continue
+        mm = np.array([v.spacing_mm[1], v.spacing_mm[0]])
+        mids = seg.mean(axis=1) * mm
+        lengths = np.linalg.norm((seg[:, 1] - seg[:, 0]) * mm, axis=1) + 1e-9
+        a_model = _principal_angle(mids, lengths)
+        a_picked = _principal_angle(v.contour * mm)
+        # Image angle measured from +column toward +row (rows grow downward).
+        da = _wrap90(a_picked - a_model)
+        # A turn by +theta about world Y moves +X toward -Z (up in the image is -row):
+        # in the frontal image (col ~ +X, row ~ -Z) that is +theta in image angle.
+        # About world X, +theta moves +Y toward +Z: in the lateral image (col ~ +Y,
+        # row ~ -Z) that is -theta in image angle.
+        if v.name == "frontal":
+            p[1] = da
+        else:
+            p[0] = -da
+    return p
+
+
+def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options: FitOptions = FitOptions(),
+                 extra_starts=(), coarse_model: VertebraModel | None = None) -> FitResult:
+    """Fit one vertebra's pose to its picked contours (see the module docstring).
+
+    Parameters
+    ----------
+    model : VertebraModel
+        Full-resolution model in its local frame.
+    views : sequence of ViewData
+        Both views.
+    start_pose : (4, 4)
+        The paper's start: identity rotation at the triangulated body centre.
+    extra_starts : sequence of (label, (4, 4) pose)
+        More starting orientations (their translation is replaced by the start's).
+    coarse_model : VertebraModel, optional
+        Decimated copy for the coarse stages; made here when not given.
+    """
+    t0 = time.perf_counter()
+    opts = options
+    coarse = coarse_model or model.decimated(opts.coarse_faces)
+    c_cost = PoseCost(coarse, views, up=opts.coarse_up)
+    base = np.array(start_pose, dtype=np.float64)
+    c_cost.base = base
+
+    starts = [("zero rotation", np.zeros(6))]
+    if opts.use_contour_angles:
+        starts.append(("contour angles", contour_angle_start(coarse, views, base, up=opts.coarse_up)))
+    for label, T in extra_starts:
+        rel = Rotation.from_matrix(np.asarray(T)[:3, :3] @ base[:3, :3].T).as_euler("xyz", degrees=True)
+        starts.append((label, np.r_[rel, 0.0, 0.0, 0.0]))
+    if opts.axial_probe_deg:
+        more = []
+        for label, p in starts:
+            for s in (-1, 1):
+                q = p.copy()
+                R = Rotation.from_euler("xyz", p[:3], degrees=True) * \
+                    Rotation.from_euler("z", s * opts.axial_probe_deg, degrees=True)
+                q[:3] = R.as_euler("xyz", degrees=True)
+                more.append((f"{label}, axial {s * opts.axial_probe_deg:+.0f}°", q))
+        starts += more
+
+    # Score each start after a short translation-only search on the coarse model.
+    scored = []
+    for label, p in starts:
+        def tcost(t, p=p):
+            return c_cost(np.r_[p[:3], t])
+        r = minimize(tcost, p[3:], method="Nelder-Mead",
+                     options={"initial_simplex": _simplex(p[3:], [2.0, 2.0, 2.0])[:4],
+                              "xatol": 0.05, "fatol": 1e-3, "maxfev": 120})
+        scored.append((float(r.fun), label, np.r_[p[:3], r.x]))
+    scored.sort(key=lambda s: s[0])
+
+    budget = opts.max_evaluations
+    best = None
+    for f0, label, p in scored[: opts.n_starts]:
+        x, f = _nelder_mead(c_cost, p, opts.coarse_simplex, opts, budget // (2 * opts.n_starts))
+        if best is None or f < best[0]:
+            best = (f, label, x)
+
+    # Fine stage on the full model, about the coarse optimum.
+    f_cost = PoseCost(model, views, up=opts.fine_up)
+    f_cost.base = pose_from_params(best[2], base)
+    x, f = _nelder_mead(f_cost, np.zeros(6), opts.fine_simplex, opts, budget // 2)
+    pose = pose_from_params(x, f_cost.base)
+    terms = f_cost.per_view(pose)
+    return FitResult(pose, float(sum(terms)), tuple(terms), c_cost.evaluations + f_cost.evaluations,
+                     time.perf_counter() - t0, best[1], [(lbl, f0) for f0, lbl, _ in scored])
