@@ -61,15 +61,15 @@ class Blob:
     ----------
     xy : (n, 2) float64
         Sub-pixel centroids ``[column, row]`` (0-based, pixel centres at integers).
-    contrast : (n,) float64
-        Peak height above the local background, in image units.
-    radius_px : float
-        Median half-maximum radius of the blobs, pixels.
+    snr : (n,) float64
+        Salience: fitted blob amplitude over the SD of the fit residual in its patch.
+    sigma_px : float
+        Gaussian scale of the blobs, pixels.
     """
 
     xy: np.ndarray
-    contrast: np.ndarray
-    radius_px: float
+    snr: np.ndarray
+    sigma_px: float
 
 
 # ---------------------------------------------------------------- detection
@@ -136,8 +136,33 @@ def _refine_centroid(image, c0, r0, *, r_in, r_out, others, n_iter=8):
     return c, r, float(wgt.max()), ratio
 
 
-def detect_blobs(image, *, spacing_mm, max_ball_diameter_mm: float = 8.0,
-                 threshold_sigma: float = 6.0, max_candidates: int = 2000) -> Blob:
+def _template_snr(image, rr, cc, sigma):
+    """Fit ``a * gaussian(sigma) + plane`` to the patch around each peak.
+
+    Returns ``(amplitude, amplitude / residual SD)``, both ``(n,)``.
+    """
+    h = int(np.ceil(3.0 * sigma))
+    yy, xx = np.mgrid[-h:h + 1, -h:h + 1].astype(np.float64)
+    g = np.exp(-(xx ** 2 + yy ** 2) / (2.0 * sigma ** 2)).ravel()
+    A = np.c_[g, np.ones(g.size), xx.ravel(), yy.ravel()]
+    pad = np.pad(np.asarray(image, dtype=np.float64), h, mode="edge")
+    windows = np.lib.stride_tricks.sliding_window_view(pad, (2 * h + 1, 2 * h + 1))
+    amp = np.empty(len(rr))
+    snr = np.empty(len(rr))
+    pinv = np.linalg.pinv(A)
+    for start in range(0, len(rr), 4096):
+        sl = slice(start, start + 4096)
+        P = windows[rr[sl], cc[sl]].reshape(len(rr[sl]), -1)
+        coef = P @ pinv.T
+        res = P - coef @ A.T
+        e = np.maximum(res.std(axis=1), 1e-9 * (np.abs(P).max(axis=1) + 1.0))
+        amp[sl] = coef[:, 0]
+        snr[sl] = coef[:, 0] / e
+    return amp, snr
+
+
+def detect_blobs(image, *, spacing_mm, ball_sigma_mm=None, min_snr: float = 5.0,
+                 max_candidates: int = 400) -> Blob:
     """Find small, round, bright blobs (candidate steel balls) in a radiograph.
 
     Parameters
@@ -146,71 +171,352 @@ def detect_blobs(image, *, spacing_mm, max_ball_diameter_mm: float = 8.0,
         Radiograph, steel and bone brighter than soft tissue.
     spacing_mm : (float, float)
         ``[s_row, s_col]``, mm per pixel at the detector.
-    max_ball_diameter_mm : float
-        The largest ball image expected, mm at the detector; the top-hat disk is larger.
-    threshold_sigma : float
-        A candidate's smoothed peak must exceed this many robust noise SDs.
+    ball_sigma_mm : float, optional
+        Gaussian scale of a ball's image at the detector, mm (about a third of its
+        diameter). Default: chosen among 0.35-1.6 mm as the scale at which most
+        round blobs stand out.
+    min_snr : float
+        A candidate's fitted blob amplitude must exceed this many times the SD of the
+        fit residual in its patch.
     max_candidates : int
-        Keep at most this many of the strongest peaks.
+        Keep at most this many of the strongest candidates.
 
     Returns
     -------
     Blob
-        Centroids ``[column, row]`` in pixels, strongest first.
+        Centroids ``[column, row]`` in pixels, most salient first.
     """
     img = np.asarray(image, dtype=np.float32)
     if img.ndim != 2:
         raise ValueError(f"image must be (H, W), got shape {img.shape}")
+    if min(img.shape) < 16:
+        raise ValueError(f"image is too small to hold markers: {img.shape}")
     s = float(min(spacing_mm))
     if not np.isfinite(img).all():
-        img = np.nan_to_num(img, nan=float(np.nanmedian(img)))
-    r_se = int(np.clip(np.ceil(0.75 * max_ball_diameter_mm / s), 4, 60))
-    opened = cv2.morphologyEx(img, cv2.MORPH_OPEN, _disk(r_se))
-    tophat = img - opened
-    sigma_s = max(0.4 / s, 0.8)
-    smooth = cv2.GaussianBlur(tophat, (0, 0), sigma_s)
-    noise = _robust_sigma(smooth[::2, ::2])
-    if noise <= 0:
-        noise = float(np.std(smooth)) or 1.0
-    nms = max(int(round(0.8 / s)), 2)
-    peaks = (smooth == ndimage.maximum_filter(smooth, size=2 * nms + 1)) & (smooth > threshold_sigma * noise)
-    rr, cc = np.nonzero(peaks)
+        img = np.nan_to_num(img, nan=float(np.nanmedian(img)), posinf=0.0, neginf=0.0)
     empty = Blob(np.zeros((0, 2)), np.zeros(0), float("nan"))
-    if len(rr) == 0:
+    scales = [ball_sigma_mm] if ball_sigma_mm is not None else [0.35, 0.5, 0.7, 1.0, 1.4]
+    best = None
+    for sig_mm in scales:
+        sig = max(sig_mm / s, 0.7)
+        dog = cv2.GaussianBlur(img, (0, 0), sig) - cv2.GaussianBlur(img, (0, 0), 3.0 * sig)
+        noise = _robust_sigma(dog[::2, ::2]) or float(np.std(dog)) or 1.0
+        nms = max(int(round(1.2 * sig)), 1)
+        peak = (dog == ndimage.maximum_filter(dog, size=2 * nms + 1)) & (dog > 3.0 * noise)
+        rr, cc = np.nonzero(peak)
+        if len(rr) == 0:
+            continue
+        amp, snr = _template_snr(img, rr, cc, sig)
+        good = (snr > min_snr) & (amp > 0)
+        if best is None or good.sum() > best[0]:
+            best = (int(good.sum()), sig, rr[good], cc[good], snr[good])
+    if best is None or best[0] == 0:
         return empty
-    order = np.argsort(-smooth[rr, cc])[:max_candidates]
-    rr, cc = rr[order], cc[order]
-    # Half-maximum radius of each candidate in the top-hat image.
-    half_r = np.empty(len(rr))
-    win = r_se
-    for k, (r, c) in enumerate(zip(rr, cc)):
-        r0, r1 = max(r - win, 0), min(r + win + 1, img.shape[0])
-        c0, c1 = max(c - win, 0), min(c + win + 1, img.shape[1])
-        patch = tophat[r0:r1, c0:c1]
-        peak = tophat[r, c]
-        lab, _ = ndimage.label(patch >= 0.5 * peak)
-        half_r[k] = np.sqrt((lab == lab[r - r0, c - c0]).sum() / np.pi) if peak > 0 else 0.0
-    ref = np.median(half_r[: max(10, len(half_r) // 2)])
-    ref = max(ref, 0.7)
-    r_in = 2.2 * ref + 1.0
-    r_out = r_in + max(2.0, ref)
+    _, sig, rr, cc, snr = best
+    order = np.argsort(-snr)[:max_candidates]
+    rr, cc, snr = rr[order], cc[order], snr[order]
+    r_in = 2.5 * sig + 0.5
+    r_out = r_in + max(2.0, sig)
     pts = np.c_[cc, rr].astype(np.float64)
     tree = cKDTree(pts)
-    out_xy, out_c, out_r = [], [], []
+    out_xy, out_s = [], []
     for k in range(len(pts)):
-        if not (0.45 * ref <= half_r[k] <= 2.2 * ref):
-            continue
-        nb = [j for j in tree.query_ball_point(pts[k], r_out + 1.0) if j != k]
+        nb = [j for j in tree.query_ball_point(pts[k], 2.0 * r_out + 1.0) if j != k]
         got = _refine_centroid(img, pts[k, 0], pts[k, 1], r_in=r_in, r_out=r_out,
                                others=[tuple(pts[j]) for j in nb])
         if got is None:
             continue
-        c, r, contrast, ratio = got
+        c, r, _, ratio = got
         if ratio > 2.0:
             continue
         out_xy.append((c, r))
-        out_c.append(contrast)
-        out_r.append(half_r[k])
+        out_s.append(snr[k])
     if not out_xy:
         return empty
-    return Blob(np.array(out_xy), np.array(out_c), float(np.median(out_r)))
+    return Blob(np.array(out_xy), np.array(out_s), float(sig))
+
+
+# ---------------------------------------------------------------- identification
+
+@dataclass(frozen=True)
+class _Hypothesis:
+    """A discrete guess of the acquisition's layout: beam direction and image sense."""
+
+    R0: np.ndarray      # (3, 3) rows: camera column, row and beam axes in world
+    mirror: float       # +1, or -1 when the image columns run the other way
+    nominal: bool       # the layout the contract describes for this view
+
+
+def _hypotheses(view: str) -> list[_Hypothesis]:
+    """Beam along the view's axis either way, the image either way round.
+
+    Frontal: beam +Y (tube to detector), column +X. Lateral (table turned 90°): beam
+    -X in the table frame, column +Y. Rows grow with -Z.
+    """
+    nominal = np.array([0.0, 1.0, 0.0]) if view == "frontal" else np.array([-1.0, 0.0, 0.0])
+    down = np.array([0.0, 0.0, -1.0])
+    out = []
+    for beam_sign in (1.0, -1.0):
+        z = beam_sign * nominal
+        R0 = np.vstack([np.cross(down, z), down, z])
+        for mirror in (1.0, -1.0):
+            out.append(_Hypothesis(R0, mirror, beam_sign > 0 and mirror > 0))
+    return out
+
+
+def _project(theta, hyp: _Hypothesis, spacing_mm, X):
+    """9-parameter pinhole: ``theta = [rotvec (camera frame) 3, source mm 3, SDD mm, c0, r0]``."""
+    R = Rotation.from_rotvec(theta[:3]).as_matrix() @ hyp.R0
+    p = (X - theta[3:6]) @ R.T
+    z = np.where(np.abs(p[:, 2]) < 1e-9, 1e-9, p[:, 2])
+    s_row, s_col = spacing_mm
+    return np.column_stack([theta[7] + hyp.mirror * theta[6] / s_col * p[:, 0] / z,
+                            theta[8] + theta[6] / s_row * p[:, 1] / z])
+
+
+def _assign(pred, blobs, gate):
+    """One-to-one marker -> blob assignment minimising squared distance, within ``gate`` px.
+
+    Returns ``(marker indices, blob indices)``.
+    """
+    d2 = ((pred[:, None, :] - blobs[None, :, :]) ** 2).sum(axis=2)
+    big = 1e12
+    cost = np.where(d2 < gate ** 2, d2, big)
+    rows = np.nonzero((cost < big).any(axis=1))[0]
+    cols = np.nonzero((cost < big).any(axis=0))[0]
+    if len(rows) == 0 or len(cols) == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    sub = cost[np.ix_(rows, cols)]
+    i, j = linear_sum_assignment(sub)
+    ok = sub[i, j] < big
+    return rows[i[ok]], cols[j[ok]]
+
+
+def _fit_pinhole(theta, hyp, spacing_mm, X, x, theta_prior):
+    """Least-squares pinhole parameters from matched markers, with weak priors."""
+    prior_scale = np.r_[0.3, 0.3, 0.3, 400.0, 400.0, 400.0, 0.5 * theta_prior[6], 1e4, 1e4]
+
+    def resid(t):
+        r = (_project(t, hyp, spacing_mm, X) - x).ravel()
+        return np.r_[r, (t - theta_prior) / prior_scale]
+
+    sol = least_squares(resid, theta, loss="soft_l1", f_scale=1.0, x_scale="jac", max_nfev=200)
+    return sol.x
+
+
+@dataclass
+class _Identification:
+    marker_idx: np.ndarray
+    xy: np.ndarray
+    result: DLTResult | None
+
+    @property
+    def n(self) -> int:
+        return len(self.marker_idx)
+
+    @property
+    def rms(self) -> float:
+        return self.result.rms_px if self.result is not None else float("inf")
+
+
+def _dlt_or_none(X, x):
+    try:
+        return dlt(X, x)
+    except ValueError:
+        return None
+
+
+def _refine_dlt(X, blobs, marker_idx, blob_idx, *, gate_px, max_rms_px, inside):
+    """Alternate DLT and gated assignment; drop outliers. Returns an _Identification."""
+    res = None
+    for _ in range(10):
+        res = _dlt_or_none(X[marker_idx], blobs[blob_idx])
+        if res is None:
+            return _Identification(marker_idx, blobs[blob_idx], None)
+        pred = res.camera.project(X)
+        cand = np.nonzero(inside(pred))[0]
+        gate = max(gate_px, 4.0 * res.rms_px)
+        mi, bj = _assign(pred[cand], blobs, gate)
+        mi = cand[mi]
+        if len(mi) == len(marker_idx) and np.array_equal(np.sort(mi), np.sort(marker_idx)):
+            marker_idx, blob_idx = mi, bj
+            break
+        marker_idx, blob_idx = mi, bj
+    # Outliers: drop the worst while it stands out.
+    while True:
+        res = _dlt_or_none(X[marker_idx], blobs[blob_idx])
+        if res is None:
+            return _Identification(marker_idx, blobs[blob_idx], None)
+        r = res.residuals_px
+        k = int(np.argmax(r))
+        limit = max(0.5 * max_rms_px, 4.0 * 1.4826 * np.median(r))
+        if r[k] <= limit or len(marker_idx) <= 6:
+            break
+        marker_idx = np.delete(marker_idx, k)
+        blob_idx = np.delete(blob_idx, k)
+    return _Identification(marker_idx, blobs[blob_idx], res)
+
+
+def _identify(X, blobs, shape, *, spacing_mm, view, sdd, table_to_det, max_rms_px,
+              max_refine=12):
+    """Best identification of ``blobs`` (n, 2) against markers ``X`` (m, 3)."""
+    h, w = shape
+    s = float(min(spacing_mm))
+
+    def inside(p):
+        return (p[:, 0] > -0.5) & (p[:, 0] < w - 0.5) & (p[:, 1] > -0.5) & (p[:, 1] < h - 0.5)
+
+    d0 = max(sdd - table_to_det, 0.3 * sdd)
+    centre = X.mean(axis=0)
+    mags = np.geomspace(1.0, 2.2, 41)
+    bin_px = max(3.0, 1.2 / s)
+    gate0 = 2.0 * bin_px
+    tree = cKDTree(blobs)
+    candidates = []
+    for hyp in _hypotheses(view):
+        beam = hyp.R0[2]
+        for dist in (d0, 0.65 * d0, 1.5 * d0):
+            source = centre - (centre @ beam) * beam - dist * beam
+            for roll_deg in (-2.0, 0.0, 2.0):
+                omega = np.array([0.0, 0.0, np.deg2rad(roll_deg)])
+                base = np.r_[omega, source, 1.0, 0.0, 0.0]
+                u = _project(base, hyp, spacing_mm, X)       # pixels per mm of SDD
+                ok = np.isfinite(u).all(axis=1)
+                if ok.sum() < 6:
+                    continue
+                uu = u[ok]
+                for mag in mags:
+                    f = mag * dist
+                    t = (blobs[:, None, :] - f * uu[None, :, :]).reshape(-1, 2)
+                    key = np.floor(t / bin_px).astype(np.int64)
+                    lin = key[:, 0] * 1_000_003 + key[:, 1]
+                    vals, inv, counts = np.unique(lin, return_inverse=True, return_counts=True)
+                    for b in np.argsort(-counts)[:2]:
+                        if counts[b] < 4:
+                            continue
+                        t_hat = t[inv == b].mean(axis=0)
+                        pred = f * u + t_hat
+                        vis = inside(pred)
+                        dd, _ = tree.query(pred[vis], distance_upper_bound=gate0)
+                        score = int(np.isfinite(dd).sum())
+                        theta = np.r_[omega, source, f, t_hat]
+                        candidates.append((score, hyp.nominal, theta, hyp))
+    if not candidates:
+        return None
+    candidates.sort(key=lambda c: (-c[0], not c[1]))
+    best = None
+    tried = []
+    for score, _, theta0, hyp in candidates:
+        if len(tried) >= max_refine or score < 6:
+            break
+        if any(hyp is hp and np.abs(theta0[7:] - t0[7:]).max() < gate0
+               and abs(theta0[6] / t0[6] - 1) < 0.05 for hp, t0 in tried):
+            continue
+        tried.append((hyp, theta0))
+        theta = theta0.copy()
+        prior = theta0.copy()
+        mi = np.zeros(0, int)
+        for gate in (gate0, gate0, 0.6 * gate0, 0.4 * gate0, 0.4 * gate0):
+            pred = _project(theta, hyp, spacing_mm, X)
+            vis = np.nonzero(inside(pred))[0]
+            mi, bj = _assign(pred[vis], blobs, gate)
+            mi = vis[mi]
+            if len(mi) < 4:
+                break
+            theta = _fit_pinhole(theta, hyp, spacing_mm, X[mi], blobs[bj], prior)
+        if len(mi) < 6:
+            continue
+        ident = _refine_dlt(X, blobs, mi, bj, gate_px=max(2.0, 0.8 / s), max_rms_px=max_rms_px,
+                            inside=inside)
+        if ident.result is None:
+            continue
+        if best is None or (ident.rms < max_rms_px, ident.n, -ident.rms) > (best.rms < max_rms_px, best.n, -best.rms):
+            best = ident
+        n_vis = int(inside(ident.result.camera.project(X)).sum())
+        if best.rms < 0.5 * max_rms_px and best.n >= 0.9 * n_vis:
+            break
+    return best
+
+
+def find_markers(image, markers, *, spacing_mm, view, hints=None,
+                 max_rms_px: float = 1.0) -> dict[str, np.ndarray]:
+    """Find and identify the steel balls of the marker panels in one radiograph.
+
+    Parameters
+    ----------
+    image : (H, W) array
+        The radiograph, steel and bone brighter than soft tissue.
+    markers : dict of str -> (3,) array
+        World coordinates (table frame, mm) of every ball, from calibration.json.
+    spacing_mm : (float, float)
+        ``[s_row, s_col]``, mm per pixel at the detector.
+    view : {"frontal", "lateral"}
+        The table at 0° or at 90°; sets the nominal beam direction (world +Y,
+        resp. -X) from which identification starts. Mirrored images, the opposite beam
+        sense, unknown magnification and distances are also tried.
+    hints : dict, optional
+        ``source_to_detector_mm`` (default 2000) and ``table_axis_to_detector_mm``
+        (default 250), as in case.toml ``[conventional]``; only starting values.
+    max_rms_px : float
+        An identification is accepted when the DLT of its markers reprojects them with
+        an RMS below this (pixels).
+
+    Returns
+    -------
+    dict of str -> (2,) float64 array
+        For each identified marker, the sub-pixel centroid of its image,
+        ``[column, row]``, 0-based, pixel centres at integers. At least 6, not coplanar.
+
+    Raises
+    ------
+    ValueError
+        Malformed input (image not 2D, fewer than 6 markers, bad spacing or view).
+    MarkerError
+        No or too few ball-like blobs, or no identification reaching ``max_rms_px``;
+        the message gives the number of blobs and the best RMS reached.
+    """
+    if view not in VIEWS:
+        raise ValueError(f"view must be 'frontal' or 'lateral', got {view!r}")
+    img = np.asarray(image, dtype=np.float32)
+    if img.ndim != 2:
+        raise ValueError(f"image must be (H, W), got shape {img.shape}")
+    sp = np.asarray(spacing_mm, dtype=np.float64).ravel()
+    if sp.shape != (2,) or not (np.isfinite(sp).all() and (sp > 0).all()):
+        raise ValueError(f"spacing_mm must be two positive numbers [s_row, s_col], got {spacing_mm!r}")
+    ids = sorted(markers)
+    if len(ids) < 6:
+        raise ValueError(f"{len(ids)} markers given; the DLT needs at least 6")
+    X = np.array([np.asarray(markers[i], dtype=np.float64).reshape(3) for i in ids])
+    if not np.isfinite(X).all():
+        raise ValueError("marker coordinates must be finite")
+    hints = dict(hints or {})
+    sdd = float(hints.get("source_to_detector_mm", DEFAULT_SOURCE_TO_DETECTOR_MM))
+    t2d = float(hints.get("table_axis_to_detector_mm", DEFAULT_TABLE_AXIS_TO_DETECTOR_MM))
+    if not (np.isfinite(sdd) and sdd > 0 and np.isfinite(t2d) and 0 <= t2d < sdd):
+        raise ValueError(f"hints must satisfy 0 <= table_axis_to_detector_mm < source_to_detector_mm, "
+                         f"got {hints!r}")
+    spacing = (float(sp[0]), float(sp[1]))
+
+    blobs = detect_blobs(img, spacing_mm=spacing)
+    nb = len(blobs.xy)
+    if nb == 0:
+        raise MarkerError(f"no ball-like blobs found in the {view} radiograph; check that it shows "
+                          "the marker panels and that the pixel spacing is right, or give the "
+                          f"{view} detections in calibration.json")
+    if nb < 6:
+        raise MarkerError(f"only {nb} ball-like blob{'s' if nb != 1 else ''} found in the {view} "
+                          "radiograph; the DLT needs at least 6 non-coplanar markers. Give the "
+                          f"{view} detections in calibration.json")
+    best = _identify(X, blobs.xy, img.shape, spacing_mm=spacing, view=view, sdd=sdd,
+                     table_to_det=t2d, max_rms_px=max_rms_px)
+    if best is None or best.rms >= max_rms_px:
+        what = ("no candidate camera matched 6 or more of them"
+                if best is None else
+                f"the best identification matched {best.n} markers with a DLT reprojection RMS "
+                f"of {best.rms:.2f} px (limit {max_rms_px:.2f} px)")
+        raise MarkerError(f"{nb} ball-like blobs found in the {view} radiograph for {len(ids)} "
+                          f"markers, but {what}. Check that calibration.json's markers belong "
+                          "to this acquisition, the pixel spacing and the hints "
+                          "(source_to_detector_mm, table_axis_to_detector_mm), or give the "
+                          f"{view} detections in calibration.json")
+    return {ids[k]: best.xy[n].copy() for n, k in sorted(enumerate(best.marker_idx), key=lambda t: ids[t[1]])}
