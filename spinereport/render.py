@@ -23,7 +23,8 @@ Pitfalls handled here: under OSMesa pyrender returns RGB without alpha (the mask
 ``depth > 0``); its depth is linearised with the perspective formula even for an
 orthographic camera (so only ``depth > 0`` is used, never its value); the returned
 arrays may be read-only (copied with ``np.ascontiguousarray``); OSMesa cannot resize a
-context, so one :class:`pyrender.OffscreenRenderer` is kept per output size.
+context and a scene's meshes stay bound to the context that drew them, so one
+:class:`pyrender.OffscreenRenderer` is kept at a time and replaced when the size changes.
 """
 from __future__ import annotations
 
@@ -172,15 +173,15 @@ def grey_view(image, roi: ROI, size, *, window: tuple[float, float]) -> np.ndarr
     M = np.array([[sx, 0.0, roi.c0 + 0.5 * sx], [0.0, sy, roi.r0 + 0.5 * sy]])
     img = np.asarray(image, dtype=np.float32)
     if sx > 1.5 or sy > 1.5:
-        # Downscaling: area-average first so that the warp does not alias.
-        fx = max(1, int(sx)), max(1, int(sy))
-        small = cv2.resize(img, (max(1, img.shape[1] // fx[0]), max(1, img.shape[0] // fx[1])),
-                           interpolation=cv2.INTER_AREA)
-        # small pixel k covers image [k*f - 0.5, (k+1)*f - 0.5]: centre (k + 0.5) f - 0.5
-        A = np.array([[1.0 / fx[0], 0.0, (1.0 / fx[0]) * 0.5 - 0.5],
-                      [0.0, 1.0 / fx[1], (1.0 / fx[1]) * 0.5 - 0.5]])
+        # Downscaling: box-average by whole factors first so that the warp does not alias.
+        # Small pixel k averages image pixels k f .. k f + f - 1: its centre is at
+        # image coordinate k f + (f - 1) / 2.
+        fx, fy = max(1, int(sx)), max(1, int(sy))
+        H, W = (img.shape[0] // fy) * fy, (img.shape[1] // fx) * fx
+        img = img[:H, :W].reshape(H // fy, fy, W // fx, fx).mean(axis=(1, 3))
+        A = np.array([[1.0 / fx, 0.0, -(fx - 1) / (2.0 * fx)],
+                      [0.0, 1.0 / fy, -(fy - 1) / (2.0 * fy)]])
         M = A @ np.vstack([M, [0, 0, 1]])
-        img = small
     out = cv2.warpAffine(img, M, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                          borderMode=cv2.BORDER_CONSTANT, borderValue=float(window[0]))
     return to_uint8(out, window)
@@ -289,12 +290,17 @@ class PixelRenderer:
     def _renderer(self, size):
         import pyrender
 
+        # One context at a time: the scene's meshes are bound to the context that drew
+        # them, and an OSMesa context has a fixed size. Render same-sized images together.
         if size not in self._renderers:
+            self.close()
             self._renderers[size] = pyrender.OffscreenRenderer(*size)
         return self._renderers[size]
 
-    def render(self, roi: ROI, size) -> tuple[np.ndarray, np.ndarray]:
+    def render(self, roi: ROI, size, *, only=None) -> tuple[np.ndarray, np.ndarray]:
         """Shaded models over ``roi`` at ``size`` ``(width, height)``.
+
+        ``only``, a collection of mesh names, restricts the picture to those meshes.
 
         Returns
         -------
@@ -309,7 +315,10 @@ class PixelRenderer:
         self._cam.xmag, self._cam.ymag = roi.width / 2, roi.height / 2
         self._scene.set_pose(self._cam_node, pose)
         self._scene.set_pose(self._light_node, pose)
-        if not self._nodes:
+        shown = [n for n in self._nodes if only is None or n.name in only]
+        for n in self._nodes:
+            n.mesh.is_visible = n in shown
+        if not shown:
             return np.zeros((h, w, 3), np.uint8), np.zeros((h, w), bool)
         colour, depth = self._renderer((w, h)).render(self._scene)
         rgb = np.ascontiguousarray(colour[..., :3], dtype=np.uint8)
@@ -349,7 +358,7 @@ def _fixed(p):
     return np.round(np.asarray(p, np.float64) * (1 << _SHIFT)).astype(np.int32)
 
 
-def _bgr(colour):
+def _rgb255(colour):
     return tuple(int(round(255 * c)) for c in colour)  # images here are RGB: keep order
 
 
@@ -360,7 +369,7 @@ def draw_segments(img, segments, roi: ROI, *, colour=(1.0, 1.0, 0.0), thickness:
         return img
     h, w = img.shape[:2]
     q = _fixed(roi.to_output(seg, (w, h)))
-    cv2.polylines(img, list(q), False, _bgr(colour), thickness, cv2.LINE_AA, _SHIFT)
+    cv2.polylines(img, list(q), False, _rgb255(colour), thickness, cv2.LINE_AA, _SHIFT)
     return img
 
 
@@ -372,7 +381,7 @@ def draw_points(img, points, roi: ROI, *, colour=(0.0, 1.0, 1.0), radius: float 
     r = int(round(radius * (1 << _SHIFT)))
     for q in _fixed(roi.to_output(p, (w, h))):
         cv2.circle(img, (int(q[0]), int(q[1])), r, (0, 0, 0), -1, cv2.LINE_AA, _SHIFT)
-        cv2.circle(img, (int(q[0]), int(q[1])), max(1, int(r * 0.65)), _bgr(colour), -1,
+        cv2.circle(img, (int(q[0]), int(q[1])), max(1, int(r * 0.65)), _rgb255(colour), -1,
                    cv2.LINE_AA, _SHIFT)
     return img
 
@@ -385,7 +394,7 @@ def draw_crosses(img, points, roi: ROI, *, colour=(1.0, 0.2, 0.2), arm: float = 
     for q in roi.to_output(p, (w, h)):
         for d in ((arm, 0), (0, arm)):
             a, b = _fixed(q - d), _fixed(q + d)
-            cv2.line(img, tuple(int(v) for v in a), tuple(int(v) for v in b), _bgr(colour), 2,
+            cv2.line(img, tuple(int(v) for v in a), tuple(int(v) for v in b), _rgb255(colour), 2,
                      cv2.LINE_AA, _SHIFT)
     return img
 
