@@ -35,7 +35,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy import ndimage
 from scipy.optimize import least_squares, linear_sum_assignment
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
@@ -145,14 +144,14 @@ def _template_snr(image, rr, cc, sigma):
     yy, xx = np.mgrid[-h:h + 1, -h:h + 1].astype(np.float64)
     g = np.exp(-(xx ** 2 + yy ** 2) / (2.0 * sigma ** 2)).ravel()
     A = np.c_[g, np.ones(g.size), xx.ravel(), yy.ravel()]
-    pad = np.pad(np.asarray(image, dtype=np.float64), h, mode="edge")
+    pad = cv2.copyMakeBorder(np.asarray(image, dtype=np.float32), h, h, h, h, cv2.BORDER_REPLICATE)
     windows = np.lib.stride_tricks.sliding_window_view(pad, (2 * h + 1, 2 * h + 1))
     amp = np.empty(len(rr))
     snr = np.empty(len(rr))
     pinv = np.linalg.pinv(A)
     for start in range(0, len(rr), 4096):
         sl = slice(start, start + 4096)
-        P = windows[rr[sl], cc[sl]].reshape(len(rr[sl]), -1)
+        P = windows[rr[sl], cc[sl]].reshape(len(rr[sl]), -1).astype(np.float64)
         coef = P @ pinv.T
         res = P - coef @ A.T
         e = np.maximum(res.std(axis=1), 1e-9 * (np.abs(P).max(axis=1) + 1.0))
@@ -202,7 +201,9 @@ def detect_blobs(image, *, spacing_mm, ball_sigma_mm=None, min_snr: float = 5.0,
         dog = cv2.GaussianBlur(img, (0, 0), sig) - cv2.GaussianBlur(img, (0, 0), 3.0 * sig)
         noise = _robust_sigma(dog[::2, ::2]) or float(np.std(dog)) or 1.0
         nms = max(int(round(1.2 * sig)), 1)
-        peak = (dog == ndimage.maximum_filter(dog, size=2 * nms + 1)) & (dog > 3.0 * noise)
+        local_max = cv2.dilate(dog, np.ones((2 * nms + 1, 2 * nms + 1), np.uint8))
+        peak = (dog >= local_max) & (dog > 3.0 * noise)
+        peak[:2], peak[-2:], peak[:, :2], peak[:, -2:] = False, False, False, False
         rr, cc = np.nonzero(peak)
         if len(rr) == 0:
             continue
@@ -357,85 +358,157 @@ def _refine_dlt(X, blobs, marker_idx, blob_idx, *, gate_px, max_rms_px, inside):
     return _Identification(marker_idx, blobs[blob_idx], res)
 
 
+def _vote(X, blobs, tree, hyp, *, spacing_mm, dist0, mags, bin_px, gate, inside):
+    """Starting cameras for one hypothesis, by voting for the image offset.
+
+    For each source distance, roll and magnification, every blob/marker pair votes for
+    the image offset that would put that marker on that blob; the offsets most voted
+    for are scored by how many projected markers then have a blob within ``gate``.
+    Returns a list of ``(score, theta)``.
+    """
+    beam = hyp.R0[2]
+    centre = X.mean(axis=0)
+    out = []
+    for dist in (dist0, 0.65 * dist0, 1.5 * dist0):
+        source = centre - (centre @ beam) * beam - dist * beam
+        for roll_deg in (-2.0, 0.0, 2.0):
+            omega = np.array([0.0, 0.0, np.deg2rad(roll_deg)])
+            u = _project(np.r_[omega, source, 1.0, 0.0, 0.0], hyp, spacing_mm, X)  # px per mm of SDD
+            if not np.isfinite(u).all():
+                continue
+            for mag in mags:
+                f = mag * dist
+                t = (blobs[:, None, :] - f * u[None, :, :]).reshape(-1, 2)
+                key = np.floor(t / bin_px).astype(np.int64)
+                _, inv, counts = np.unique(key[:, 0] * 1_000_003 + key[:, 1],
+                                           return_inverse=True, return_counts=True)
+                for b in np.argsort(-counts)[:2]:
+                    if counts[b] < 4:
+                        continue
+                    t_hat = t[inv.ravel() == b].mean(axis=0)
+                    pred = f * u + t_hat
+                    dd, _ = tree.query(pred[inside(pred)], distance_upper_bound=gate)
+                    out.append((int(np.isfinite(dd).sum()), np.r_[omega, source, f, t_hat]))
+    return out
+
+
 def _identify(X, blobs, shape, *, spacing_mm, view, sdd, table_to_det, max_rms_px,
-              max_refine=12):
-    """Best identification of ``blobs`` (n, 2) against markers ``X`` (m, 3)."""
+              refine_per_hypothesis=4):
+    """Best identification of ``blobs`` (n, 2) against markers ``X`` (m, 3), or None.
+
+    Hypotheses are tried nominal first; the search stops at an identification that
+    explains at least 90 % of the markers projecting into the image with an RMS below
+    half ``max_rms_px`` and the contract's handedness. Between equally many markers the
+    contract's handedness (an unmirrored image, ``det P[:, :3] > 0``) wins: a marker
+    layout symmetric under a mirror fits a mirrored image equally well either way.
+    """
     h, w = shape
     s = float(min(spacing_mm))
 
     def inside(p):
         return (p[:, 0] > -0.5) & (p[:, 0] < w - 0.5) & (p[:, 1] > -0.5) & (p[:, 1] < h - 0.5)
 
-    d0 = max(sdd - table_to_det, 0.3 * sdd)
-    centre = X.mean(axis=0)
+    def quality(ident):
+        proper = np.linalg.det(ident.result.camera.P[:, :3]) > 0
+        return (ident.rms < max_rms_px, ident.n + (0.5 if proper else 0.0), -ident.rms)
+
+    dist0 = max(sdd - table_to_det, 0.3 * sdd)
     mags = np.geomspace(1.0, 2.2, 41)
     bin_px = max(3.0, 1.2 / s)
     gate0 = 2.0 * bin_px
     tree = cKDTree(blobs)
-    candidates = []
-    for hyp in _hypotheses(view):
-        beam = hyp.R0[2]
-        for dist in (d0, 0.65 * d0, 1.5 * d0):
-            source = centre - (centre @ beam) * beam - dist * beam
-            for roll_deg in (-2.0, 0.0, 2.0):
-                omega = np.array([0.0, 0.0, np.deg2rad(roll_deg)])
-                base = np.r_[omega, source, 1.0, 0.0, 0.0]
-                u = _project(base, hyp, spacing_mm, X)       # pixels per mm of SDD
-                ok = np.isfinite(u).all(axis=1)
-                if ok.sum() < 6:
-                    continue
-                uu = u[ok]
-                for mag in mags:
-                    f = mag * dist
-                    t = (blobs[:, None, :] - f * uu[None, :, :]).reshape(-1, 2)
-                    key = np.floor(t / bin_px).astype(np.int64)
-                    lin = key[:, 0] * 1_000_003 + key[:, 1]
-                    vals, inv, counts = np.unique(lin, return_inverse=True, return_counts=True)
-                    for b in np.argsort(-counts)[:2]:
-                        if counts[b] < 4:
-                            continue
-                        t_hat = t[inv == b].mean(axis=0)
-                        pred = f * u + t_hat
-                        vis = inside(pred)
-                        dd, _ = tree.query(pred[vis], distance_upper_bound=gate0)
-                        score = int(np.isfinite(dd).sum())
-                        theta = np.r_[omega, source, f, t_hat]
-                        candidates.append((score, hyp.nominal, theta, hyp))
-    if not candidates:
-        return None
-    candidates.sort(key=lambda c: (-c[0], not c[1]))
     best = None
-    tried = []
-    for score, _, theta0, hyp in candidates:
-        if len(tried) >= max_refine or score < 6:
-            break
-        if any(hyp is hp and np.abs(theta0[7:] - t0[7:]).max() < gate0
-               and abs(theta0[6] / t0[6] - 1) < 0.05 for hp, t0 in tried):
-            continue
-        tried.append((hyp, theta0))
-        theta = theta0.copy()
-        prior = theta0.copy()
-        mi = np.zeros(0, int)
-        for gate in (gate0, gate0, 0.6 * gate0, 0.4 * gate0, 0.4 * gate0):
-            pred = _project(theta, hyp, spacing_mm, X)
-            vis = np.nonzero(inside(pred))[0]
-            mi, bj = _assign(pred[vis], blobs, gate)
-            mi = vis[mi]
-            if len(mi) < 4:
+    hyps = sorted(_hypotheses(view), key=lambda hp: not hp.nominal)
+    for hyp in hyps:
+        cands = _vote(X, blobs, tree, hyp, spacing_mm=spacing_mm, dist0=dist0, mags=mags,
+                      bin_px=bin_px, gate=gate0, inside=inside)
+        cands.sort(key=lambda c: -c[0])
+        tried = []
+        for score, theta0 in cands:
+            if len(tried) >= refine_per_hypothesis or score < 6:
                 break
-            theta = _fit_pinhole(theta, hyp, spacing_mm, X[mi], blobs[bj], prior)
-        if len(mi) < 6:
-            continue
-        ident = _refine_dlt(X, blobs, mi, bj, gate_px=max(2.0, 0.8 / s), max_rms_px=max_rms_px,
-                            inside=inside)
-        if ident.result is None:
-            continue
-        if best is None or (ident.rms < max_rms_px, ident.n, -ident.rms) > (best.rms < max_rms_px, best.n, -best.rms):
-            best = ident
-        n_vis = int(inside(ident.result.camera.project(X)).sum())
-        if best.rms < 0.5 * max_rms_px and best.n >= 0.9 * n_vis:
-            break
+            if any(np.abs(theta0[7:] - t0[7:]).max() < gate0 and abs(theta0[6] / t0[6] - 1) < 0.05
+                   for t0 in tried):
+                continue
+            tried.append(theta0)
+            theta = theta0.copy()
+            mi = bj = np.zeros(0, int)
+            for gate in (gate0, gate0, 0.6 * gate0, 0.4 * gate0, 0.4 * gate0):
+                pred = _project(theta, hyp, spacing_mm, X)
+                vis = np.nonzero(inside(pred))[0]
+                mi, bj = _assign(pred[vis], blobs, gate)
+                mi = vis[mi]
+                if len(mi) < 4:
+                    break
+                theta = _fit_pinhole(theta, hyp, spacing_mm, X[mi], blobs[bj], theta0)
+            if len(mi) < 6:
+                continue
+            ident = _refine_dlt(X, blobs, mi, bj, gate_px=max(2.0, 0.8 / s),
+                                max_rms_px=max_rms_px, inside=inside)
+            if ident.result is None:
+                continue
+            if best is None or quality(ident) > quality(best):
+                best = ident
+            n_vis = int(inside(best.result.camera.project(X)).sum())
+            if (best.rms < 0.5 * max_rms_px and best.n >= 0.9 * n_vis
+                    and np.linalg.det(best.result.camera.P[:, :3]) > 0):
+                return best
     return best
+
+
+def _recover_missed(img, X, ident: _Identification, blobs: Blob, *, max_rms_px, min_snr=2.5):
+    """Look again, at the positions the identified camera predicts, for markers no blob matched.
+
+    A ball on bright bone can fall below the detection threshold; found from its
+    predicted position it is kept only when its centroid agrees with the prediction and
+    the DLT with it still explains every marker.
+    """
+    h, w = img.shape
+    sig = blobs.sigma_px
+    r_in = 2.5 * sig + 0.5
+    r_out = r_in + max(2.0, sig)
+    pred = ident.result.camera.project(X)
+    have = set(int(k) for k in ident.marker_idx)
+    margin = r_out + 2
+    todo = [k for k in range(len(X)) if k not in have
+            and margin <= pred[k, 0] < w - margin and margin <= pred[k, 1] < h - margin]
+    if not todo:
+        return ident
+    anchors = np.vstack([blobs.xy, pred])
+    tree = cKDTree(anchors)
+    gate = max(1.0, 3.0 * ident.rms)
+    add_idx, add_xy = [], []
+    for k in todo:
+        others = [tuple(anchors[j]) for j in tree.query_ball_point(pred[k], 2.0 * r_out + 1.0)
+                  if np.hypot(*(anchors[j] - pred[k])) > 0.5 * r_in]
+        got = _refine_centroid(img, pred[k, 0], pred[k, 1], r_in=r_in, r_out=r_out, others=others)
+        if got is None or got[3] > 2.0 or np.hypot(got[0] - pred[k, 0], got[1] - pred[k, 1]) > gate:
+            continue
+        amp, snr = _template_snr(img, np.array([int(round(got[1]))]), np.array([int(round(got[0]))]), sig)
+        if amp[0] <= 0 or snr[0] < min_snr:
+            continue
+        add_idx.append(k)
+        add_xy.append(got[:2])
+    if not add_idx:
+        return ident
+    mi = np.r_[ident.marker_idx, add_idx].astype(int)
+    xy = np.vstack([ident.xy, add_xy])
+    res = _dlt_or_none(X[mi], xy)
+    if res is None:
+        return ident
+    # Keep an added marker only where its residual is in line with the others.
+    n0 = ident.n
+    base = res.residuals_px[:n0]
+    limit = max(0.5 * max_rms_px, 4.0 * 1.4826 * np.median(base))
+    keep = np.r_[np.ones(n0, bool), res.residuals_px[n0:] <= limit]
+    if not keep.all():
+        mi, xy = mi[keep], xy[keep]
+        res = _dlt_or_none(X[mi], xy)
+        if res is None:
+            return ident
+    if res.rms_px >= max_rms_px:
+        return ident
+    return _Identification(mi, xy, res)
 
 
 def find_markers(image, markers, *, spacing_mm, view, hints=None,
@@ -519,4 +592,5 @@ def find_markers(image, markers, *, spacing_mm, view, hints=None,
                           "to this acquisition, the pixel spacing and the hints "
                           "(source_to_detector_mm, table_axis_to_detector_mm), or give the "
                           f"{view} detections in calibration.json")
+    best = _recover_missed(img, X, best, blobs, max_rms_px=max_rms_px)
     return {ids[k]: best.xy[n].copy() for n, k in sorted(enumerate(best.marker_idx), key=lambda t: ids[t[1]])}
