@@ -1,0 +1,355 @@
+"""Vertebral anatomy for the simulator: closed surfaces in each vertebra's local frame.
+
+Every surface is returned in its **anatomical local frame**: RAS axes of the vertebra
+itself (X right, Y anterior, Z cranial), millimetres, origin at the centroid of the
+vertebral body. Two sources:
+
+``procedural`` (C3-L5)
+    A signed-distance union of simple parts (body with a waist and rounded rims,
+    pedicles, laminae, spinous process, transverse processes, superior and inferior
+    articular processes; the vertebral foramen cut out), sized per level from published
+    morphometry and meshed by marching cubes. Dimensions are interpolated between
+    anchor levels read (rounded) from:
+
+    * Panjabi MM, Duranceau J, Goel V, Oxland T, Takata K. Cervical human vertebrae:
+      quantitative three-dimensional anatomy of the middle and lower regions.
+      Spine 1991;16:861-869. doi:10.1097/00007632-199108000-00001
+    * Panjabi MM, Takata K, Goel V, et al. Thoracic human vertebrae: quantitative
+      three-dimensional anatomy. Spine 1991;16:888-901.
+      doi:10.1097/00007632-199108000-00006
+    * Panjabi MM, Goel V, Oxland T, et al. Human lumbar vertebrae: quantitative
+      three-dimensional anatomy. Spine 1992;17:299-306.
+      doi:10.1097/00007632-199203000-00010
+
+    The shapes are caricatures with the right sizes, not anatomy to measure.
+
+``mean-lumbar`` (L2-L5)
+    The real mean shapes of ``../shared/data/lumbar-mean-shape/`` (Clouthier et al.,
+    J Biomech 2023;146:111421), read at run time. Their axes are +x anterior, y lateral,
+    +z cranial; they are turned into RAS by the *proper* rotation
+    ``(X, Y, Z) = (-y, x, z)`` (det +1, so nothing is mirrored), split into connected
+    components and sorted by height (L5 lowest). Their body centroid is found with
+    :func:`spinereport.models.body_frame`.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..levels import LEVELS, level_index
+
+__all__ = ["Vertebra", "Morphometry", "morphometry", "procedural_vertebra",
+           "mean_lumbar_vertebrae", "default_mean_shape_dir", "PROCEDURAL_LEVELS",
+           "MEAN_LUMBAR_LEVELS"]
+
+PROCEDURAL_LEVELS: tuple[str, ...] = LEVELS[2:]          # C3 .. L5
+MEAN_LUMBAR_LEVELS: tuple[str, ...] = ("L2", "L3", "L4", "L5")
+
+
+@dataclass(frozen=True)
+class Vertebra:
+    """A true vertebral surface in its anatomical local frame.
+
+    Attributes
+    ----------
+    level : str
+    vertices : (n, 3) float64
+        Local RAS mm, origin at the body centroid.
+    faces : (m, 3) int64
+        Outward-oriented triangles of a closed surface.
+    height_mm : float
+        Body height (endplate to endplate) used to stack the spine.
+    disc_below_mm : float
+        Height of the intervertebral disc below this level.
+    """
+
+    level: str
+    vertices: np.ndarray
+    faces: np.ndarray
+    height_mm: float
+    disc_below_mm: float
+
+
+@dataclass(frozen=True)
+class Morphometry:
+    """Dimensions of one level, mm (``epw`` endplate width, ``epd`` endplate depth,
+    ``vbh`` body height, ``scw``/``scd`` canal width/depth, ``pdw``/``pdh`` pedicle width/
+    height, ``tpw`` transverse-process span tip to tip, ``spl`` spinous length, ``sp_angle``
+    spinous inclination below horizontal (deg), ``disc`` disc height below)."""
+
+    epw: float
+    epd: float
+    vbh: float
+    scw: float
+    scd: float
+    pdw: float
+    pdh: float
+    tpw: float
+    spl: float
+    sp_angle: float
+    disc: float
+
+
+# Anchor levels (rounded means from Panjabi 1991 cervical/thoracic, 1992 lumbar; disc
+# heights and spinous inclinations from standard anatomy texts).
+_ANCHORS = {
+    #        epw   epd   vbh   scw   scd   pdw   pdh   tpw   spl  ang  disc
+    "C3": (15.5, 15.5, 11.5, 23.5, 14.0, 5.5, 7.0, 48.0, 16.0, 20.0, 5.0),
+    "C5": (17.0, 16.0, 11.5, 24.5, 14.0, 5.5, 7.0, 52.0, 18.0, 20.0, 5.5),
+    "C7": (20.0, 16.5, 13.5, 23.5, 14.0, 6.0, 7.5, 70.0, 32.0, 30.0, 5.5),
+    "T1": (24.5, 16.5, 14.5, 21.5, 15.0, 8.0, 9.5, 72.0, 35.0, 40.0, 5.0),
+    "T4": (26.0, 22.0, 17.0, 16.5, 15.0, 5.0, 11.0, 62.0, 38.0, 60.0, 5.0),
+    "T8": (30.0, 27.0, 19.5, 16.0, 15.5, 5.5, 12.5, 58.0, 38.0, 60.0, 5.5),
+    "T12": (40.0, 31.0, 23.0, 21.0, 17.0, 8.5, 16.0, 52.0, 32.0, 20.0, 8.0),
+    "L1": (42.0, 33.5, 24.5, 22.0, 18.0, 9.0, 15.5, 72.0, 30.0, 10.0, 9.0),
+    "L3": (45.5, 35.0, 25.0, 23.5, 17.0, 10.5, 14.5, 88.0, 30.0, 5.0, 10.0),
+    "L5": (50.0, 35.5, 25.5, 26.0, 17.0, 18.0, 14.0, 86.0, 25.0, 0.0, 11.0),
+}
+
+
+def morphometry(level: str) -> Morphometry:
+    """Dimensions of ``level`` (C3-L5), linearly interpolated between anchor levels."""
+    i = level_index(level)
+    if level not in PROCEDURAL_LEVELS:
+        raise ValueError(f"no procedural model for {level}; levels C3..L5 are modelled")
+    anchors = sorted((level_index(k), np.asarray(v)) for k, v in _ANCHORS.items())
+    idx = np.array([a[0] for a in anchors], float)
+    vals = np.array([a[1] for a in anchors])
+    return Morphometry(*[float(np.interp(i, idx, vals[:, j])) for j in range(vals.shape[1])])
+
+
+# ------------------------------------------------------------ signed distances
+
+def _ellipsoid(p, c, r):
+    q = (p - c) / r
+    k0 = np.sqrt((q ** 2).sum(-1))
+    k1 = np.sqrt((((p - c) / r ** 2) ** 2).sum(-1))
+    return k0 * (k0 - 1.0) / np.maximum(k1, 1e-9)
+
+
+def _capsule(p, a, b, r1, r2, up=(0.0, 0.0, 1.0)):
+    """Distance-like field of a segment a->b swept by an ellipse (semi-axes r1 across,
+    r2 along the direction of ``up`` projected off the segment)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    ax = b - a
+    L = np.linalg.norm(ax)
+    e0 = ax / L
+    u = np.asarray(up, float) - np.dot(up, e0) * e0
+    if np.linalg.norm(u) < 1e-6:
+        u = np.array([1.0, 0.0, 0.0]) - e0[0] * e0
+    e2 = u / np.linalg.norm(u)
+    e1 = np.cross(e2, e0)
+    v = p - a
+    t = v @ e0
+    excess = np.where(t < 0, t, np.where(t > L, t - L, 0.0))
+    q = np.stack([v @ e1, v @ e2, excess], axis=-1)
+    r = np.array([r1, r2, min(r1, r2)])
+    k0 = np.sqrt(((q / r) ** 2).sum(-1))
+    k1 = np.sqrt(((q / r ** 2) ** 2).sum(-1))
+    return k0 * (k0 - 1.0) / np.maximum(k1, 1e-9)
+
+
+def _body(p, m: Morphometry, waist=0.08, rim=1.5):
+    z = p[..., 2]
+    h = m.vbh / 2
+    s = 1.0 - waist * (1.0 - np.clip(z / h, -1, 1) ** 2)
+    a, b = m.epw / 2 * s, m.epd / 2 * s
+    q = np.stack([p[..., 0] / a, p[..., 1] / b], -1)
+    k0 = np.sqrt((q ** 2).sum(-1))
+    k1 = np.sqrt((p[..., 0] / a ** 2) ** 2 + (p[..., 1] / b ** 2) ** 2)
+    d2 = k0 * (k0 - 1.0) / np.maximum(k1, 1e-9) + rim
+    dz = np.abs(z) - h + rim
+    out = np.sqrt(np.maximum(d2, 0) ** 2 + np.maximum(dz, 0) ** 2)
+    return out + np.minimum(np.maximum(d2, dz), 0) - rim
+
+
+def _smin(a, b, k=2.0):
+    h = np.clip(0.5 + 0.5 * (b - a) / k, 0, 1)
+    return b * (1 - h) + a * h - k * h * (1 - h)
+
+
+def _parts(m: Morphometry, level: str):
+    """The body field and a list of posterior-element fields, as closures."""
+    cervical, thoracic = level.startswith("C"), level.startswith("T")
+    yb = -m.epd / 2                                   # posterior wall of the body
+    xp = m.scw / 2 + m.pdw / 2 - 0.5                  # pedicle axis, lateral
+    ped_len = max(0.45 * m.scd, 5.0)
+    yp = yb - ped_len                                 # pedicle / lamina junction
+    yl = yb - m.scd - 2.0                             # back of the laminae (midline)
+    zc = 0.1 * m.vbh                                  # arch slightly cranial
+    fr = max(m.pdw / 2, 2.5)
+    parts = []
+    # pedicles
+    for s in (-1, 1):
+        parts.append(lambda p, s=s: _capsule(p, (s * xp * 0.85, yb + 3.0, zc), (s * xp, yp, zc),
+                                             fr, m.pdh / 2))
+    # laminae
+    for s in (-1, 1):
+        parts.append(lambda p, s=s: _capsule(p, (s * xp, yp, zc), (0.0, yl, zc - 0.1 * m.vbh),
+                                             2.6, 0.45 * m.vbh + 2))
+    # spinous process
+    ang = np.radians(m.sp_angle)
+    tip = (0.0, yl - m.spl * np.cos(ang), zc - 0.1 * m.vbh - m.spl * np.sin(ang))
+    sp_h = 7.0 if cervical else (8.0 if thoracic else 0.32 * m.vbh + 6)
+    parts.append(lambda p: _capsule(p, (0.0, yl + 1.0, zc - 0.1 * m.vbh), tip, 2.8, sp_h / 2,
+                                    up=(0.0, 0.0, 1.0)))
+    # transverse processes
+    if cervical:
+        root, tdir, tr = (m.epw / 2 - 1.0, yb + 2.0, zc), (0.0, 0.2, 0.0), (2.5, 3.5)
+    elif thoracic:
+        root, tdir, tr = (xp, yp, zc + 1.0), (0.0, -0.45, 0.15), (4.0, 4.5)
+    else:
+        root, tdir, tr = (xp, yp + 1.0, zc), (0.0, -0.15, 0.0), (2.8, 5.0)
+    for s in (-1, 1):
+        span = m.tpw / 2 - abs(root[0]) - tr[0]
+        end = (s * (abs(root[0]) + span), root[1] + tdir[1] * span, root[2] + tdir[2] * span)
+        parts.append(lambda p, s=s, end=end: _capsule(p, (s * root[0] * 0.9, root[1], root[2]),
+                                                      end, tr[0], tr[1]))
+    # articular processes (superior lateral/anterior, inferior medial/posterior)
+    up_z = m.vbh / 2 + 0.45 * m.disc
+    lo_z = -m.vbh / 2 - 0.3 * m.disc
+    if cervical:
+        for s in (-1, 1):      # lateral masses spanning both facets
+            parts.append(lambda p, s=s: _capsule(p, (s * (xp + 1.5), yp - 1.0, lo_z),
+                                                 (s * (xp + 1.5), yp - 1.0, up_z - 1.5),
+                                                 3.8, 4.5, up=(0.0, 1.0, 0.0)))
+    else:
+        xs = xp + (2.5 if not thoracic else 0.0)
+        xi = xp - (3.5 if not thoracic else 0.0)
+        ys = yp + (0.5 if thoracic else -1.0)
+        yi = yp - (6.0 if thoracic else 4.0)
+        for s in (-1, 1):
+            parts.append(lambda p, s=s: _capsule(p, (s * xs, ys, zc), (s * xs, ys - 1.0, up_z),
+                                                 2.8, 3.5, up=(0.0, 1.0, 0.0)))
+            parts.append(lambda p, s=s: _capsule(p, (s * xi, yi + 2.0, zc - 2.0), (s * xi, yi, lo_z),
+                                                 2.8, 3.5, up=(0.0, 1.0, 0.0)))
+    canal = lambda p: _ellipsoid(p * np.array([1, 1, 0.0]) + np.array([0, 0, 0.0]),
+                                 np.array([0.0, yb - m.scd / 2 + 1.5, 0.0]),
+                                 np.array([m.scw / 2, m.scd / 2, 1.0]))
+    return (lambda p: _body(p, m)), parts, canal
+
+
+def _field(p, m, level):
+    body, parts, canal = _parts(m, level)
+    d = body(p)
+    post = parts[0](p)
+    for f in parts[1:]:
+        post = _smin(post, f(p), 1.5)
+    d = _smin(d, post, 1.5)
+    return np.maximum(d, -canal(p)), body(p)
+
+
+def procedural_vertebra(level: str, *, voxel_mm: float = 0.9) -> Vertebra:
+    """A procedural closed surface of ``level`` (C3-L5) in its anatomical local frame.
+
+    Parameters
+    ----------
+    level : str
+    voxel_mm : float
+        Grid step of the signed-distance field meshed by marching cubes, mm.
+
+    Returns
+    -------
+    Vertebra
+        Origin at the centroid of the vertebral-body part (the body field, less the
+        foramen), axes RAS.
+    """
+    from skimage.measure import marching_cubes
+
+    if voxel_mm <= 0:
+        raise ValueError(f"voxel_mm must be positive, got {voxel_mm}")
+    m = morphometry(level)
+    half = np.array([m.tpw / 2 + 8, m.epd / 2 + 8, m.vbh / 2 + m.disc + 8])
+    back = m.epd / 2 + m.scd + m.spl + 12
+    lo = np.array([-half[0], -back, -m.vbh / 2 - 10 - m.spl * np.sin(np.radians(m.sp_angle))])
+    lo = lo - 0.01371                      # keep grid nodes off the zero level set
+    hi = np.array([half[0], half[1], half[2]])
+    n = np.ceil((hi - lo) / voxel_mm).astype(int) + 1
+    axes = [lo[k] + voxel_mm * np.arange(n[k]) for k in range(3)]
+    P = np.stack(np.meshgrid(*axes, indexing="ij"), -1).astype(np.float32)
+    d, db = _field(P, m, level)
+    d[0], d[-1], d[:, 0], d[:, -1], d[:, :, 0], d[:, :, -1] = 1, 1, 1, 1, 1, 1
+    V, F, _, _ = marching_cubes(d, level=0.0, spacing=(voxel_mm,) * 3)
+    V = V + lo
+    F = F[:, ::-1]                         # skimage faces point toward increasing values
+    # body centroid: the body part inside the final solid
+    inbody = (db < 0) & (d < 0)
+    c = P[inbody].mean(axis=0)
+    V = V - c
+    import trimesh
+
+    mesh = trimesh.Trimesh(V, F, process=True)
+    parts = mesh.split(only_watertight=True)
+    if not parts:
+        raise RuntimeError(f"procedural {level} is not a closed surface")
+    mesh = max(parts, key=lambda t: t.volume)
+    if mesh.volume < 0:
+        mesh.invert()
+    return Vertebra(level, np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64),
+                    m.vbh, m.disc)
+
+
+def default_mean_shape_dir() -> Path:
+    """``../shared/data/lumbar-mean-shape`` beside the repository (or ``$SPINEREPORT_MEAN_SHAPE``)."""
+    env = os.environ.get("SPINEREPORT_MEAN_SHAPE")
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parents[3] / "shared" / "data" / "lumbar-mean-shape"
+
+
+def mean_lumbar_vertebrae(directory=None) -> dict:
+    """The real mean L2-L5 surfaces, each in its anatomical local frame (RAS).
+
+    Parameters
+    ----------
+    directory : path, optional
+        Folder holding ``meanMesh_vertices.csv`` and ``meanMesh_faces.csv``
+        (default :func:`default_mean_shape_dir`).
+
+    Returns
+    -------
+    dict level -> Vertebra
+    """
+    import trimesh
+
+    from ..models import body_frame
+
+    d = Path(directory) if directory is not None else default_mean_shape_dir()
+    vf, ff = d / "meanMesh_vertices.csv", d / "meanMesh_faces.csv"
+    if not vf.is_file() or not ff.is_file():
+        raise ValueError(f"mean lumbar shape not found in {d}")
+    V = np.loadtxt(vf, delimiter=",", skiprows=_header_rows(vf))
+    F = np.loadtxt(ff, delimiter=",", skiprows=_header_rows(ff)).astype(np.int64) - 1
+    # data (x anterior, y lateral, z cranial) -> RAS by a proper rotation (no mirror)
+    R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    V = V @ R.T
+    mesh = trimesh.Trimesh(V, F, process=True)
+    comps = sorted(mesh.split(only_watertight=False), key=lambda t: t.vertices[:, 2].mean())
+    if len(comps) != 4:
+        raise ValueError(f"expected 4 vertebrae in the mean shape, found {len(comps)}")
+    out = {}
+    heights = {}
+    for lv, c in zip(("L5", "L4", "L3", "L2"), comps):
+        if c.volume < 0:
+            c.invert()
+        Fr = body_frame(c.vertices, c.faces)
+        out[lv] = np.asarray(c.vertices) - Fr[:3, 3], np.asarray(c.faces, np.int64)
+        heights[lv] = Fr[:3, 3]
+    res = {}
+    for lv, (Vl, Fl) in out.items():
+        m = morphometry(lv)
+        res[lv] = Vertebra(lv, Vl, Fl, m.vbh, m.disc)
+    return res
+
+
+def _header_rows(path: Path) -> int:
+    with open(path) as fh:
+        first = fh.readline()
+    try:
+        [float(x) for x in first.split(",")]
+        return 0
+    except ValueError:
+        return 1
