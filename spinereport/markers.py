@@ -393,7 +393,7 @@ def _vote(X, blobs, tree, hyp, *, spacing_mm, dist0, mags, bin_px, gate, inside)
 
 
 def _identify(X, blobs, shape, *, spacing_mm, view, sdd, table_to_det, max_rms_px,
-              refine_per_hypothesis=4):
+              min_markers=8, refine_per_hypothesis=4):
     """Best identification of ``blobs`` (n, 2) against markers ``X`` (m, 3), or None.
 
     Hypotheses are tried nominal first; the search stops at an identification that
@@ -410,7 +410,8 @@ def _identify(X, blobs, shape, *, spacing_mm, view, sdd, table_to_det, max_rms_p
 
     def quality(ident):
         proper = np.linalg.det(ident.result.camera.P[:, :3]) > 0
-        return (ident.rms < max_rms_px, ident.n + (0.5 if proper else 0.0), -ident.rms)
+        ok = ident.rms < max_rms_px and ident.n >= min_markers
+        return (ok, ident.n + (0.5 if proper else 0.0), -ident.rms)
 
     dist0 = max(sdd - table_to_det, 0.3 * sdd)
     mags = np.geomspace(1.0, 2.2, 41)
@@ -450,7 +451,7 @@ def _identify(X, blobs, shape, *, spacing_mm, view, sdd, table_to_det, max_rms_p
             if best is None or quality(ident) > quality(best):
                 best = ident
             n_vis = int(inside(best.result.camera.project(X)).sum())
-            if (best.rms < 0.5 * max_rms_px and best.n >= 0.9 * n_vis
+            if (best.rms < 0.5 * max_rms_px and best.n >= max(0.9 * n_vis, min_markers)
                     and np.linalg.det(best.result.camera.P[:, :3]) > 0):
                 return best
     return best
@@ -512,7 +513,7 @@ def _recover_missed(img, X, ident: _Identification, blobs: Blob, *, max_rms_px, 
 
 
 def find_markers(image, markers, *, spacing_mm, view, hints=None,
-                 max_rms_px: float = 1.0) -> dict[str, np.ndarray]:
+                 max_rms_px: float = 1.0, min_markers: int = 8) -> dict[str, np.ndarray]:
     """Find and identify the steel balls of the marker panels in one radiograph.
 
     Parameters
@@ -533,12 +534,25 @@ def find_markers(image, markers, *, spacing_mm, view, hints=None,
     max_rms_px : float
         An identification is accepted when the DLT of its markers reprojects them with
         an RMS below this (pixels).
+    min_markers : int
+        ... and when it holds at least this many markers (at least 6). The default, 8,
+        leaves the 11-parameter DLT enough redundancy that a chance match of unrelated
+        blobs cannot pass for a calibration.
 
     Returns
     -------
     dict of str -> (2,) float64 array
         For each identified marker, the sub-pixel centroid of its image,
-        ``[column, row]``, 0-based, pixel centres at integers. At least 6, not coplanar.
+        ``[column, row]``, 0-based, pixel centres at integers; at least ``min_markers``
+        of them, not coplanar. Ids are in sorted order.
+
+    Notes
+    -----
+    A marker layout symmetric under a mirror (for example panels at x = ±170 mm with
+    the same grid) fits a mirrored radiograph as well with the mirrored labels as with
+    the true ones; the identification then takes the contract's handedness (the image
+    not mirrored). Mirrored radiographs are only identified correctly when the layout
+    is not mirror-symmetric.
 
     Raises
     ------
@@ -557,8 +571,10 @@ def find_markers(image, markers, *, spacing_mm, view, hints=None,
     if sp.shape != (2,) or not (np.isfinite(sp).all() and (sp > 0).all()):
         raise ValueError(f"spacing_mm must be two positive numbers [s_row, s_col], got {spacing_mm!r}")
     ids = sorted(markers)
-    if len(ids) < 6:
-        raise ValueError(f"{len(ids)} markers given; the DLT needs at least 6")
+    if min_markers < 6:
+        raise ValueError(f"min_markers must be at least 6 (the DLT's minimum), got {min_markers}")
+    if len(ids) < min_markers:
+        raise ValueError(f"{len(ids)} markers given; identification needs at least {min_markers}")
     X = np.array([np.asarray(markers[i], dtype=np.float64).reshape(3) for i in ids])
     if not np.isfinite(X).all():
         raise ValueError("marker coordinates must be finite")
@@ -576,17 +592,18 @@ def find_markers(image, markers, *, spacing_mm, view, hints=None,
         raise MarkerError(f"no ball-like blobs found in the {view} radiograph; check that it shows "
                           "the marker panels and that the pixel spacing is right, or give the "
                           f"{view} detections in calibration.json")
-    if nb < 6:
+    if nb < min_markers:
         raise MarkerError(f"only {nb} ball-like blob{'s' if nb != 1 else ''} found in the {view} "
-                          "radiograph; the DLT needs at least 6 non-coplanar markers. Give the "
-                          f"{view} detections in calibration.json")
+                          f"radiograph; identification needs at least {min_markers} non-coplanar "
+                          f"markers. Check the image and the pixel spacing, or give the {view} "
+                          "detections in calibration.json")
     best = _identify(X, blobs.xy, img.shape, spacing_mm=spacing, view=view, sdd=sdd,
-                     table_to_det=t2d, max_rms_px=max_rms_px)
-    if best is None or best.rms >= max_rms_px:
+                     table_to_det=t2d, max_rms_px=max_rms_px, min_markers=min_markers)
+    if best is None or best.rms >= max_rms_px or best.n < min_markers:
         what = ("no candidate camera matched 6 or more of them"
                 if best is None else
-                f"the best identification matched {best.n} markers with a DLT reprojection RMS "
-                f"of {best.rms:.2f} px (limit {max_rms_px:.2f} px)")
+                f"the best identification matched {best.n} markers (need {min_markers}) with a "
+                f"DLT reprojection RMS of {best.rms:.2f} px (limit {max_rms_px:.2f} px)")
         raise MarkerError(f"{nb} ball-like blobs found in the {view} radiograph for {len(ids)} "
                           f"markers, but {what}. Check that calibration.json's markers belong "
                           "to this acquisition, the pixel spacing and the hints "
