@@ -79,3 +79,41 @@ def truth_result(case, acq, *, seed=0, **kw):
     rng = np.random.default_rng(seed)
     poses = {lv: perturbed(T, rng) for lv, T in case.truth.items()}
     return result_from_poses(case, acq, poses, seed=seed, **kw)
+
+
+def fake_run_to_dir(case_dir, out_dir, *, log=None, options=None):
+    """Stand-in for ``pipeline.run_to_dir`` in batch tests: the case's truth (perturbed) as
+    the fit, results.json written atomically, the report only when ``options`` says so
+    (``{"report": True}``). A case holding a file ``CRASH`` raises, ``DIE`` kills its
+    process, ``FAILLEVEL`` reports its first level failed."""
+    import os
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    from spinereport.calibration import build_cameras
+    from spinereport.case import read_case
+    from spinereport.results import write_json_atomic
+
+    case_dir, out_dir = Path(case_dir), Path(out_dir)
+    if (case_dir / "DIE").exists():
+        os._exit(17)
+    case = read_case(case_dir)
+    if (case_dir / "CRASH").exists():
+        raise RuntimeError("simulated crash in the fit")
+    acq = build_cameras(case)
+    failed = {case.levels[0]: "simulated failure"} if (case_dir / "FAILLEVEL").exists() else None
+    res = truth_result(case, acq, failed=failed)
+    res.created, res.seconds = "2026-01-01T00:00:00+00:00", 0.0
+    if log:
+        log(f"fake fit of {len(case.levels)} levels")
+    tmp = Path(tempfile.mkdtemp(prefix=".fake-", dir=out_dir.parent))
+    write_json_atomic(tmp / "results.json", res.to_json())
+    if options and options.get("report"):
+        from spinereport.report import write_report
+
+        write_report(case, acq, res, tmp)
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    os.replace(tmp, out_dir)
+    return 0 if res.all_ok else 1

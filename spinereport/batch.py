@@ -1,0 +1,519 @@
+"""``spinereport batch ROOT --out OUT``: every case under a directory, in parallel.
+
+A case is a directory holding ``case.toml`` (hidden directories and ``OUT`` itself are
+not searched; a case directory is not searched for further cases). Each is run into
+``OUT/<case name>/`` by :func:`spinereport.pipeline.run_to_dir`, on local processes
+(:class:`concurrent.futures.ProcessPoolExecutor`) or on an existing Dask cluster
+(``--scheduler``, through ``Client.get_executor()``): both are
+:class:`concurrent.futures.Executor` objects, so the two share one code path.
+
+Per case, the worker writes into a temporary directory inside ``OUT`` and renames it
+into place at the end, so a crash never leaves half a report: ``OUT/<name>/`` then holds
+``results.json``, ``report.html``, ``report.pdf``, ``figures/``, ``case.log`` (the run's
+log) and ``batch.json`` (how and from what it was made: the content hash of the case's
+files and the software version). A case whose hash and version match its ``batch.json``
+is not run again (``--force`` runs it anyway); its previous outputs are kept and listed.
+
+``OUT/index.html`` has a row per case (status, levels fitted, worst D_mean, regional RMSE
+where a truth exists, links) and ``OUT/summary.json`` the same for CI.
+
+Exit status (``CASE_FORMAT.md``): 0 when every level of every case was fitted; 1 when a
+level or a case failed or could not be read (the others are still run), or when the
+mail could not be sent; 2 for a usage error (including a ROOT holding no case).
+
+The outputs must be on a file system the workers share (for a Dask cluster on several
+machines, a network file system).
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import math
+import os
+import shutil
+import sys
+import tempfile
+import time
+import tomllib
+import traceback
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from . import __version__
+
+__all__ = ["CaseTask", "BatchSummary", "find_cases", "case_name", "input_hash", "run_one",
+           "run_batch", "write_index", "add_arguments", "run", "SUMMARY_FORMAT"]
+
+SUMMARY_FORMAT = "spinereport-batch/1"
+#: Statuses of a case row. ``ok``: every level fitted; ``failed``: some level failed,
+#: or the case name is taken; ``unreadable``: the case cannot be read; ``error``: the run
+#: crashed (see case.log).
+STATUSES = ("ok", "failed", "unreadable", "error")
+
+
+# ---------------------------------------------------------------- discovery
+
+def find_cases(root, *, exclude=()) -> list[Path]:
+    """Case directories (holding ``case.toml``) under ``root``, sorted by path.
+
+    Hidden directories, the directories in ``exclude`` and everything inside a case
+    directory are not searched.
+    """
+    root = Path(root)
+    skip = {Path(p).resolve() for p in exclude}
+    found = []
+    for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
+        here = Path(dirpath)
+        if "case.toml" in filenames:
+            found.append(here)
+            dirnames[:] = []
+            continue
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith(".")
+                             and (here / d).resolve() not in skip)
+    return sorted(found)
+
+
+def case_name(case_dir) -> str:
+    """``name`` of case.toml, else the directory's name (also when case.toml cannot be
+    read: the run then reports the problem)."""
+    case_dir = Path(case_dir)
+    try:
+        name = tomllib.loads((case_dir / "case.toml").read_text()).get("name", case_dir.name)
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return case_dir.name
+    return name.strip() if isinstance(name, str) and name.strip() else case_dir.name
+
+
+def input_hash(case_dir, *, version: str = __version__) -> str:
+    """SHA-256 of every file of a case (relative path, size and content) and ``version``."""
+    case_dir = Path(case_dir)
+    h = hashlib.sha256(f"spinereport {version}\n".encode())
+    files = sorted(p for p in case_dir.rglob("*") if p.is_file())
+    for p in files:
+        rel = p.relative_to(case_dir).as_posix()
+        h.update(f"{rel}\0{p.stat().st_size}\0".encode())
+        with open(p, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                h.update(chunk)
+    return h.hexdigest()
+
+
+def _bad_name(name: str) -> str:
+    if name in (".", "..") or "/" in name or "\\" in name or name.startswith(".") or "\0" in name:
+        return f"case name {name!r} cannot be used as a directory name"
+    if name in ("index.html", "summary.json"):
+        return f"case name {name!r} is taken by the batch outputs"
+    return ""
+
+
+# ---------------------------------------------------------------- one case
+
+@dataclass(frozen=True)
+class CaseTask:
+    """One case to run: everything a worker needs (picklable).
+
+    ``runner`` is ``(case_dir, out_dir, *, log) -> exit status`` (default
+    :func:`spinereport.pipeline.run_to_dir`); it must create ``out_dir``.
+    """
+
+    case_dir: str
+    out_root: str
+    name: str
+    digest: str
+    version: str = __version__
+    runner: object = None
+    options: object = None          # passed to the runner as ``options=`` when given
+
+
+def _replace_dir(new: Path, target: Path):
+    """Put ``new`` at ``target``; a previous ``target`` is removed only afterwards."""
+    if target.exists():
+        old = Path(tempfile.mkdtemp(prefix=f".{target.name}.old-", dir=target.parent))
+        os.replace(target, old / "x")
+        os.replace(new, target)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(new, target)
+
+
+def _status(code: int) -> str:
+    return {0: "ok", 1: "failed", 2: "unreadable"}.get(code, "error")
+
+
+def run_one(task: CaseTask) -> dict:
+    """Run one case into ``OUT/<name>/`` (atomically) and return its summary row.
+
+    Never raises for a problem with the case: an unreadable case or a crash is recorded
+    in the row, in ``case.log`` and in ``batch.json``.
+    """
+    from .case import CaseError
+
+    out_root = Path(task.out_root)
+    runner = task.runner
+    if runner is None:
+        from .pipeline import run_to_dir as runner
+    work = Path(tempfile.mkdtemp(prefix=f".{task.name}.batch-", dir=out_root))
+    target = work / "case"
+    log_path = work / "case.log"
+    started = _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
+    t0 = time.perf_counter()
+    error = ""
+    try:
+        with open(log_path, "w", encoding="utf-8") as log_fh:
+            def log(msg):
+                log_fh.write(f"{_dt.datetime.now().strftime('%H:%M:%S')} {msg}\n")
+                log_fh.flush()
+
+            log(f"spinereport {task.version}: case {task.name} from {task.case_dir}")
+            try:
+                kw = {} if task.options is None else {"options": task.options}
+                code = int(runner(task.case_dir, target, log=log, **kw))
+            except CaseError as exc:
+                code, error = 2, str(exc)
+                log(f"unreadable case: {exc}")
+            except Exception as exc:  # one case's crash spares the others
+                code, error = 3, f"{type(exc).__name__}: {exc}"
+                log("crashed:\n" + traceback.format_exc())
+            log(f"exit status {code} after {time.perf_counter() - t0:.1f} s")
+        if code in (0, 1) and not (target / "results.json").is_file():
+            code, error = 3, "the run wrote no results.json"
+        if code not in (0, 1) and target.exists():
+            shutil.rmtree(target)
+        target.mkdir(exist_ok=True)
+        os.replace(log_path, target / "case.log")
+        meta = {"name": task.name, "case_dir": str(task.case_dir), "input_hash": task.digest,
+                "software_version": task.version, "exit_code": code, "status": _status(code),
+                "error": error, "started": started, "seconds": round(time.perf_counter() - t0, 3)}
+        (target / "batch.json").write_text(json.dumps(meta, indent=1) + "\n")
+        _replace_dir(target, out_root / task.name)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return _row(out_root, task.name, task.case_dir, ran=True)
+
+
+def _remove_temps(out_root: Path, name: str):
+    """Remove what a killed worker of case ``name`` left in ``out_root``."""
+    for p in Path(out_root).glob(f".{name}.batch-*"):
+        shutil.rmtree(p, ignore_errors=True)
+
+
+def _record_failure(out_root: Path, task: CaseTask, message: str) -> dict:
+    """Record a case whose worker died (no Python exception to catch)."""
+    work = Path(tempfile.mkdtemp(prefix=f".{task.name}.batch-", dir=out_root))
+    try:
+        (work / "case.log").write_text(f"worker process died: {message}\n")
+        meta = {"name": task.name, "case_dir": str(task.case_dir), "input_hash": task.digest,
+                "software_version": task.version, "exit_code": 3, "status": "error",
+                "error": f"worker process died: {message}", "started": "", "seconds": None}
+        (work / "batch.json").write_text(json.dumps(meta, indent=1) + "\n")
+        _replace_dir(work, out_root / task.name)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return _row(out_root, task.name, task.case_dir, ran=True)
+
+
+def _finite(x):
+    return x is not None and isinstance(x, (int, float)) and math.isfinite(x)
+
+
+def _blank_row(name: str, case_dir, *, status: str, ran: bool, exit_code: int, message: str = "",
+               seconds=None) -> dict:
+    """A summary row with every field (the same keys for every case)."""
+    return {"name": name, "case_dir": str(case_dir), "status": status, "ran": ran,
+            "exit_code": exit_code, "message": message, "modality": "", "levels_total": 0,
+            "levels_ok": 0, "failed_levels": [], "worst_d_mean_mm": None, "worst_level": "",
+            "regions": {}, "truth": "", "seconds": seconds, "links": {}}
+
+
+def _row(out_root: Path, name: str, case_dir, *, ran: bool) -> dict:
+    """The summary row of a case from the files in ``OUT/<name>/``."""
+    d = Path(out_root) / name
+    meta = json.loads((d / "batch.json").read_text()) if (d / "batch.json").is_file() else {}
+    row = _blank_row(name, case_dir, status=meta.get("status", "error"), ran=ran,
+                     exit_code=meta.get("exit_code", 3), message=meta.get("error", ""),
+                     seconds=meta.get("seconds"))
+    res_path = d / "results.json"
+    if res_path.is_file():
+        res = json.loads(res_path.read_text())
+        lv = res.get("levels", {})
+        row["modality"] = res.get("modality", "")
+        row["levels_total"] = len(lv)
+        row["levels_ok"] = sum(1 for r in lv.values() if r.get("status") == "ok")
+        row["failed_levels"] = [k for k, r in lv.items() if r.get("status") != "ok"]
+        dm = {k: r.get("d_mean_mm") for k, r in lv.items() if _finite(r.get("d_mean_mm"))}
+        if dm:
+            row["worst_level"] = max(dm, key=dm.get)
+            row["worst_d_mean_mm"] = dm[row["worst_level"]]
+        row["truth"] = res.get("truth", "")
+        row["regions"] = {k: {"reference": r.get("reference"), "levels": r.get("levels", []),
+                              "rmse": r.get("rmse")} for k, r in (res.get("regions") or {}).items()}
+        if row["failed_levels"] and not row["message"]:
+            row["message"] = "; ".join(f"{k}: {lv[k].get('reason', '')}" for k in row["failed_levels"])
+    for key, fname in (("report", "report.html"), ("pdf", "report.pdf"), ("results", "results.json"),
+                       ("log", "case.log")):
+        if (d / fname).is_file():
+            row["links"][key] = f"{name}/{fname}"
+    return row
+
+
+def _unchanged(out_root: Path, name: str, digest: str, version: str) -> bool:
+    meta_path = out_root / name / "batch.json"
+    if not meta_path.is_file() or not (out_root / name / "results.json").is_file():
+        return False
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    return (meta.get("input_hash") == digest and meta.get("software_version") == version
+            and meta.get("exit_code") in (0, 1))
+
+
+# ---------------------------------------------------------------- the batch
+
+@dataclass
+class BatchSummary:
+    """What a batch did: a row per case (discovery order) and the exit status."""
+
+    root: str
+    out: str
+    rows: list = field(default_factory=list)
+    exit_code: int = 0
+    created: str = ""
+    seconds: float = math.nan
+    software_version: str = __version__
+
+    @property
+    def changed(self) -> list:
+        """Rows of the cases run this time (new or changed)."""
+        return [r for r in self.rows if r["ran"]]
+
+    def counts(self) -> dict:
+        c = {s: 0 for s in STATUSES}
+        for r in self.rows:
+            c[r["status"]] = c.get(r["status"], 0) + 1
+        c["unchanged"] = sum(1 for r in self.rows if not r["ran"])
+        return c
+
+    def to_json(self) -> dict:
+        return {"format": SUMMARY_FORMAT, "root": self.root, "out": self.out,
+                "software": {"name": "spinereport", "version": self.software_version},
+                "created": self.created,
+                "seconds": self.seconds if math.isfinite(self.seconds) else None,
+                "exit_code": self.exit_code, "counts": self.counts(), "cases": self.rows}
+
+
+def _progress(total, enabled):
+    from tqdm import tqdm
+
+    return tqdm(total=total, file=sys.stderr, disable=not enabled, unit="case", desc="spinereport",
+                dynamic_ncols=True)
+
+
+def _execute(executor, tasks, out_root, bar) -> list:
+    """Run ``tasks`` on ``executor``; rows in completion order, and the tasks whose
+    worker process died (a broken local pool)."""
+    rows, broken = [], []
+    futures = {executor.submit(run_one, t): t for t in tasks}
+    for fut in as_completed(futures):
+        t = futures[fut]
+        try:
+            rows.append(fut.result())
+        except BrokenProcessPool:
+            broken.append(t)
+            continue
+        except Exception as exc:  # e.g. a Dask worker lost, or the result unpicklable
+            rows.append(_record_failure(out_root, t, f"{type(exc).__name__}: {exc}"))
+        bar.update(1)
+    return rows, broken
+
+
+def run_batch(root, out, *, jobs: int | None = None, force: bool = False, executor=None,
+              runner=None, options=None, progress: bool = True,
+              version: str = __version__) -> BatchSummary:
+    """Run every case under ``root`` into ``out``; write ``index.html`` and ``summary.json``.
+
+    Parameters
+    ----------
+    root, out : path-like
+    jobs : int, optional
+        Local worker processes (default: the number of CPUs). Ignored with ``executor``.
+    force : bool
+        Run unchanged cases too.
+    executor : concurrent.futures.Executor, optional
+        Where to run the cases (e.g. ``distributed.Client(address).get_executor()``);
+        default a local process pool.
+    runner : callable, optional
+        ``(case_dir, out_dir, *, log[, options]) -> int``; default ``pipeline.run_to_dir``.
+    options : optional
+        Passed to the runner (``pipeline.RunOptions``); default the runner's own.
+    progress : bool
+        Progress bar on stderr.
+
+    Raises
+    ------
+    ValueError
+        ``root`` is not a directory or holds no case.
+    """
+    t0 = time.perf_counter()
+    root, out = Path(root), Path(out)
+    if not root.is_dir():
+        raise ValueError(f"{root}: not a directory")
+    cases = find_cases(root, exclude=[out])
+    if not cases:
+        raise ValueError(f"{root}: no case directory (holding case.toml) found")
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in out.glob(".*.batch-*"):       # left by a batch that was killed
+        shutil.rmtree(stale, ignore_errors=True)
+
+    summary = BatchSummary(str(root), str(out), software_version=version,
+                           created=_dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat())
+    rows, tasks, seen = {}, [], {}
+    for cdir in cases:
+        name = case_name(cdir)
+        key = str(cdir)
+        problem = _bad_name(name)
+        if not problem and name in seen:
+            problem = f"duplicate case name {name!r}: already used by {seen[name]}"
+        if problem:
+            rows[key] = _blank_row(name, cdir, status="failed", ran=True, exit_code=1, message=problem)
+            continue
+        seen[name] = str(cdir)
+        digest = input_hash(cdir, version=version)
+        if not force and _unchanged(out, name, digest, version):
+            rows[key] = _row(out, name, cdir, ran=False)
+            continue
+        tasks.append(CaseTask(str(cdir), str(out), name, digest, version, runner, options))
+
+    with _progress(len(tasks), progress) as bar:
+        if tasks:
+            own = executor is None
+            import multiprocessing as mp
+
+            ex = executor or ProcessPoolExecutor(max_workers=jobs or os.cpu_count() or 1,
+                                                 mp_context=mp.get_context("spawn"))
+            try:
+                done, broken = _execute(ex, tasks, out, bar)
+            finally:
+                if own:
+                    ex.shutdown(wait=True, cancel_futures=True)
+            # A worker that died took its pool down: run those cases again one at a
+            # time, each in a fresh process, so only the culprit is lost.
+            for t in broken:
+                _remove_temps(out, t.name)
+                with ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn")) as one:
+                    more, again = _execute(one, [t], out, bar)
+                if again:
+                    _remove_temps(out, t.name)
+                    more = [_record_failure(out, t, "the process running this case died "
+                                                   "(killed, out of memory or a crash in native code)")]
+                    bar.update(1)
+                done += more
+            for r in done:
+                rows[r["case_dir"]] = r
+    summary.rows = [rows[str(c)] for c in cases]
+    summary.exit_code = 0 if all(r["status"] == "ok" for r in summary.rows) else 1
+    summary.seconds = time.perf_counter() - t0
+    write_index(summary, out)
+    return summary
+
+
+def write_index(summary: BatchSummary, out) -> dict:
+    """Write ``OUT/index.html`` and ``OUT/summary.json`` (atomically)."""
+    from .report import template_env
+    from .results import write_json_atomic
+
+    out = Path(out)
+    text = template_env().get_template("index.html.j2").render(
+        summary=summary.to_json(), rows=summary.rows, counts=summary.counts())
+    tmp = out / ".index.html.tmp"
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, out / "index.html")
+    write_json_atomic(out / "summary.json", _clean(summary.to_json()))
+    return {"html": out / "index.html", "json": out / "summary.json"}
+
+
+def _clean(x):
+    """JSON-ready copy: non-finite floats become null."""
+    if isinstance(x, dict):
+        return {str(k): _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+# ---------------------------------------------------------------- command line
+
+def add_arguments(parser) -> None:
+    """Arguments of ``spinereport batch``."""
+    parser.add_argument("root", help="directory holding case directories (each with case.toml)")
+    parser.add_argument("--out", required=True, help="output directory (OUT/<case name>/ per case)")
+    parser.add_argument("--jobs", "-j", type=int, default=None,
+                        help="local worker processes (default: the number of CPUs)")
+    parser.add_argument("--force", action="store_true", help="run unchanged cases too")
+    parser.add_argument("--scheduler", metavar="ADDRESS",
+                        help="run the cases on this Dask scheduler (e.g. tcp://host:8786) instead "
+                             "of local processes; OUT must be reachable by its workers")
+    parser.add_argument("--mail-to", metavar="ADDR", action="append", default=[],
+                        help="mail the PDFs of the new or changed cases and the summary to ADDR "
+                             "(repeatable); SMTP settings from SPINEREPORT_SMTP_* or --mail-config")
+    parser.add_argument("--mail-config", metavar="FILE",
+                        help="TOML file with [smtp] host, port, user, password, starttls, from")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    """``spinereport batch``: exit status 0, 1 or 2 as the module docstring says."""
+    from . import mail
+
+    if args.jobs is not None and args.jobs < 1:
+        print("spinereport batch: --jobs must be at least 1", file=sys.stderr)
+        return 2
+    mail_cfg = None
+    if args.mail_to:
+        try:
+            mail_cfg = mail.load_config(args.mail_config)
+        except mail.MailConfigError as exc:
+            print(f"spinereport batch: {exc}", file=sys.stderr)
+            return 2
+    client = None
+    executor = None
+    try:
+        if args.scheduler:
+            try:
+                from distributed import Client
+
+                client = Client(args.scheduler, timeout="20s")
+            except Exception as exc:
+                print(f"spinereport batch: cannot reach the Dask scheduler {args.scheduler}: {exc}",
+                      file=sys.stderr)
+                return 2
+            executor = client.get_executor()
+        try:
+            summary = run_batch(args.root, args.out, jobs=args.jobs, force=args.force,
+                                executor=executor, progress=not args.no_progress)
+        except ValueError as exc:
+            print(f"spinereport batch: {exc}", file=sys.stderr)
+            return 2
+    finally:
+        if client is not None:
+            client.close()
+    c = summary.counts()
+    print(f"{len(summary.rows)} cases: {c['ok']} ok, {c['failed']} failed, {c['unreadable']} unreadable, "
+          f"{c['error']} crashed; {c['unchanged']} unchanged; index: {Path(args.out) / 'index.html'}",
+          file=sys.stderr)
+    code = summary.exit_code
+    if mail_cfg is not None:
+        try:
+            msg = mail.batch_message(summary, sender=mail_cfg.sender, to=args.mail_to)
+            mail.send(msg, mail_cfg)
+            print(f"spinereport batch: mailed {len(summary.changed)} changed case(s) to "
+                  f"{', '.join(args.mail_to)}", file=sys.stderr)
+        except (OSError, mail.MailError) as exc:
+            print(f"spinereport batch: mail not sent: {exc}", file=sys.stderr)
+            code = code or 1
+    return code
