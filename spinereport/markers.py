@@ -37,7 +37,6 @@ import cv2
 import numpy as np
 from scipy.optimize import least_squares, linear_sum_assignment
 from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
 
 from .geometry import DLTResult, PinholeView, dlt
 
@@ -82,11 +81,12 @@ def _robust_sigma(x: np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(x - med)))
 
 
-def _refine_centroid(image, c0, r0, *, r_in, r_out, others, n_iter=8):
+def _refine_centroid(image, c0, r0, *, r_in, r_out, others, n_iter=12):
     """Intensity-weighted centroid of one blob after local plane background removal.
 
-    Returns ``(column, row, peak contrast, moment ratio)`` or None when the window
-    leaves the image or holds no signal.
+    Returns ``(column, row, moment ratio, moment sigma)`` or None when the window
+    leaves the image or holds no signal; the ratio is that of the principal second
+    moments' square roots (1 for a round blob), the sigma their RMS (pixels).
     """
     h, w = image.shape
     half = int(np.ceil(r_out)) + 1
@@ -113,9 +113,10 @@ def _refine_centroid(image, c0, r0, *, r_in, r_out, others, n_iter=8):
         keep = np.abs(res) <= 3.0 * max(_robust_sigma(res), 1e-12)
         if keep.sum() >= 6:
             coef = np.linalg.lstsq(A[keep], vals[keep], rcond=None)[0]
-        inside = own & (d < r_in)
+        # the disk's edge is soft (pixel-area weights) so the centroid moves smoothly
+        inside = own * np.clip(r_in + 0.5 - d, 0.0, 1.0)
         bg = coef[0] * (xx - c) + coef[1] * (yy - r) + coef[2]
-        wgt = np.where(inside, np.clip(win - bg, 0.0, None), 0.0)
+        wgt = inside * np.clip(win - bg, 0.0, None)
         total = wgt.sum()
         if total <= 0:
             return None
@@ -132,7 +133,19 @@ def _refine_centroid(image, c0, r0, *, r_in, r_out, others, n_iter=8):
                     [(wgt * dx * dy).sum(), (wgt * dy * dy).sum()]]) / total
     ev = np.linalg.eigvalsh(cov)
     ratio = float(np.sqrt(ev[1] / max(ev[0], 1e-12)))
-    return c, r, float(wgt.max()), ratio
+    return c, r, ratio, float(np.sqrt(max(ev.mean(), 0.0)))
+
+
+def _windows(sigma_px: float) -> tuple[float, float]:
+    """Centroid disk radius and background ring's outer radius for blobs of moment ``sigma_px``.
+
+    A sphere's thickness image of radius R has a moment sigma of 0.45 R (more with
+    blur), so the disk, of radius 2 sigma + 0.5 px, holds nearly all of a ball's signal
+    while keeping out as much of the surrounding anatomy (bone edges) as it can; the
+    ring beyond it gives the background plane.
+    """
+    r_in = 2.0 * sigma_px + 0.5
+    return r_in, r_in + max(2.0, sigma_px)
 
 
 def _template_snr(image, rr, cc, sigma):
@@ -216,25 +229,36 @@ def detect_blobs(image, *, spacing_mm, ball_sigma_mm=None, min_snr: float = 5.0,
     _, sig, rr, cc, snr = best
     order = np.argsort(-snr)[:max_candidates]
     rr, cc, snr = rr[order], cc[order], snr[order]
-    r_in = 2.5 * sig + 0.5
-    r_out = r_in + max(2.0, sig)
     pts = np.c_[cc, rr].astype(np.float64)
     tree = cKDTree(pts)
+
+    def refine(k, r_in, r_out):
+        nb = [j for j in tree.query_ball_point(pts[k], 2.0 * r_out + 1.0) if j != k]
+        return _refine_centroid(img, pts[k, 0], pts[k, 1], r_in=r_in, r_out=r_out,
+                                others=[tuple(pts[j]) for j in nb])
+
+    # The balls' size: the median moment sigma of the most salient round blobs, twice.
+    sigma_m = 1.5 * sig
+    for _ in range(2):
+        got = [refine(k, *_windows(sigma_m)) for k in range(min(len(pts), 30))]
+        sizes = [g[3] for g in got if g is not None and g[2] <= 1.5]
+        if not sizes:
+            break
+        sigma_m = float(np.median(sizes))
+    r_in, r_out = _windows(sigma_m)
     out_xy, out_s = [], []
     for k in range(len(pts)):
-        nb = [j for j in tree.query_ball_point(pts[k], 2.0 * r_out + 1.0) if j != k]
-        got = _refine_centroid(img, pts[k, 0], pts[k, 1], r_in=r_in, r_out=r_out,
-                               others=[tuple(pts[j]) for j in nb])
+        got = refine(k, r_in, r_out)
         if got is None:
             continue
-        c, r, _, ratio = got
-        if ratio > 2.0:
+        c, r, ratio, size = got
+        if ratio > 2.0 or not 0.5 * sigma_m <= size <= 1.6 * sigma_m:
             continue
         out_xy.append((c, r))
         out_s.append(snr[k])
     if not out_xy:
         return empty
-    return Blob(np.array(out_xy), np.array(out_s), float(sig))
+    return Blob(np.array(out_xy), np.array(out_s), sigma_m)
 
 
 # ---------------------------------------------------------------- identification
@@ -265,9 +289,19 @@ def _hypotheses(view: str) -> list[_Hypothesis]:
     return out
 
 
+def _rodrigues(rotvec) -> np.ndarray:
+    """Rotation matrix of a rotation vector (radians)."""
+    angle = float(np.linalg.norm(rotvec))
+    if angle < 1e-12:
+        return np.eye(3)
+    k = np.asarray(rotvec, dtype=np.float64) / angle
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K)
+
+
 def _project(theta, hyp: _Hypothesis, spacing_mm, X):
     """9-parameter pinhole: ``theta = [rotvec (camera frame) 3, source mm 3, SDD mm, c0, r0]``."""
-    R = Rotation.from_rotvec(theta[:3]).as_matrix() @ hyp.R0
+    R = _rodrigues(theta[:3]) @ hyp.R0
     p = (X - theta[3:6]) @ R.T
     z = np.where(np.abs(p[:, 2]) < 1e-9, 1e-9, p[:, 2])
     s_row, s_col = spacing_mm
@@ -329,32 +363,29 @@ def _dlt_or_none(X, x):
 
 def _refine_dlt(X, blobs, marker_idx, blob_idx, *, gate_px, max_rms_px, inside):
     """Alternate DLT and gated assignment; drop outliers. Returns an _Identification."""
-    res = None
-    for _ in range(10):
-        res = _dlt_or_none(X[marker_idx], blobs[blob_idx])
+    res = _dlt_or_none(X[marker_idx], blobs[blob_idx])
+    for _ in range(8):
         if res is None:
             return _Identification(marker_idx, blobs[blob_idx], None)
         pred = res.camera.project(X)
         cand = np.nonzero(inside(pred))[0]
-        gate = max(gate_px, 4.0 * res.rms_px)
-        mi, bj = _assign(pred[cand], blobs, gate)
+        mi, bj = _assign(pred[cand], blobs, max(gate_px, 4.0 * res.rms_px))
         mi = cand[mi]
-        if len(mi) == len(marker_idx) and np.array_equal(np.sort(mi), np.sort(marker_idx)):
-            marker_idx, blob_idx = mi, bj
+        if np.array_equal(np.sort(mi), np.sort(marker_idx)):
             break
         marker_idx, blob_idx = mi, bj
-    # Outliers: drop the worst while it stands out.
-    while True:
         res = _dlt_or_none(X[marker_idx], blobs[blob_idx])
+    # Outliers: drop the worst, and any far over the limit, while one stands out.
+    for _ in range(8):
         if res is None:
             return _Identification(marker_idx, blobs[blob_idx], None)
         r = res.residuals_px
-        k = int(np.argmax(r))
         limit = max(0.5 * max_rms_px, 4.0 * 1.4826 * np.median(r))
-        if r[k] <= limit or len(marker_idx) <= 6:
+        drop = (r >= r.max()) | (r > 3.0 * limit)
+        if r.max() <= limit or len(marker_idx) - drop.sum() < 6:
             break
-        marker_idx = np.delete(marker_idx, k)
-        blob_idx = np.delete(blob_idx, k)
+        marker_idx, blob_idx = marker_idx[~drop], blob_idx[~drop]
+        res = _dlt_or_none(X[marker_idx], blobs[blob_idx])
     return _Identification(marker_idx, blobs[blob_idx], res)
 
 
@@ -426,7 +457,9 @@ def _identify(X, blobs, shape, *, spacing_mm, view, sdd, table_to_det, max_rms_p
         cands.sort(key=lambda c: -c[0])
         tried = []
         for score, theta0 in cands:
-            if len(tried) >= refine_per_hypothesis or score < 6:
+            if len(tried) >= refine_per_hypothesis or score < min_markers:
+                break
+            if best is not None and quality(best)[0] and score < 0.7 * best.n:
                 break
             if any(np.abs(theta0[7:] - t0[7:]).max() < gate0 and abs(theta0[6] / t0[6] - 1) < 0.05
                    for t0 in tried):
@@ -442,8 +475,11 @@ def _identify(X, blobs, shape, *, spacing_mm, view, sdd, table_to_det, max_rms_p
                 if len(mi) < 4:
                     break
                 theta = _fit_pinhole(theta, hyp, spacing_mm, X[mi], blobs[bj], theta0)
-            if len(mi) < 6:
+            if len(mi) < min_markers:
                 continue
+            fit_px = np.linalg.norm(_project(theta, hyp, spacing_mm, X[mi]) - blobs[bj], axis=1)
+            if np.sqrt(np.mean(fit_px ** 2)) > 3.0 * max_rms_px:
+                continue  # the pinhole explains these matches badly: a wrong start
             ident = _refine_dlt(X, blobs, mi, bj, gate_px=max(2.0, 0.8 / s),
                                 max_rms_px=max_rms_px, inside=inside)
             if ident.result is None:
@@ -465,9 +501,7 @@ def _recover_missed(img, X, ident: _Identification, blobs: Blob, *, max_rms_px, 
     the DLT with it still explains every marker.
     """
     h, w = img.shape
-    sig = blobs.sigma_px
-    r_in = 2.5 * sig + 0.5
-    r_out = r_in + max(2.0, sig)
+    r_in, r_out = _windows(blobs.sigma_px)
     pred = ident.result.camera.project(X)
     have = set(int(k) for k in ident.marker_idx)
     margin = r_out + 2
@@ -483,9 +517,11 @@ def _recover_missed(img, X, ident: _Identification, blobs: Blob, *, max_rms_px, 
         others = [tuple(anchors[j]) for j in tree.query_ball_point(pred[k], 2.0 * r_out + 1.0)
                   if np.hypot(*(anchors[j] - pred[k])) > 0.5 * r_in]
         got = _refine_centroid(img, pred[k, 0], pred[k, 1], r_in=r_in, r_out=r_out, others=others)
-        if got is None or got[3] > 2.0 or np.hypot(got[0] - pred[k, 0], got[1] - pred[k, 1]) > gate:
+        if (got is None or got[2] > 2.0 or not 0.5 <= got[3] / blobs.sigma_px <= 1.6
+                or np.hypot(got[0] - pred[k, 0], got[1] - pred[k, 1]) > gate):
             continue
-        amp, snr = _template_snr(img, np.array([int(round(got[1]))]), np.array([int(round(got[0]))]), sig)
+        amp, snr = _template_snr(img, np.array([int(round(got[1]))]), np.array([int(round(got[0]))]),
+                                 max(blobs.sigma_px, 0.7))
         if amp[0] <= 0 or snr[0] < min_snr:
             continue
         add_idx.append(k)
