@@ -62,7 +62,8 @@ class Blob:
     snr : (n,) float64
         Salience: fitted blob amplitude over the SD of the fit residual in its patch.
     sigma_px : float
-        Gaussian scale of the blobs, pixels.
+        Median second-moment sigma (RMS of the two principal axes) of the blobs'
+        background-subtracted images, pixels; NaN when there are none.
     """
 
     xy: np.ndarray
@@ -593,10 +594,13 @@ def find_markers(image, markers, *, spacing_mm, view, hints=None,
     Raises
     ------
     ValueError
-        Malformed input (image not 2D, fewer than 6 markers, bad spacing or view).
+        A malformed call: image not 2D, bad spacing, view or ``min_markers``, markers
+        not ``[x, y, z]``.
     MarkerError
-        No or too few ball-like blobs, or no identification reaching ``max_rms_px``;
-        the message gives the number of blobs and the best RMS reached.
+        The case's data do not allow it: fewer than ``min_markers`` markers, hints
+        that contradict each other, no or too few ball-like blobs, or no
+        identification reaching ``max_rms_px``; the message gives the number of blobs
+        and the best RMS reached, and what to check.
     """
     if view not in VIEWS:
         raise ValueError(f"view must be 'frontal' or 'lateral', got {view!r}")
@@ -609,17 +613,23 @@ def find_markers(image, markers, *, spacing_mm, view, hints=None,
     ids = sorted(markers)
     if min_markers < 6:
         raise ValueError(f"min_markers must be at least 6 (the DLT's minimum), got {min_markers}")
-    if len(ids) < min_markers:
-        raise ValueError(f"{len(ids)} markers given; identification needs at least {min_markers}")
-    X = np.array([np.asarray(markers[i], dtype=np.float64).reshape(3) for i in ids])
+    try:
+        X = np.array([np.asarray(markers[i], dtype=np.float64).reshape(3) for i in ids]).reshape(-1, 3)
+    except (TypeError, ValueError):
+        raise ValueError("markers must map ids to [x, y, z] in mm") from None
     if not np.isfinite(X).all():
         raise ValueError("marker coordinates must be finite")
+    # What follows is about the case's data, not the call: a MarkerError.
+    if len(ids) < min_markers:
+        raise MarkerError(f"calibration.json lists {len(ids)} markers; finding them in the {view} "
+                          f"radiograph needs at least {min_markers}. Give the {view} detections "
+                          "in calibration.json")
     hints = dict(hints or {})
     sdd = float(hints.get("source_to_detector_mm", DEFAULT_SOURCE_TO_DETECTOR_MM))
     t2d = float(hints.get("table_axis_to_detector_mm", DEFAULT_TABLE_AXIS_TO_DETECTOR_MM))
     if not (np.isfinite(sdd) and sdd > 0 and np.isfinite(t2d) and 0 <= t2d < sdd):
-        raise ValueError(f"hints must satisfy 0 <= table_axis_to_detector_mm < source_to_detector_mm, "
-                         f"got {hints!r}")
+        raise MarkerError(f"the hints need 0 <= table_axis_to_detector_mm ({t2d:g}) < "
+                          f"source_to_detector_mm ({sdd:g}); check case.toml [conventional]")
     spacing = (float(sp[0]), float(sp[1]))
 
     blobs = detect_blobs(img, spacing_mm=spacing)

@@ -245,7 +245,6 @@ def test_unrelated_blobs_are_not_identified():
 @pytest.mark.parametrize("kwargs,match", [
     ({"view": "oblique"}, "view must be"),
     ({"spacing_mm": (0.5, -1.0)}, "spacing_mm"),
-    ({"hints": {"source_to_detector_mm": 200.0, "table_axis_to_detector_mm": 300.0}}, "hints"),
     ({"min_markers": 5}, "min_markers"),
 ])
 def test_bad_input_is_a_value_error(kwargs, match):
@@ -254,6 +253,19 @@ def test_bad_input_is_a_value_error(kwargs, match):
     with pytest.raises(ValueError, match=match) as info:
         find_markers(np.zeros((64, 64), np.float32), panel_layout(rng), **args)
     assert not isinstance(info.value, MarkerError)
+
+
+def test_contradictory_hints_are_a_marker_error():
+    with pytest.raises(MarkerError, match=r"table_axis_to_detector_mm \(300\) < source_to_detector_mm \(200\)"):
+        find_markers(np.zeros((64, 64), np.float32), panel_layout(np.random.default_rng(0)),
+                     spacing_mm=SPACING, view="frontal",
+                     hints={"source_to_detector_mm": 200.0, "table_axis_to_detector_mm": 300.0})
+
+
+def test_too_few_markers_listed_is_a_marker_error():
+    markers = dict(list(panel_layout(np.random.default_rng(0)).items())[:7])
+    with pytest.raises(MarkerError, match=r"calibration.json lists 7 markers.*at least 8"):
+        find_markers(np.zeros((64, 64), np.float32), markers, spacing_mm=SPACING, view="lateral")
 
 
 def test_bad_image_shape_is_a_value_error():
