@@ -171,8 +171,21 @@ def _smin(a, b, k=2.0):
     return b * (1 - h) + a * h - k * h * (1 - h)
 
 
+class _Part:
+    """A capsule part and the box outside which it cannot shape the surface."""
+
+    def __init__(self, a, b, r1, r2, up=(0.0, 0.0, 1.0)):
+        self.args = (np.asarray(a, float), np.asarray(b, float), r1, r2, up)
+        r = max(r1, r2) + 6.0                       # radius + margin > 2 k of the blend
+        self.lo = np.minimum(self.args[0], self.args[1]) - r
+        self.hi = np.maximum(self.args[0], self.args[1]) + r
+
+    def __call__(self, p):
+        return _capsule(p, *self.args)
+
+
 def _parts(m: Morphometry, level: str):
-    """The body field and a list of posterior-element fields, as closures."""
+    """The body field, a list of posterior-element parts and the canal field."""
     cervical, thoracic = level.startswith("C"), level.startswith("T")
     yb = -m.epd / 2                                   # posterior wall of the body
     xp = m.scw / 2 + m.pdw / 2 - 0.5                  # pedicle axis, lateral
@@ -184,17 +197,17 @@ def _parts(m: Morphometry, level: str):
     parts = []
     # pedicles
     for s in (-1, 1):
-        parts.append(lambda p, s=s: _capsule(p, (s * xp * 0.85, yb + 3.0, zc), (s * xp, yp, zc),
+        parts.append(_Part((s * xp * 0.85, yb + 3.0, zc), (s * xp, yp, zc),
                                              fr, m.pdh / 2))
     # laminae
     for s in (-1, 1):
-        parts.append(lambda p, s=s: _capsule(p, (s * xp, yp, zc), (0.0, yl, zc - 0.1 * m.vbh),
+        parts.append(_Part((s * xp, yp, zc), (0.0, yl, zc - 0.1 * m.vbh),
                                              2.6, 0.45 * m.vbh + 2))
     # spinous process
     ang = np.radians(m.sp_angle)
     tip = (0.0, yl - m.spl * np.cos(ang), zc - 0.1 * m.vbh - m.spl * np.sin(ang))
     sp_h = 7.0 if cervical else (8.0 if thoracic else 0.32 * m.vbh + 6)
-    parts.append(lambda p: _capsule(p, (0.0, yl + 1.0, zc - 0.1 * m.vbh), tip, 2.8, sp_h / 2,
+    parts.append(_Part((0.0, yl + 1.0, zc - 0.1 * m.vbh), tip, 2.8, sp_h / 2,
                                     up=(0.0, 0.0, 1.0)))
     # transverse processes
     if cervical:
@@ -206,14 +219,14 @@ def _parts(m: Morphometry, level: str):
     for s in (-1, 1):
         span = m.tpw / 2 - abs(root[0]) - tr[0]
         end = (s * (abs(root[0]) + span), root[1] + tdir[1] * span, root[2] + tdir[2] * span)
-        parts.append(lambda p, s=s, end=end: _capsule(p, (s * root[0] * 0.9, root[1], root[2]),
+        parts.append(_Part((s * root[0] * 0.9, root[1], root[2]),
                                                       end, tr[0], tr[1]))
     # articular processes (superior lateral/anterior, inferior medial/posterior)
     up_z = m.vbh / 2 + 0.45 * m.disc
     lo_z = -m.vbh / 2 - 0.3 * m.disc
     if cervical:
         for s in (-1, 1):      # lateral masses spanning both facets
-            parts.append(lambda p, s=s: _capsule(p, (s * (xp + 1.5), yp - 1.0, lo_z),
+            parts.append(_Part((s * (xp + 1.5), yp - 1.0, lo_z),
                                                  (s * (xp + 1.5), yp - 1.0, up_z - 1.5),
                                                  3.8, 4.5, up=(0.0, 1.0, 0.0)))
     else:
@@ -222,9 +235,9 @@ def _parts(m: Morphometry, level: str):
         ys = yp + (0.5 if thoracic else -1.0)
         yi = yp - (6.0 if thoracic else 4.0)
         for s in (-1, 1):
-            parts.append(lambda p, s=s: _capsule(p, (s * xs, ys, zc), (s * xs, ys - 1.0, up_z),
+            parts.append(_Part((s * xs, ys, zc), (s * xs, ys - 1.0, up_z),
                                                  2.8, 3.5, up=(0.0, 1.0, 0.0)))
-            parts.append(lambda p, s=s: _capsule(p, (s * xi, yi + 2.0, zc - 2.0), (s * xi, yi, lo_z),
+            parts.append(_Part((s * xi, yi + 2.0, zc - 2.0), (s * xi, yi, lo_z),
                                                  2.8, 3.5, up=(0.0, 1.0, 0.0)))
     canal = lambda p: _ellipsoid(p * np.array([1, 1, 0.0]) + np.array([0, 0, 0.0]),
                                  np.array([0.0, yb - m.scd / 2 + 1.5, 0.0]),
@@ -232,14 +245,17 @@ def _parts(m: Morphometry, level: str):
     return (lambda p: _body(p, m)), parts, canal
 
 
-def _field(p, m, level):
+def _field(axes, P, m, level):
+    """Signed-distance-like field on the grid ``P`` (nodes ``axes``) and the body's field."""
     body, parts, canal = _parts(m, level)
-    d = body(p)
-    post = parts[0](p)
-    for f in parts[1:]:
-        post = _smin(post, f(p), 1.5)
-    d = _smin(d, post, 1.5)
-    return np.maximum(d, -canal(p)), body(p)
+    db = body(P)
+    post = np.full(P.shape[:3], 50.0, np.float32)
+    for f in parts:
+        sl = tuple(slice(int(np.searchsorted(ax, lo)), int(np.searchsorted(ax, hi)))
+                   for ax, lo, hi in zip(axes, f.lo, f.hi))
+        post[sl] = _smin(post[sl], f(P[sl]), 1.5)
+    d = _smin(db, post, 1.5)
+    return np.maximum(d, -canal(P)), db
 
 
 def procedural_vertebra(level: str, *, voxel_mm: float = 0.9) -> Vertebra:
@@ -270,7 +286,7 @@ def procedural_vertebra(level: str, *, voxel_mm: float = 0.9) -> Vertebra:
     n = np.ceil((hi - lo) / voxel_mm).astype(int) + 1
     axes = [lo[k] + voxel_mm * np.arange(n[k]) for k in range(3)]
     P = np.stack(np.meshgrid(*axes, indexing="ij"), -1).astype(np.float32)
-    d, db = _field(P, m, level)
+    d, db = _field(axes, P, m, level)
     d[0], d[-1], d[:, 0], d[:, -1], d[:, :, 0], d[:, :, -1] = 1, 1, 1, 1, 1, 1
     V, F, _, _ = marching_cubes(d, level=0.0, spacing=(voxel_mm,) * 3)
     V = V + lo

@@ -3,7 +3,7 @@
 A posture gives each level an orientation (sagittal inclination, lateral bend, axial
 turn) and stacks the bodies with their discs as gaps, from L5 (or the lowest level
 asked for) upward. Poses are anatomical local -> posture space (RAS, mm), 4×4, with the
-lowest body centre at the origin.
+L5 body centre at the origin (whichever levels are asked for).
 
 Sagittal shape: the cranial axis of each body leans anteriorly by an inclination that
 changes by a constant step per level within each region, so that the lumbar (L1-L5)
@@ -130,7 +130,7 @@ def spine_poses(vertebrae: dict, posture: Posture) -> dict:
         raise ValueError("no vertebrae to assemble")
     names = sorted(vertebrae, key=level_index)
     inc, lat, axial = _inclinations(posture)
-    top, bottom = level_index(names[0]), level_index(names[-1])
+    top, bottom = level_index(names[0]), level_index("L5")
 
     def rot(k):
         # anterior lean: rotation about +X by -inc (turns +Z toward +Y); lateral bend

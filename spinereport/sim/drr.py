@@ -1,0 +1,325 @@
+"""Digitally reconstructed radiographs through the simulated subject.
+
+Each pixel's value is the line integral of the linear attenuation coefficient
+(1/mm) along its ray, from the source to the detector, through
+
+* the bone sub-volumes (:class:`~spinereport.sim.volume.SubVolume`), each placed in the
+  world by a 4×4 map from its CT space to the world; marched at ``step_mm`` with
+  trilinear interpolation of ``mu = mu_water * (HU - hu_soft) / 1000`` (the bone's excess
+  over the soft tissue it displaces);
+* analytic solids (:class:`Solid`): vertical elliptic cylinders capped in Z (torso,
+  neck), ellipsoids (head, lungs with a negative excess, steel balls), exact chords.
+
+Rays come from the cameras of :mod:`spinereport.geometry` and follow the contract:
+
+``EOSView``
+    every row is an independent horizontal fan: frontal rays from ``(0, -d, Z)`` to
+    ``((c - c_f) s_col, SDD - d, Z)``, lateral from ``(-d, 0, Z)`` to
+    ``(SDD - d, (c - c_l) s_col, Z)``, with ``Z = (H - 1 - r) s_row``;
+``PinholeView``
+    from the camera centre ``C`` along ``M^-1 [c, r, 1]`` (``P = [M | p4]``).
+
+Pixel ``[column, row]`` values are stored at ``image[row, column]``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from ..geometry import EOSView, PinholeView
+
+__all__ = ["MU_WATER_PER_MM", "Solid", "RayGeometry", "ray_geometry", "line_integrals",
+           "add_solids", "add_volume", "radiograph"]
+
+#: Linear attenuation of water at an effective energy of about 60 keV, 1/mm.
+MU_WATER_PER_MM = 0.0206
+
+
+@dataclass(frozen=True)
+class Solid:
+    """An analytic solid of uniform attenuation.
+
+    ``kind`` is ``"ellipsoid"`` (``centre``, semi-axes ``radii``) or ``"cylinder"``
+    (vertical elliptic cylinder: ``centre`` x, y, semi-axes ``radii`` x, y, capped to
+    ``z_range``). ``mu`` is its attenuation (1/mm) added to what is already there (negative
+    for lungs in soft tissue). World mm.
+    """
+
+    kind: str
+    centre: tuple
+    radii: tuple
+    mu: float
+    z_range: tuple = (0.0, 0.0)
+
+    def __post_init__(self):
+        if self.kind not in ("ellipsoid", "cylinder"):
+            raise ValueError(f"kind must be 'ellipsoid' or 'cylinder', got {self.kind!r}")
+
+
+@dataclass(frozen=True)
+class RayGeometry:
+    """A camera reduced to numbers for the ray kernels.
+
+    ``mode`` 0 EOS frontal, 1 EOS lateral, 2 pinhole; ``par`` = (c_centre, H, s_row, s_col,
+    SDD, d) for EOS; ``minv`` (3, 3) and ``centre`` (3,) for the pinhole.
+    """
+
+    mode: int
+    par: np.ndarray
+    minv: np.ndarray
+    centre: np.ndarray
+
+
+def ray_geometry(camera) -> RayGeometry:
+    """The :class:`RayGeometry` of an :class:`EOSView` or a :class:`PinholeView`."""
+    if isinstance(camera, EOSView):
+        par = np.array([camera.center_column, camera.height, camera.spacing_mm[0],
+                        camera.spacing_mm[1], camera.source_to_detector_mm,
+                        camera.source_to_isocenter_mm], float)
+        return RayGeometry(0 if camera.view == "frontal" else 1, par, np.eye(3), np.zeros(3))
+    if isinstance(camera, PinholeView):
+        M = camera.P[:, :3]
+        return RayGeometry(2, np.zeros(6), np.linalg.inv(M), camera.center)
+    raise ValueError(f"unsupported camera {type(camera).__name__}")
+
+
+@numba.njit(cache=True, inline="always")
+def _ray(mode, par, minv, cen, c, r):
+    """Source point and unit direction of the ray through pixel (c, r)."""
+    if mode == 2:
+        sx, sy, sz = cen[0], cen[1], cen[2]
+        dx = minv[0, 0] * c + minv[0, 1] * r + minv[0, 2]
+        dy = minv[1, 0] * c + minv[1, 1] * r + minv[1, 2]
+        dz = minv[2, 0] * c + minv[2, 1] * r + minv[2, 2]
+    else:
+        cc, H, s_row, s_col, sdd, d = par[0], par[1], par[2], par[3], par[4], par[5]
+        z = (H - 1.0 - r) * s_row
+        u = (c - cc) * s_col
+        if mode == 0:
+            sx, sy, sz = 0.0, -d, z
+            dx, dy, dz = u, sdd, 0.0
+        else:
+            sx, sy, sz = -d, 0.0, z
+            dx, dy, dz = sdd, u, 0.0
+    n = np.sqrt(dx * dx + dy * dy + dz * dz)
+    return sx, sy, sz, dx / n, dy / n, dz / n
+
+
+@numba.njit(cache=True, parallel=True)
+def _march(mode, par, minv, cen, r0, r1, c0, c1, vol, W2I, step, out):
+    nx, ny, nz = vol.shape
+    for r in numba.prange(r0, r1):
+        for c in range(c0, c1):
+            sx, sy, sz, dx, dy, dz = _ray(mode, par, minv, cen, float(c), float(r))
+            # to voxel index space
+            px = W2I[0, 0] * sx + W2I[0, 1] * sy + W2I[0, 2] * sz + W2I[0, 3]
+            py = W2I[1, 0] * sx + W2I[1, 1] * sy + W2I[1, 2] * sz + W2I[1, 3]
+            pz = W2I[2, 0] * sx + W2I[2, 1] * sy + W2I[2, 2] * sz + W2I[2, 3]
+            qx = W2I[0, 0] * dx + W2I[0, 1] * dy + W2I[0, 2] * dz
+            qy = W2I[1, 0] * dx + W2I[1, 1] * dy + W2I[1, 2] * dz
+            qz = W2I[2, 0] * dx + W2I[2, 1] * dy + W2I[2, 2] * dz
+            t0, t1 = -1e30, 1e30
+            ok = True
+            for p, q, nn in ((px, qx, nx), (py, qy, ny), (pz, qz, nz)):
+                if abs(q) < 1e-12:
+                    if p < 0.0 or p > nn - 1.0:
+                        ok = False
+                else:
+                    a = (0.0 - p) / q
+                    b = (nn - 1.0 - p) / q
+                    if a > b:
+                        a, b = b, a
+                    t0 = max(t0, a)
+                    t1 = min(t1, b)
+            if not ok or t1 <= t0:
+                continue
+            acc = 0.0
+            t = t0 + 0.5 * step
+            while t < t1:
+                x = px + t * qx
+                y = py + t * qy
+                z = pz + t * qz
+                i = min(max(int(x), 0), nx - 2)
+                j = min(max(int(y), 0), ny - 2)
+                k = min(max(int(z), 0), nz - 2)
+                fx, fy, fz = x - i, y - j, z - k
+                v00 = vol[i, j, k] * (1 - fx) + vol[i + 1, j, k] * fx
+                v10 = vol[i, j + 1, k] * (1 - fx) + vol[i + 1, j + 1, k] * fx
+                v01 = vol[i, j, k + 1] * (1 - fx) + vol[i + 1, j, k + 1] * fx
+                v11 = vol[i, j + 1, k + 1] * (1 - fx) + vol[i + 1, j + 1, k + 1] * fx
+                acc += (v00 * (1 - fy) + v10 * fy) * (1 - fz) + (v01 * (1 - fy) + v11 * fy) * fz
+                t += step
+            out[r, c] += acc * step
+
+
+@numba.njit(cache=True, parallel=True)
+def _solids(mode, par, minv, cen, r0, r1, c0, c1, kinds, S, out, sub):
+    for r in numba.prange(r0, r1):
+        for c in range(c0, c1):
+            acc = 0.0
+            for a in range(sub):
+                for b in range(sub):
+                    cc = c + (a + 0.5) / sub - 0.5
+                    rr = r + (b + 0.5) / sub - 0.5
+                    sx, sy, sz, dx, dy, dz = _ray(mode, par, minv, cen, cc, rr)
+                    for q in range(kinds.shape[0]):
+                        ex, ey, ez = S[q, 0], S[q, 1], S[q, 2]
+                        ax, ay, az = S[q, 3], S[q, 4], S[q, 5]
+                        mu, zlo, zhi = S[q, 6], S[q, 7], S[q, 8]
+                        ox, oy = (sx - ex) / ax, (sy - ey) / ay
+                        ux, uy = dx / ax, dy / ay
+                        if kinds[q] == 0:
+                            oz, uz = (sz - ez) / az, dz / az
+                        else:
+                            oz, uz = 0.0, 0.0
+                        A = ux * ux + uy * uy + uz * uz
+                        if A < 1e-18:
+                            continue
+                        B = ox * ux + oy * uy + oz * uz
+                        C = ox * ox + oy * oy + oz * oz - 1.0
+                        disc = B * B - A * C
+                        if disc <= 0.0:
+                            continue
+                        sq = np.sqrt(disc)
+                        t0 = (-B - sq) / A
+                        t1 = (-B + sq) / A
+                        if kinds[q] == 1:
+                            if abs(dz) < 1e-12:
+                                if sz < zlo or sz >= zhi:     # half-open: slabs tile
+                                    continue
+                            else:
+                                za = (zlo - sz) / dz
+                                zb = (zhi - sz) / dz
+                                if za > zb:
+                                    za, zb = zb, za
+                                t0 = max(t0, za)
+                                t1 = min(t1, zb)
+                        if t1 > t0:
+                            acc += mu * (t1 - t0)
+            out[r, c] += acc / (sub * sub)
+
+
+def _solid_table(solids):
+    kinds = np.array([0 if s.kind == "ellipsoid" else 1 for s in solids], np.int64)
+    S = np.array([[*s.centre, *s.radii, s.mu, *s.z_range] for s in solids], float).reshape(-1, 9)
+    if S[:, 3:6][:, :2].min(initial=1.0) <= 0:
+        raise ValueError("solid radii must be positive")
+    S[kinds == 1, 5] = 1.0
+    return kinds, S
+
+
+def line_integrals(shape) -> np.ndarray:
+    """An empty ``(rows, columns)`` float64 image of line integrals."""
+    return np.zeros(tuple(int(s) for s in shape), np.float64)
+
+
+def _bbox(camera, corners, shape, pad=2):
+    uv = camera.project(corners)
+    if not np.isfinite(uv).all():
+        return None
+    c0 = max(int(np.floor(uv[:, 0].min())) - pad, 0)
+    c1 = min(int(np.ceil(uv[:, 0].max())) + pad + 1, shape[1])
+    r0 = max(int(np.floor(uv[:, 1].min())) - pad, 0)
+    r1 = min(int(np.ceil(uv[:, 1].max())) + pad + 1, shape[0])
+    if c1 <= c0 or r1 <= r0:
+        return None
+    return r0, r1, c0, c1
+
+
+def add_solids(image, camera, solids, *, supersample: int = 1) -> None:
+    """Add the chords of analytic solids to ``image`` (in place).
+
+    Each solid is rendered over the bounding box of its projection only.
+
+    Parameters
+    ----------
+    image : (H, W) float64
+    camera : EOSView or PinholeView
+    solids : sequence of Solid
+    supersample : int
+        Rays per pixel along each axis (for small objects such as steel balls).
+    """
+    if supersample < 1:
+        raise ValueError("supersample must be at least 1")
+    g = ray_geometry(camera)
+    for s in solids:
+        k, S = _solid_table([s])
+        c, rad = np.asarray(s.centre, float), np.asarray(s.radii, float)
+        signs = np.array([[i, j, l] for i in (-1, 1) for j in (-1, 1) for l in (-1, 1)], float)
+        if s.kind == "ellipsoid":
+            corners = c + rad * signs
+        else:
+            z0, z1 = s.z_range
+            corners = np.c_[c[0] + rad[0] * signs[:, 0], c[1] + rad[1] * signs[:, 1],
+                            np.where(signs[:, 2] < 0, z0, z1)]
+        bb = _bbox(camera, corners, image.shape)
+        if bb is not None:
+            _solids(g.mode, g.par, g.minv, g.centre, *bb, k, S, image, supersample)
+
+
+def add_volume(image, camera, mu, affine, world_from_volume, *, step_mm: float = 0.5) -> None:
+    """Add the line integrals through one sub-volume to ``image`` (in place).
+
+    Parameters
+    ----------
+    image : (H, W) float64
+    camera : EOSView or PinholeView
+    mu : (nx, ny, nz) array
+        Attenuation excess, 1/mm.
+    affine : (4, 4)
+        Voxel index -> volume space (CT mm).
+    world_from_volume : (4, 4)
+        Volume space -> world (a rigid map).
+    step_mm : float
+        Marching step along the ray, mm.
+    """
+    if step_mm <= 0:
+        raise ValueError("step_mm must be positive")
+    I2W = np.asarray(world_from_volume, float) @ np.asarray(affine, float)
+    W2I = np.linalg.inv(I2W)
+    n = np.array(mu.shape) - 1
+    corners = np.array([[i, j, k, 1.0] for i in (0, n[0]) for j in (0, n[1]) for k in (0, n[2])]) @ I2W.T
+    bb = _bbox(camera, corners[:, :3], image.shape)
+    if bb is None:
+        return
+    g = ray_geometry(camera)
+    # step in index units along a unit world ray is step_mm (W2I has the scale)
+    _march(g.mode, g.par, g.minv, g.centre, *bb, np.ascontiguousarray(mu, np.float32),
+           W2I, float(step_mm), image)
+
+
+def radiograph(line_integral, spacing_mm, *, rng, blur_mm: float = 0.3,
+               photons: float = 4.0e4, full_scale: float = 12.0) -> np.ndarray:
+    """A 16-bit radiograph from line integrals: blur, quantum noise, bone brighter.
+
+    Parameters
+    ----------
+    line_integral : (H, W) array
+        ``∫ mu dl`` per pixel (dimensionless).
+    spacing_mm : (float, float)
+        ``[s_row, s_col]``, for the blur.
+    rng : numpy.random.Generator
+    blur_mm : float
+        Gaussian detector/focal-spot blur (SD) at the detector, mm.
+    photons : float
+        Unattenuated photons per pixel (sets the noise).
+    full_scale : float
+        Line integral that maps to 65535.
+
+    Returns
+    -------
+    (H, W) uint16
+        ``65535 * p / full_scale`` of the noisy line integral ``p``.
+    """
+    import cv2
+
+    p = np.asarray(line_integral, dtype=np.float32)
+    if blur_mm > 0:
+        p = cv2.GaussianBlur(p, (0, 0), sigmaX=blur_mm / spacing_mm[1], sigmaY=blur_mm / spacing_mm[0])
+    expected = photons * np.exp(-p.astype(np.float64))
+    counts = expected + rng.standard_normal(p.shape) * np.sqrt(expected)
+    counts = np.maximum(counts, 0.5)
+    noisy = -np.log(counts / photons)
+    return np.clip(np.rint(noisy / full_scale * 65535.0), 0, 65535).astype(np.uint16)
