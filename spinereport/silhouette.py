@@ -71,30 +71,66 @@ def outer_segments(uv, faces, edges, edge_faces, *, up: int = 4, margin_px: int 
     sil = silhouette_edges(uv, faces, edges, edge_faces)
     if len(sil) == 0:
         return np.zeros((0, 2, 2))
-    seg = uv[edges[sil]]                                    # (s, 2, 2)
+    e = edges[sil]
+    seg = uv[e]                                             # (s, 2, 2)
+    # The side of each silhouette edge its two faces lie on (they fold over each other
+    # in projection): away from it is "outward".
+    f0 = faces[edge_faces[sil, 0]]
+    third = uv[f0.sum(axis=1) - e[:, 0] - e[:, 1]]
     lo = seg.reshape(-1, 2).min(axis=0)
     q = (seg - lo) * up + margin_px                          # raster coordinates
     size = np.ceil(q.reshape(-1, 2).max(axis=0)).astype(int) + margin_px + 1
     w, h = int(size[0]), int(size[1])
     if w * h > 60_000_000:
         raise ValueError(f"projected model spans {w // up}x{h // up} pixels; is the pose sensible?")
-    canvas = np.zeros((h + 2, w + 2), np.uint8)              # floodFill mask needs +2
-    # Fixed-point line drawing (4 fractional bits) keeps the lines where the segments are.
-    shift = 4
-    qi = np.round(q * (1 << shift)).astype(np.int32)
+    # Lines through the rounded end points; probes are rounded the same way below.
+    qi = np.round(q).astype(np.int32)
     img = np.zeros((h, w), np.uint8)
-    cv2.polylines(img, list(qi), False, 255, 1, cv2.LINE_8, shift)
+    cv2.polylines(img, list(qi), False, 255, 1, cv2.LINE_8)
     # Outside = what the border reaches without crossing a silhouette line.
-    cv2.floodFill(img, canvas, (0, 0), 128, flags=4)
+    cv2.floodFill(img, np.zeros((h + 2, w + 2), np.uint8), (0, 0), 128, flags=4)
     outside = img == 128
     near = cv2.dilate(outside.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-    # An edge is outer when the outside touches it near its middle or its ends.
-    probes = np.stack([q[:, 0], q[:, 1], 0.5 * (q[:, 0] + q[:, 1])], axis=1)   # (s, 3, 2)
-    pc = np.clip(np.round(probes[..., 0]).astype(int), 0, w - 1)
-    pr = np.clip(np.round(probes[..., 1]).astype(int), 0, h - 1)
-    hit = near[pr, pc]
-    keep = hit[:, 2] | (hit[:, 0] & hit[:, 1])
-    return seg[keep]
+    # A long edge can be outer over part of its length only (where another part of the
+    # shadow crosses it), so classify pieces of at most one raster pixel. A piece is outer
+    # when the outside touches its middle, or lies just beyond it on its outward side
+    # (several near-coincident silhouette lines can stack up along flat end plates).
+    pieces, qm, idx = _split(seg, q, max_len=1.0)
+    d = q[:, 1] - q[:, 0]
+    nrm = np.column_stack([-d[:, 1], d[:, 0]])
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+    toward = ((third - lo) * up + margin_px - q[:, 0])
+    nrm *= -np.sign((nrm * toward).sum(axis=1, keepdims=True))
+    nrm = nrm[idx]
+    keep = _lookup(near, qm, w, h)
+    for step in (1.5, 2.5):
+        keep |= _lookup(outside, qm + step * nrm, w, h)
+    return pieces[keep]
+
+
+def _lookup(mask, pts, w, h):
+    c = np.clip(np.round(pts[:, 0]).astype(np.int64), 0, w - 1)
+    r = np.clip(np.round(pts[:, 1]).astype(np.int64), 0, h - 1)
+    return mask[r, c]
+
+
+def _split(seg: np.ndarray, q: np.ndarray, *, max_len: float):
+    """Cut segments into equal pieces no longer than ``max_len`` in raster units.
+
+    Returns the pieces (pixels, ``(p, 2, 2)``), their middles in raster units ``(p, 2)``
+    and the index of the segment each piece comes from ``(p,)``.
+    """
+    L = np.sqrt(((q[:, 1] - q[:, 0]) ** 2).sum(axis=1))
+    n = np.maximum(1, np.ceil(L / max_len).astype(np.int64))
+    idx = np.repeat(np.arange(len(seg)), n)
+    start = np.cumsum(n) - n
+    k = np.arange(len(idx)) - np.repeat(start, n)
+    t0 = (k / n[idx])[:, None]
+    t1 = ((k + 1) / n[idx])[:, None]
+    a, d = seg[idx, 0], seg[idx, 1] - seg[idx, 0]
+    pieces = np.stack([a + t0 * d, a + t1 * d], axis=1)
+    qa, qd = q[idx, 0], q[idx, 1] - q[idx, 0]
+    return pieces, qa + 0.5 * (t0 + t1) * qd, idx
 
 
 def point_segment_distances(points, segments, scale=(1.0, 1.0)) -> np.ndarray:

@@ -145,8 +145,10 @@ def test_render_world_has_the_model():
     import trimesh
 
     s = trimesh.creation.icosphere(subdivisions=3, radius=10)
-    img = render.render_world([(np.asarray(s.vertices), np.asarray(s.faces), (0.8, 0.2, 0.2))],
-                              size=(120, 160))
-    assert img.shape == (160, 120, 3)
-    red = (img[..., 0].astype(int) - img[..., 2]) > 40
-    assert 0.1 < red.mean() < 0.9
+    imgs = render.render_world([(np.asarray(s.vertices), np.asarray(s.faces), (0.8, 0.2, 0.2))],
+                               size=(120, 160), views=("anterior", "right"))
+    assert len(imgs) == 2
+    for img in imgs:
+        assert img.shape == (160, 120, 3)
+        red = (img[..., 0].astype(int) - img[..., 2]) > 40
+        assert 0.1 < red.mean() < 0.9

@@ -1,0 +1,53 @@
+#!/usr/bin/env python
+"""Seconds and D_mean evaluations per vertebra.
+
+usage: python benchmarks/fit_speed.py CASE [CASE ...]
+
+Fits every level of each case on one core (as ``spinereport run`` does) and prints the
+median and maximum seconds and evaluations per level, with the model sizes.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+from spinereport.calibration import build_cameras  # noqa: E402
+from spinereport.case import read_case  # noqa: E402
+from spinereport.pipeline import fit_case  # noqa: E402
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("cases", nargs="+")
+    a = ap.parse_args(argv)
+    secs, evals = [], []
+    for c in a.cases:
+        case = read_case(c)
+        acq = build_cameras(case)
+        t0 = time.perf_counter()
+        res = fit_case(case, acq)
+        wall = time.perf_counter() - t0
+        ok = [r for r in res.levels.values() if r.status == "ok"]
+        faces = [len(case.models[r.level].faces) for r in ok]
+        s = [r.seconds for r in ok]
+        e = [r.evaluations for r in ok]
+        secs += s
+        evals += e
+        print(f"{c}: {len(ok)} levels, {int(np.median(faces))} triangles (median), fit {wall:.1f} s; "
+              f"per level median {np.median(s):.2f} s, max {np.max(s):.2f} s, "
+              f"median {int(np.median(e))} evaluations")
+    print(f"\nall: {len(secs)} levels; median {np.median(secs):.3f} s per vertebra "
+          f"(max {np.max(secs):.3f} s), median {int(np.median(evals))} evaluations, "
+          f"{np.median(np.array(secs) / np.array(evals)) * 1e3:.2f} ms per evaluation")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

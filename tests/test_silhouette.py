@@ -1,0 +1,102 @@
+import numpy as np
+import pytest
+import trimesh
+
+from spinereport.geometry import PinholeView
+from spinereport.models import mesh_edges
+from spinereport.silhouette import d_mean_view, outer_segments, point_segment_distances
+
+# An affine camera: column = X, row = -Z (orthographic along +Y), 1 mm pixels.
+ORTHO = PinholeView(np.array([[1.0, 0, 0, 0], [0, 0, -1.0, 0], [0, 0, 0, 1.0]]))
+
+
+def box(extents, centre=(0, 0, 0)):
+    m = trimesh.creation.box(extents=extents)
+    m.apply_translation(centre)
+    return np.asarray(m.vertices), np.asarray(m.faces)
+
+
+def outline(V, F, cam=ORTHO, up=4):
+    E, EF = mesh_edges(F)
+    return outer_segments(cam.project(V), F, E, EF, up=up)
+
+
+def test_box_outline_is_its_rectangle():
+    V, F = box((20, 10, 30))
+    seg = outline(V, F)
+    pts = seg.reshape(-1, 2)
+    np.testing.assert_allclose(pts.min(0), [-10, -15])
+    np.testing.assert_allclose(pts.max(0), [10, 15])
+    # every outline segment lies on the rectangle's border
+    on_border = (np.isclose(np.abs(pts[:, 0]), 10) | np.isclose(np.abs(pts[:, 1]), 15))
+    assert on_border.all()
+
+
+def test_d_mean_known_answers():
+    V, F = box((20, 10, 30))
+    seg = outline(V, F)
+    # inside: the centre is 10 mm from the nearest (side) edge; outside: 3 mm off a side,
+    # 5 mm off a corner diagonally (3-4-5).
+    pts = np.array([[0.0, 0.0], [13.0, 0.0], [13.0, -19.0]])
+    d = point_segment_distances(pts, seg)
+    np.testing.assert_allclose(d, [10.0, 3.0, 5.0], atol=1e-9)
+    assert d_mean_view(pts, seg, (1.0, 1.0)) == pytest.approx(6.0)
+
+
+def test_spacing_scales_columns_and_rows():
+    V, F = box((20, 10, 30))
+    seg = outline(V, F)
+    # spacing (s_row, s_col) = (2, 0.5): 3 px right of the side is 1.5 mm; 4 px below the
+    # bottom edge is 8 mm.
+    d = point_segment_distances([[13.0, 0.0], [0.0, 19.0]], seg, scale=(0.5, 2.0))
+    np.testing.assert_allclose(d, [1.5, 8.0])
+    assert d_mean_view([[13.0, 0.0], [0.0, 19.0]], seg, (2.0, 0.5)) == pytest.approx(4.75)
+
+
+def test_inner_silhouettes_do_not_count():
+    # a small box in front of a large one: its outline is inside the shadow and must not
+    # be the nearest "contour" of a point beside it.
+    Vb, Fb = box((40, 10, 40))
+    Vs, Fs = box((10, 10, 10), centre=(0, -30, 0))
+    V = np.r_[Vb, Vs]
+    F = np.r_[Fb, Fs + len(Vb)]
+    seg = outline(V, F)
+    pts = seg.reshape(-1, 2)
+    np.testing.assert_allclose(np.abs(pts).max(0), [20, 20])
+    assert (np.isclose(np.abs(pts), 20).any(axis=1)).all()
+    # 6 mm right of the small box's edge: 14 mm from the big box's right side
+    assert point_segment_distances([[11.0, 0.0]], seg)[0] == pytest.approx(9.0)
+
+
+def test_outline_of_a_real_vertebra_matches_a_fine_raster(lumbar_eos_case):
+    import cv2
+
+    case, acq = lumbar_eos_case
+    m = case.models["L3"]
+    E, EF = m.edges
+    uv = acq.cameras["lateral"].project(m.world_vertices(case.truth["L3"]))
+    seg = outer_segments(uv, m.faces, E, EF, up=4)
+    # reference: fill every projected triangle at 8x, take the external contour
+    up = 8
+    lo = np.floor(uv.min(0)) - 2
+    q = np.round((uv - lo) * up).astype(np.int32)
+    w, h = q.max(0) + 3
+    mask = np.zeros((h, w), np.uint8)
+    for tri in q[m.faces]:
+        cv2.fillConvexPoly(mask, tri, 1)
+    cs, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    ref = max(cs, key=len)[:, 0, :].astype(float) / up + lo
+    # every reference contour point is within a fraction of a pixel of the segments, and
+    # every segment end within a fraction of a pixel of the reference contour
+    d1 = point_segment_distances(ref, seg)
+    from scipy.spatial import cKDTree
+
+    d2, _ = cKDTree(ref).query(seg.reshape(-1, 2))
+    # (the reference contour itself sits 1/8 px inside the true outline)
+    assert np.percentile(d1, 99) < 0.2 and d1.max() < 0.4
+    # kept pieces may include stacked inner lines up to 2.5 raster px (0.625 px) inside
+    assert np.median(d2) < 0.12 and d2.max() < 0.625 + 0.15
+
+
+def test_empty_outline_gives_infinite_distance():
+    assert np.isinf(point_segment_distances([[0.0, 0.0]], np.zeros((0, 2, 2)))).all()
