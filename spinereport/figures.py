@@ -49,7 +49,7 @@ def _figure(width_in, height_in):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(width_in, height_in), layout="constrained")
+    fig = Figure(figsize=(width_in, height_in), layout="tight")
     FigureCanvasAgg(fig)
     return fig
 
@@ -163,20 +163,23 @@ def alignment_figure(levels, centres, rotations, out_path, *, truth_centres=None
     fig = _figure(9.0, 6.0)
     axs = fig.subplots(1, 3, gridspec_kw={"width_ratios": [1, 1, 1.1]})
 
+    from matplotlib.collections import LineCollection
+
+    def ticks(Cs, Rs, h_axis, tick_axis):
+        d = Rs[:, :, tick_axis] * tick_mm / 2                 # (n, 3) half ticks
+        a = np.c_[Cs[:, h_axis] - d[:, h_axis], Cs[:, 2] - d[:, 2]]
+        b = np.c_[Cs[:, h_axis] + d[:, h_axis], Cs[:, 2] + d[:, 2]]
+        return np.stack([a, b], axis=1)
+
     def panel(ax, h_axis, tick_axis, title, xlabel):
         if truth_centres is not None and len(truth_centres):
-            Ct = np.asarray(truth_centres, float)
-            Rt = np.asarray(truth_rotations, float)
+            Ct = np.asarray(truth_centres, float).reshape(-1, 3)
+            Rt = np.asarray(truth_rotations, float).reshape(-1, 3, 3)
             ax.plot(Ct[:, h_axis], Ct[:, 2], "--", color="0.55", lw=1, label="truth")
-            for c, r in zip(Ct, Rt):
-                d = r[:, tick_axis] * tick_mm / 2
-                ax.plot([c[h_axis] - d[h_axis], c[h_axis] + d[h_axis]],
-                        [c[2] - d[2], c[2] + d[2]], "-", color="0.6", lw=1)
+            ax.add_collection(LineCollection(ticks(Ct, Rt, h_axis, tick_axis), colors="0.6", lw=1))
         ax.plot(C[:, h_axis], C[:, 2], "o-", color="C0", ms=4, lw=1.5, label="fitted")
-        for lv, c, r in zip(levels, C, R):
-            d = r[:, tick_axis] * tick_mm / 2
-            ax.plot([c[h_axis] - d[h_axis], c[h_axis] + d[h_axis]],
-                    [c[2] - d[2], c[2] + d[2]], "-", color="C3", lw=2)
+        ax.add_collection(LineCollection(ticks(C, R, h_axis, tick_axis), colors="C3", lw=2))
+        for lv, c in zip(levels, C):
             ax.annotate(lv, (c[h_axis], c[2]), xytext=(6, 3), textcoords="offset points",
                         fontsize=7)
         ax.set_aspect("equal", adjustable="datalim")
@@ -288,7 +291,7 @@ def spine_3d_figure(meshes, out_path, *, size=(420, 760), quality: int = 90) -> 
     meshes : sequence of (vertices (n, 3) world mm, faces (m, 3), colour (3,))
     size : (width, height) of each of the two views, pixels
     """
-    views = [render.render_world(meshes, size=size, view=v) for v in ("anterior", "right")]
+    views = render.render_world(meshes, size=size, views=("anterior", "right"))
     gap = np.full((size[1], 8, 3), 255, np.uint8)
     img = np.concatenate([views[0], gap, views[1]], axis=1)
     for text, x in (("anterior", 8), ("right", size[0] + 16)):

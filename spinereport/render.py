@@ -169,16 +169,22 @@ def grey_view(image, roi: ROI, size, *, window: tuple[float, float]) -> np.ndarr
     """
     w, h = size
     sx, sy = roi.width / w, roi.height / h
-    # output pixel centre j -> image column c0 + (j + 0.5) * sx
-    M = np.array([[sx, 0.0, roi.c0 + 0.5 * sx], [0.0, sy, roi.r0 + 0.5 * sy]])
-    img = np.asarray(image, dtype=np.float32)
+    img = np.asarray(image)
+    # Only the part of the image under the ROI (and a margin) is resampled.
+    H, W = img.shape
+    c_lo = int(np.clip(np.floor(roi.c0) - 4, 0, W - 1))
+    c_hi = int(np.clip(np.ceil(roi.c1) + 5, c_lo + 1, W))
+    r_lo = int(np.clip(np.floor(roi.r0) - 4, 0, H - 1))
+    r_hi = int(np.clip(np.ceil(roi.r1) + 5, r_lo + 1, H))
+    img = img[r_lo:r_hi, c_lo:c_hi].astype(np.float32)
+    # output pixel centre j -> sub-image column c0 - c_lo + (j + 0.5) * sx
+    M = np.array([[sx, 0.0, roi.c0 - c_lo + 0.5 * sx], [0.0, sy, roi.r0 - r_lo + 0.5 * sy]])
     if sx > 1.5 or sy > 1.5:
         # Downscaling: box-average by whole factors first so that the warp does not alias.
-        # Small pixel k averages image pixels k f .. k f + f - 1: its centre is at
-        # image coordinate k f + (f - 1) / 2.
+        # Small pixel k averages pixels k f .. k f + f - 1: its centre is at k f + (f - 1) / 2.
         fx, fy = max(1, int(sx)), max(1, int(sy))
-        H, W = (img.shape[0] // fy) * fy, (img.shape[1] // fx) * fx
-        img = img[:H, :W].reshape(H // fy, fy, W // fx, fx).mean(axis=(1, 3))
+        hh, ww = max(1, img.shape[0] // fy), max(1, img.shape[1] // fx)
+        img = cv2.resize(img[:hh * fy, :ww * fx], (ww, hh), interpolation=cv2.INTER_AREA)
         A = np.array([[1.0 / fx, 0.0, -(fx - 1) / (2.0 * fx)],
                       [0.0, 1.0 / fy, -(fy - 1) / (2.0 * fy)]])
         M = A @ np.vstack([M, [0, 0, 1]])
@@ -401,29 +407,30 @@ def draw_crosses(img, points, roi: ROI, *, colour=(1.0, 0.2, 0.2), arm: float = 
 
 # ---------------------------------------------------------------- 3D view
 
-def render_world(meshes, *, size=(640, 800), view: str = "anterior", fov_deg: float = 25.0,
-                 background=(1.0, 1.0, 1.0)) -> np.ndarray:
-    """A perspective picture of world-frame meshes (RAS-like world axes, +Z up).
+def render_world(meshes, *, size=(640, 800), views=("anterior",), fov_deg: float = 25.0,
+                 background=(1.0, 1.0, 1.0)) -> list:
+    """Perspective pictures of world-frame meshes (RAS-like world axes, +Z up).
 
     Parameters
     ----------
     meshes : sequence of (vertices (n, 3) mm, faces (m, 3), colour (3,) 0..1)
-    size : (width, height) pixels
-    view : {"anterior", "right", "oblique"}
+    size : (width, height) pixels of each picture
+    views : sequence of {"anterior", "right", "oblique"}
         Where the eye is: in front (+Y), to the patient's right (+X), or in between.
     fov_deg : float
         Vertical field of view.
 
     Returns
     -------
-    (height, width, 3) uint8
+    list of (height, width, 3) uint8, one per view
     """
     import pyrender
 
     dirs = {"anterior": np.array([0.0, 1.0, 0.0]), "right": np.array([1.0, 0.0, 0.0]),
             "oblique": np.array([0.7071, 0.7071, 0.0])}
-    if view not in dirs:
-        raise ValueError(f"view must be one of {sorted(dirs)}, got {view!r}")
+    for view in views:
+        if view not in dirs:
+            raise ValueError(f"view must be one of {sorted(dirs)}, got {view!r}")
     if not meshes:
         raise ValueError("no meshes to render")
     scene = pyrender.Scene(ambient_light=[0.3, 0.3, 0.3], bg_color=[*background, 1.0])
@@ -435,26 +442,30 @@ def render_world(meshes, *, size=(640, 800), view: str = "anterior", fov_deg: fl
     allv = np.concatenate(allv)
     lo, hi = allv.min(axis=0), allv.max(axis=0)
     centre = (lo + hi) / 2
-    w, h = int(size[0]), int(size[1])
-    d = dirs[view]
-    up = np.array([0.0, 0.0, 1.0])
-    right = np.cross(up, d)          # camera +x
-    # distance so the extent fits vertically and horizontally
-    ext_v = (hi - lo)[2] / 2
-    ext_h = np.abs(right * (hi - lo)).sum() / 2
-    t = np.tan(np.radians(fov_deg) / 2)
     radius = np.linalg.norm(hi - lo) / 2
-    dist = max(ext_v / t, ext_h / (t * w / h)) * 1.1 + radius
-    pose = np.eye(4)
-    pose[:3, 0], pose[:3, 1], pose[:3, 2] = right, up, d
-    pose[:3, 3] = centre + d * dist
-    cam = pyrender.PerspectiveCamera(yfov=np.radians(fov_deg), aspectRatio=w / h,
-                                     znear=max(1.0, dist - 2 * radius), zfar=dist + 2 * radius)
-    scene.add(cam, pose=pose)
-    scene.add(pyrender.DirectionalLight(intensity=3.0), pose=pose)
+    w, h = int(size[0]), int(size[1])
+    t = np.tan(np.radians(fov_deg) / 2)
+    cam = pyrender.PerspectiveCamera(yfov=np.radians(fov_deg), aspectRatio=w / h)
+    cam_node = scene.add(cam, pose=np.eye(4))
+    light_node = scene.add(pyrender.DirectionalLight(intensity=3.0), pose=np.eye(4))
     r = pyrender.OffscreenRenderer(w, h)
+    out = []
     try:
-        colour, _ = r.render(scene)
+        for view in views:
+            d = dirs[view]
+            up = np.array([0.0, 0.0, 1.0])
+            right = np.cross(up, d)          # camera +x
+            ext_v = (hi - lo)[2] / 2
+            ext_h = np.abs(right * (hi - lo)).sum() / 2
+            dist = max(ext_v / t, ext_h / (t * w / h)) * 1.1 + radius
+            pose = np.eye(4)
+            pose[:3, 0], pose[:3, 1], pose[:3, 2] = right, up, d
+            pose[:3, 3] = centre + d * dist
+            cam.znear, cam.zfar = max(1.0, dist - 2 * radius), dist + 2 * radius
+            scene.set_pose(cam_node, pose)
+            scene.set_pose(light_node, pose)
+            colour, _ = r.render(scene)
+            out.append(np.ascontiguousarray(colour[..., :3], dtype=np.uint8))
     finally:
         r.delete()
-    return np.ascontiguousarray(colour[..., :3], dtype=np.uint8)
+    return out

@@ -344,7 +344,7 @@ def write_pdf(html_path, pdf_path) -> Path:
     html_path, pdf_path = Path(html_path), Path(pdf_path)
     doc = weasyprint.HTML(filename=str(html_path), base_url=str(html_path.parent) + os.sep)
     tmp = pdf_path.with_name(f".{pdf_path.name}.tmp")
-    doc.write_pdf(str(tmp), jpeg_quality=85)
+    doc.write_pdf(str(tmp))     # JPEGs are embedded as they are
     os.replace(tmp, pdf_path)
     return pdf_path
 
