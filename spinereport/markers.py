@@ -345,6 +345,8 @@ class _Identification:
     marker_idx: np.ndarray
     xy: np.ndarray
     result: DLTResult | None
+    ok: bool = False      # passes every acceptance test
+    summary: str = ""     # for messages
 
     @property
     def n(self) -> int:
@@ -390,38 +392,87 @@ def _refine_dlt(X, blobs, marker_idx, blob_idx, *, gate_px, max_rms_px, inside):
     return _Identification(marker_idx, blobs[blob_idx], res)
 
 
-def _vote(X, blobs, tree, hyp, *, spacing_mm, dist0, mags, bin_px, gate, inside):
+def _vote(X, blobs, tree, hyp, *, spacing_mm, dist0, mags, bin_px, gate, inside,
+          dist_factors=(1.0, 0.7, 0.5, 1.4, 2.0), rolls_deg=(0.0, -3.0, 3.0, -6.0, 6.0)):
     """Starting cameras for one hypothesis, by voting for the image offset.
 
-    For each source distance, roll and magnification, every blob/marker pair votes for
-    the image offset that would put that marker on that blob; the offsets most voted
-    for are scored by how many projected markers then have a blob within ``gate``.
+    For each source distance (``dist_factors`` × ``dist0``), roll about the beam and
+    magnification, every blob/marker pair votes for the image offset that would put
+    that marker on that blob; the two offsets most voted for at each magnification are
+    scored by how many projected markers then have a blob within ``gate``.
     Returns a list of ``(score, theta)``.
     """
     beam = hyp.R0[2]
     centre = X.mean(axis=0)
+    nm, nb = len(X), len(blobs)
+    big = np.int64(1 << 20)
     out = []
-    for dist in (dist0, 0.65 * dist0, 1.5 * dist0):
+    for factor in dist_factors:
+        dist = factor * dist0
         source = centre - (centre @ beam) * beam - dist * beam
-        for roll_deg in (-2.0, 0.0, 2.0):
+        for roll_deg in rolls_deg:
             omega = np.array([0.0, 0.0, np.deg2rad(roll_deg)])
             u = _project(np.r_[omega, source, 1.0, 0.0, 0.0], hyp, spacing_mm, X)  # px per mm of SDD
             if not np.isfinite(u).all():
                 continue
-            for mag in mags:
-                f = mag * dist
-                t = (blobs[:, None, :] - f * u[None, :, :]).reshape(-1, 2)
-                key = np.floor(t / bin_px).astype(np.int64)
-                _, inv, counts = np.unique(key[:, 0] * 1_000_003 + key[:, 1],
-                                           return_inverse=True, return_counts=True)
-                for b in np.argsort(-counts)[:2]:
-                    if counts[b] < 4:
-                        continue
-                    t_hat = t[inv.ravel() == b].mean(axis=0)
-                    pred = f * u + t_hat
-                    dd, _ = tree.query(pred[inside(pred)], distance_upper_bound=gate)
-                    out.append((int(np.isfinite(dd).sum()), np.r_[omega, source, f, t_hat]))
+            f = mags * dist                                               # (k,)
+            t = blobs[None, :, None, :] - f[:, None, None, None] * u[None, None, :, :]
+            t = t.reshape(len(f), nb * nm, 2)
+            key = np.floor(t / bin_px).astype(np.int64) + big // 2
+            lin = (np.arange(len(f), dtype=np.int64)[:, None] * big + key[..., 0]) * big + key[..., 1]
+            lin = lin.ravel()
+            srt = np.sort(lin)
+            starts = np.r_[0, np.nonzero(srt[1:] != srt[:-1])[0] + 1]
+            vals = srt[starts]
+            counts = np.diff(np.r_[starts, len(srt)])
+            mag_of = vals // (big * big)
+            order = np.lexsort((-counts, mag_of))        # by magnification, most votes first
+            first = np.r_[True, mag_of[order][1:] != mag_of[order][:-1]]
+            second = np.r_[False, first[:-1]] & ~first
+            pick = order[(first | second) & (counts[order] >= 4)]
+            if len(pick) == 0:
+                continue
+            # the mean offset of the votes in each chosen bin
+            member = np.isin(lin, vals[pick])
+            which = np.searchsorted(vals[pick], lin[member], sorter=np.argsort(vals[pick]))
+            which = np.argsort(vals[pick])[which]
+            flat_t = t.reshape(-1, 2)[member]
+            sx = np.bincount(which, weights=flat_t[:, 0], minlength=len(pick))
+            sy = np.bincount(which, weights=flat_t[:, 1], minlength=len(pick))
+            t_hat = np.c_[sx, sy] / counts[pick, None]
+            f_pick = f[mag_of[pick]]
+            pred = f_pick[:, None, None] * u[None] + t_hat[:, None, :]  # (p, nm, 2)
+            flat = pred.reshape(-1, 2)
+            dd, _ = tree.query(flat, distance_upper_bound=gate)
+            hit = (np.isfinite(dd) & inside(flat)).reshape(len(pick), nm).sum(axis=1)
+            for k in range(len(pick)):
+                out.append((int(hit[k]), np.r_[omega, source, f_pick[k], t_hat[k]]))
     return out
+
+
+def _off_plane(X, *, tol_mm: float) -> int:
+    """How many of the points ``X`` (n, 3) lie off the plane that holds most of them.
+
+    The plane is searched among those through three of the points (all triples up to
+    about 3000, otherwise a fixed pseudo-random sample), so the count is the same for
+    the same points.
+    """
+    n = len(X)
+    if n < 4:
+        return 0
+    idx = np.array(np.triu_indices(n, 1)).T
+    triples = np.array([(i, j, k) for i, j in idx for k in range(j + 1, n)]) if n <= 28 else \
+        np.sort(np.random.default_rng(0).integers(0, n, (3000, 3)), axis=1)
+    a, b, c = X[triples[:, 0]], X[triples[:, 1]], X[triples[:, 2]]
+    normal = np.cross(b - a, c - a)
+    norm = np.linalg.norm(normal, axis=1)
+    ok = norm > 1e-6 * (np.linalg.norm(b - a, axis=1) * np.linalg.norm(c - a, axis=1) + 1e-12)
+    if not ok.any():
+        return 0
+    normal = normal[ok] / norm[ok, None]
+    dist = np.abs(np.einsum("pk,pnk->pn", normal, X[None] - a[ok][:, None]))
+    on = (dist <= tol_mm).sum(axis=1)
+    return int(n - on.max())
 
 
 def _identify(X, blobs, shape, *, spacing_mm, view, sdd, table_to_det, max_rms_px,
@@ -440,10 +491,23 @@ def _identify(X, blobs, shape, *, spacing_mm, view, sdd, table_to_det, max_rms_p
     def inside(p):
         return (p[:, 0] > -0.5) & (p[:, 0] < w - 0.5) & (p[:, 1] > -0.5) & (p[:, 1] < h - 0.5)
 
+    extent = float(np.ptp(X, axis=0).max())
+    plane_tol = max(1.0, 0.01 * extent)
+
+    def acceptable(ident):
+        # Sub-pixel RMS alone is not enough: the markers must also reach beyond one plane
+        # (4 or more off it) and cover half of those the camera puts in the image.
+        n_vis = int(inside(ident.result.camera.project(X)).sum())
+        off = _off_plane(X[ident.marker_idx], tol_mm=plane_tol)
+        ident.summary = (f"{ident.n} markers ({off} off the plane of the others; "
+                         f"{n_vis} would be in the image) with a DLT reprojection RMS of "
+                         f"{ident.rms:.2f} px")
+        return (ident.rms < max_rms_px and ident.n >= min_markers and ident.n >= 0.5 * n_vis
+                and off >= 4)
+
     def quality(ident):
         proper = np.linalg.det(ident.result.camera.P[:, :3]) > 0
-        ok = ident.rms < max_rms_px and ident.n >= min_markers
-        return (ok, ident.n + (0.5 if proper else 0.0), -ident.rms)
+        return (ident.ok, ident.n + (0.5 if proper else 0.0), -ident.rms)
 
     dist0 = max(sdd - table_to_det, 0.3 * sdd)
     mags = np.geomspace(1.0, 2.2, 41)
@@ -460,7 +524,7 @@ def _identify(X, blobs, shape, *, spacing_mm, view, sdd, table_to_det, max_rms_p
         for score, theta0 in cands:
             if len(tried) >= refine_per_hypothesis or score < min_markers:
                 break
-            if best is not None and quality(best)[0] and score < 0.7 * best.n:
+            if best is not None and best.ok and score < 0.7 * best.n:
                 break
             if any(np.abs(theta0[7:] - t0[7:]).max() < gate0 and abs(theta0[6] / t0[6] - 1) < 0.05
                    for t0 in tried):
@@ -485,10 +549,11 @@ def _identify(X, blobs, shape, *, spacing_mm, view, sdd, table_to_det, max_rms_p
                                 max_rms_px=max_rms_px, inside=inside)
             if ident.result is None:
                 continue
+            ident.ok = acceptable(ident)
             if best is None or quality(ident) > quality(best):
                 best = ident
             n_vis = int(inside(best.result.camera.project(X)).sum())
-            if (best.rms < 0.5 * max_rms_px and best.n >= max(0.9 * n_vis, min_markers)
+            if (best.ok and best.rms < 0.5 * max_rms_px and best.n >= 0.9 * n_vis
                     and np.linalg.det(best.result.camera.P[:, :3]) > 0):
                 return best
     return best
@@ -546,7 +611,7 @@ def _recover_missed(img, X, ident: _Identification, blobs: Blob, *, max_rms_px, 
             return ident
     if res.rms_px >= max_rms_px:
         return ident
-    return _Identification(mi, xy, res)
+    return _Identification(mi, xy, res, ident.ok, ident.summary)
 
 
 def find_markers(image, markers, *, spacing_mm, view, hints=None,
@@ -645,11 +710,12 @@ def find_markers(image, markers, *, spacing_mm, view, hints=None,
                           "detections in calibration.json")
     best = _identify(X, blobs.xy, img.shape, spacing_mm=spacing, view=view, sdd=sdd,
                      table_to_det=t2d, max_rms_px=max_rms_px, min_markers=min_markers)
-    if best is None or best.rms >= max_rms_px or best.n < min_markers:
-        what = ("no candidate camera matched 6 or more of them"
+    if best is None or not best.ok:
+        what = (f"no candidate camera matched {min_markers} or more of them"
                 if best is None else
-                f"the best identification matched {best.n} markers (need {min_markers}) with a "
-                f"DLT reprojection RMS of {best.rms:.2f} px (limit {max_rms_px:.2f} px)")
+                f"the best identification matched {best.summary}; it needs at least "
+                f"{min_markers} markers, 4 of them off the plane of the others, half of those in "
+                f"the image, and an RMS below {max_rms_px:.2f} px")
         raise MarkerError(f"{nb} ball-like blobs found in the {view} radiograph for {len(ids)} "
                           f"markers, but {what}. Check that calibration.json's markers belong "
                           "to this acquisition, the pixel spacing and the hints "
