@@ -2,29 +2,37 @@
 
 ``CASE_FORMAT.md`` ("Conventional system with rotating table"): where calibration.json
 has no detections for a view, the program finds the steel balls of the marker panels in
-that radiograph itself. :func:`find_markers` does so in two stages.
+that radiograph itself. :func:`find_markers` does so in three stages.
 
-Detection
-    The background is removed with a white top-hat (a grey opening by a disk larger than
-    a ball), the result is smoothed at the scale of a ball and its local maxima above a
-    robust noise threshold are the candidate blobs. Each candidate gets a sub-pixel
-    centroid: the intensity-weighted centroid of the raw image over a disk, after a
-    plane fitted to a ring around the ball is subtracted, re-centred until it settles,
-    pixels nearer another candidate left out. Candidates that are not round, or whose
-    size is far from the median, are dropped.
+Detection (:func:`detect_blobs`)
+    Peaks of a difference of Gaussians at a few scales (0.35-1.4 mm) are candidates;
+    a candidate is kept when a Gaussian blob plus a plane fitted to its patch stands out
+    of the fit residual (``min_snr``), at the scale where most do. Each gets a sub-pixel
+    centroid: the intensity-weighted centroid of the raw image over a soft-edged disk,
+    after a plane fitted (with outlier rejection) to a ring around it is subtracted,
+    re-centred until it settles, pixels nearer another candidate left out. The disk's
+    size comes from the balls' measured second moments. Blobs that are not round, or
+    far from the median size, are dropped.
 
 Identification
-    Which blob is which ball, against the 3D layout of ``markers``. Candidate cameras are
-    built from the nominal geometry (source ``SDD - table_axis_to_detector_mm`` before
-    the table axis, beam along world +Y in the frontal view and -X in the lateral view,
-    column along +X resp. +Y, rows down), for both beam senses, both image senses
-    (mirrored or not) and several source distances; for each, the magnification, a
-    small in-plane rotation and the image offset are found by voting over all
-    blob/marker pairs. The best few are refined by alternating a gated one-to-one
-    assignment (Hungarian) and a least-squares fit of a 9-parameter pinhole (pose,
-    focal length, principal point), then by the same alternation with the DLT of
-    :func:`spinereport.geometry.dlt`. The identification with the most markers and a
-    DLT reprojection RMS below ``max_rms_px`` wins.
+    Which blob is which ball, against the 3D layout of ``markers``. Starting cameras
+    come from the nominal geometry: the source ``SDD - table_axis_to_detector_mm``
+    before the table axis (× 0.5-2, since the hints may be wrong), the beam along world
+    +Y in the frontal view and -X in the lateral view (the table turned 90°), columns
+    along +X resp. +Y, rows down; also the opposite beam sense and a mirrored image.
+    For each, with rolls up to ±6°, the magnification (1-2.2) and image offset are
+    found by voting over all blob/marker pairs. The best starts are refined by
+    alternating a gated one-to-one assignment (Hungarian) with a least-squares fit of
+    a 9-parameter pinhole (pose, source-detector distance, principal point), then by
+    the same alternation with the DLT of :func:`spinereport.geometry.dlt`, dropping
+    outliers. An identification is accepted when its DLT reprojection RMS is below
+    ``max_rms_px``, it has at least ``min_markers`` markers, 4 or more of them off the
+    plane of the rest, and at least half the markers its camera puts in the image.
+
+Second look
+    Markers the accepted camera puts in the image but no blob matched (a ball on
+    dense bone can be too faint to detect) are measured at their predicted place and
+    kept where the centroid agrees with the prediction.
 
 Pixel coordinates are ``[column, row]``, 0-based, pixel centres at integers, row 0 the
 top row of the image as stored; world coordinates are millimetres in the table frame.
@@ -38,7 +46,7 @@ import numpy as np
 from scipy.optimize import least_squares, linear_sum_assignment
 from scipy.spatial import cKDTree
 
-from .geometry import DLTResult, PinholeView, dlt
+from .geometry import DLTResult, dlt
 
 __all__ = ["MarkerError", "Blob", "detect_blobs", "find_markers"]
 
@@ -72,10 +80,6 @@ class Blob:
 
 
 # ---------------------------------------------------------------- detection
-
-def _disk(radius: int) -> np.ndarray:
-    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
-
 
 def _robust_sigma(x: np.ndarray) -> float:
     med = np.median(x)
@@ -186,8 +190,8 @@ def detect_blobs(image, *, spacing_mm, ball_sigma_mm=None, min_snr: float = 5.0,
         ``[s_row, s_col]``, mm per pixel at the detector.
     ball_sigma_mm : float, optional
         Gaussian scale of a ball's image at the detector, mm (about a third of its
-        diameter). Default: chosen among 0.35-1.6 mm as the scale at which most
-        round blobs stand out.
+        diameter). Default: chosen among 0.35-1.4 mm as the scale at which most
+        blobs stand out.
     min_snr : float
         A candidate's fitted blob amplitude must exceed this many times the SD of the
         fit residual in its patch.
@@ -708,10 +712,12 @@ def find_markers(image, markers, *, spacing_mm, view, hints=None,
                           f"radiograph; identification needs at least {min_markers} non-coplanar "
                           f"markers. Check the image and the pixel spacing, or give the {view} "
                           "detections in calibration.json")
-    best = _identify(X, blobs.xy, img.shape, spacing_mm=spacing, view=view, sdd=sdd,
+    # The most salient blobs are enough to identify the balls (and keep the vote small).
+    n_use = max(150, int(1.5 * len(ids)))
+    best = _identify(X, blobs.xy[:n_use], img.shape, spacing_mm=spacing, view=view, sdd=sdd,
                      table_to_det=t2d, max_rms_px=max_rms_px, min_markers=min_markers)
     if best is None or not best.ok:
-        what = (f"no candidate camera matched {min_markers} or more of them"
+        what = (f"no candidate camera matched {min_markers} or more of them in more than one plane"
                 if best is None else
                 f"the best identification matched {best.summary}; it needs at least "
                 f"{min_markers} markers, 4 of them off the plane of the others, half of those in "

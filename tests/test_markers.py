@@ -242,6 +242,16 @@ def test_unrelated_blobs_are_not_identified():
     assert ("best identification matched" in msg and "RMS" in msg) or "no candidate camera" in msg
 
 
+def test_one_panel_is_not_enough():
+    """18 balls in one plane fit a DLT of any camera: refused, not a bad calibration."""
+    rng = np.random.default_rng(15)
+    markers = panel_layout(rng)
+    cam, _, _ = random_camera("frontal", rng)
+    img = background(rng) + render_balls(cam, np.array([v for k, v in markers.items() if k.startswith("A")]))
+    with pytest.raises(MarkerError, match=r"1[89] ball-like blobs found.*more than one plane|off the plane"):
+        find_markers(img, markers, spacing_mm=SPACING, view="frontal")
+
+
 @pytest.mark.parametrize("kwargs,match", [
     ({"view": "oblique"}, "view must be"),
     ({"spacing_mm": (0.5, -1.0)}, "spacing_mm"),
