@@ -109,10 +109,13 @@ class ROI:
     def height(self) -> float:
         return self.r1 - self.r0
 
-    def size_for(self, max_side: int) -> tuple[int, int]:
-        """Output ``(width, height)`` in pixels with the longer side ``max_side``."""
-        s = max_side / max(self.width, self.height)
-        return max(1, int(round(self.width * s))), max(1, int(round(self.height * s)))
+    def size_for(self, max_side: int, *, spacing_mm=(1.0, 1.0)) -> tuple[int, int]:
+        """Output ``(width, height)`` in pixels with the longer side ``max_side``, and
+        square output pixels at the detector for image pixels of ``spacing_mm``
+        ``(s_row, s_col)``."""
+        w, h = self.width * spacing_mm[1], self.height * spacing_mm[0]
+        s = max_side / max(w, h)
+        return max(1, int(round(w * s))), max(1, int(round(h * s)))
 
     def to_output(self, points, size) -> np.ndarray:
         """Image pixels ``(..., 2)`` → output raster coordinates (centres at integers)."""
@@ -250,6 +253,23 @@ def _gl_mesh(vertices, faces, colour):
     return pyrender.Mesh.from_trimesh(tm, material=_material(colour), smooth=True)
 
 
+def _pixel_camera(*, znear, zfar):
+    """An orthographic camera whose ``xmag`` and ``ymag`` are both kept.
+
+    pyrender's :class:`~pyrender.OrthographicCamera` replaces ``xmag`` by
+    ``ymag * width / height`` of the viewport, which is wrong whenever the output pixels
+    are not square in image pixels (non-square detector pixels, or any ROI whose aspect
+    differs from the output's).
+    """
+    import pyrender
+
+    class PixelCamera(pyrender.OrthographicCamera):
+        def get_projection_matrix(self, width=None, height=None):
+            return super().get_projection_matrix()
+
+    return PixelCamera(xmag=1.0, ymag=1.0, znear=znear, zfar=zfar)
+
+
 class PixelRenderer:
     """Renders :class:`PixelMesh` objects of one view, for any region of that view.
 
@@ -275,8 +295,7 @@ class PixelRenderer:
             self._nodes.append(self._scene.add(_gl_mesh(V, m.faces, m.colour), name=m.name))
             zs += [V[:, 2].min(), V[:, 2].max()]
         self._zmin, self._zmax = float(min(zs)), float(max(zs))
-        self._cam = pyrender.OrthographicCamera(xmag=1.0, ymag=1.0, znear=1.0,
-                                                zfar=self._zmax - self._zmin + 2.0)
+        self._cam = _pixel_camera(znear=1.0, zfar=self._zmax - self._zmin + 2.0)
         self._cam_node = self._scene.add(self._cam, pose=np.eye(4))
         light = pyrender.DirectionalLight(color=[1.0, 1.0, 1.0], intensity=2.6)
         self._light_node = self._scene.add(light, pose=np.eye(4))

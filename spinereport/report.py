@@ -175,7 +175,7 @@ def make_figures(case, acquisition, result, out_dir, *, options: ReportOptions =
         with render.PixelRenderer(pixel_meshes, depth_scale=depth_scale) as pr:
             roi = render.ROI.whole(image.shape)
             path = figures.overlay_figure(
-                image, pr, roi, roi.size_for(options.full_view_px), marks,
+                image, pr, roi, roi.size_for(options.full_view_px, spacing_mm=case.spacing_mm), marks,
                 fig_dir / f"{view}-full.jpg", window=window, quality=options.jpeg_quality,
                 label_scale=0.55)
             fs.full[view] = rel(path)
@@ -186,7 +186,9 @@ def make_figures(case, acquisition, result, out_dir, *, options: ReportOptions =
                 pts = [p for p in (uv_full.get(lv), marks.contours.get(lv)) if p is not None and len(p)]
                 if not pts:
                     continue
-                roi = render.ROI.around(np.concatenate(pts), pad=0.12, aspect=1.0)
+                # square at the detector (pixels may not be square)
+                roi = render.ROI.around(np.concatenate(pts), pad=0.12,
+                                        aspect=case.spacing_mm[0] / case.spacing_mm[1])
                 crop_rois.setdefault(lv, {})[view] = roi
                 path = figures.overlay_figure(
                     image, pr, roi, (options.crop_px, options.crop_px), crop_marks,

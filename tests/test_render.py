@@ -38,16 +38,20 @@ def _mask_agreement(a, b):
     return max(da[b].max(), db[a].max()), (a ^ b).sum() / (a | b).sum()
 
 
-@pytest.mark.parametrize("which", ["eos", "conventional"])
-@pytest.mark.parametrize("view", ["frontal", "lateral"])
-def test_rendered_mask_is_the_union_of_projected_triangles(which, view, lumbar_eos_case, lumbar_conv_case):
+@pytest.mark.parametrize("which,view,stretch", [("eos", "frontal", False), ("eos", "lateral", False),
+                                                ("conventional", "frontal", False),
+                                                ("conventional", "lateral", False),
+                                                ("eos", "lateral", True), ("conventional", "frontal", True)])
+def test_rendered_mask_is_the_union_of_projected_triangles(which, view, stretch, lumbar_eos_case,
+                                                           lumbar_conv_case):
     case, acq = lumbar_eos_case if which == "eos" else lumbar_conv_case
     cam = acq.cameras[view]
     model = case.models["L3"]
     Vw = model.world_vertices(case.truth["L3"])
     pm = render.project_mesh(Vw, model.faces, cam, colour=(0.9, 0.7, 0.2))
     roi = render.ROI.around(pm.uv, pad=0.1)
-    size = roi.size_for(300)
+    # stretched: output pixels not square in image pixels (as with non-square spacing)
+    size = (300, 300) if stretch else roi.size_for(300)
     with render.PixelRenderer([pm], depth_scale=1 / case.spacing_mm[1]) as pr:
         rgb, mask = pr.render(roi, size)
     ref = _triangles_raster(pm.uv, model.faces, roi, size)
@@ -135,6 +139,7 @@ def test_roi_geometry():
     assert roi.width == pytest.approx(roi.height) == pytest.approx(40)
     whole = render.ROI.whole((100, 200))
     assert whole.size_for(100) == (100, 50)
+    assert whole.size_for(100, spacing_mm=(0.4, 0.2)) == (100, 100)
     # pixel centre (0, 0) maps to output centre (0, 0) when the scale is 1
     np.testing.assert_allclose(whole.to_output([[0, 0], [199, 99]], (200, 100)), [[0, 0], [199, 99]])
     with pytest.raises(ValueError):
