@@ -157,6 +157,15 @@ def test_dask_cluster_gives_the_same_outputs(tmp_path, monkeypatch):
         remote = batch.run_batch(root, tmp_path / "dask", executor=client.get_executor(),
                                  runner=fake_run_to_dir, progress=False)
         pids = {int(p) for p in client.run(os.getpid).values()}
+        # and through the command line: --scheduler ADDRESS
+        from spinereport.cli import main
+
+        (tmp_path / "bad" / "x").mkdir(parents=True)
+        (tmp_path / "bad" / "x" / "case.toml").write_text('modality = "pet"\n')
+        code = main(["batch", str(tmp_path / "bad"), "--out", str(tmp_path / "bad-out"), "--no-progress",
+                     "--scheduler", cluster.scheduler_address])
+        assert code == 1
+        assert json.loads((tmp_path / "bad-out" / "x" / "batch.json").read_text())["status"] == "unreadable"
     assert os.getpid() not in pids
     assert [r["status"] for r in remote.rows] == [r["status"] for r in local.rows] == ["ok", "ok"]
     for name in ("p", "q"):

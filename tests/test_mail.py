@@ -156,3 +156,28 @@ def test_config_errors(tmp_path):
     # the file wins over the environment
     (tmp_path / "m.toml").write_text('[smtp]\nhost = "file-host"\n')
     assert mail.load_config(tmp_path / "m.toml", environ={"SPINEREPORT_SMTP_HOST": "env"}).host == "file-host"
+
+
+def test_cli_batch_mails_the_summary(tmp_path):
+    """``spinereport batch --mail-to`` end to end (an unreadable case: quick, still mailed)."""
+    from spinereport.cli import main
+
+    (tmp_path / "cases" / "broken").mkdir(parents=True)
+    (tmp_path / "cases" / "broken" / "case.toml").write_text('modality = "pet"\n')
+    inbox = Inbox()
+    port = _free_port()
+    ctl = Controller(inbox, hostname="127.0.0.1", port=port)
+    ctl.start()
+    try:
+        conf = tmp_path / "mail.toml"
+        conf.write_text(f'[smtp]\nhost = "127.0.0.1"\nport = {port}\nfrom = "spine@lab.example"\n')
+        code = main(["batch", str(tmp_path / "cases"), "--out", str(tmp_path / "out"), "--no-progress",
+                     "--mail-to", "team@clinic.example", "--mail-config", str(conf)])
+    finally:
+        ctl.stop()
+    assert code == 1
+    (_, rcpts, content, _, _), = inbox.messages
+    m = _parse(content)
+    assert rcpts == ["team@clinic.example"] and "1 with failures" in m["Subject"]
+    assert "broken: unreadable" in m.get_body(("plain",)).get_content()
+    assert [p.get_filename() for p in m.iter_attachments()] == ["summary.json"]
