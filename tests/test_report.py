@@ -191,3 +191,17 @@ def test_end_to_end_batch_with_the_pipeline(tmp_path):
     dom = chromium_dom(tmp_path / "out" / "index.html", tmp_path)
     assert 'id="cases"' in dom and 'href="e2e/report.html"' in dom
     assert all(p.mean() < 254 for p in pdf_pages(d / "report.pdf", tmp_path))
+
+
+def test_report_when_nothing_was_fitted(lumbar_eos_case, tmp_path):
+    case, acq = lumbar_eos_case
+    res = truth_result(case, acq, failed={lv: "the body centres picked in the two views do not correspond"
+                                           for lv in case.levels})
+    res.truth_source, res.errors, res.regions = "", {}, {}
+    paths = write_report(case, acq, res, tmp_path)
+    text = paths["html"].read_text()
+    assert "0 of 4 levels fitted" in text and text.count('<tr class="failed">') == 4
+    assert 'id="table1"' not in text and "No region has its reference" in text
+    for s in re.findall(r'<img src="([^"]+)"', text):
+        assert (tmp_path / s).is_file()
+    assert len(pdf_pages(paths["pdf"], tmp_path)) >= 1
