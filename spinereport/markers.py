@@ -480,14 +480,18 @@ def _off_plane(X, *, tol_mm: float) -> int:
 
 
 def _identify(X, blobs, shape, *, spacing_mm, view, sdd, table_to_det, max_rms_px,
-              min_markers=8, refine_per_hypothesis=4):
+              min_markers=8, refine_per_hypothesis=3):
     """Best identification of ``blobs`` (n, 2) against markers ``X`` (m, 3), or None.
 
-    Hypotheses are tried nominal first; the search stops at an identification that
-    explains at least 90 % of the markers projecting into the image with an RMS below
-    half ``max_rms_px`` and the contract's handedness. Between equally many markers the
-    contract's handedness (an unmirrored image, ``det P[:, :3] > 0``) wins: a marker
-    layout symmetric under a mirror fits a mirrored image equally well either way.
+    The search runs in two stages: first every hypothesis with no roll and the source
+    distance from the hints (× 0.7, 1, 1.4), then, unless that found an excellent
+    identification, every hypothesis over the full grid of :func:`_vote`. Within a stage
+    the nominal hypothesis comes first. An identification is excellent when it is
+    acceptable, has an RMS below half ``max_rms_px`` and explains at least 90 % of the
+    markers its camera puts in the image; the search stops at the first excellent one
+    with the contract's handedness (an unmirrored image, ``det P[:, :3] > 0``). Between
+    equally many markers that handedness wins: a marker layout symmetric under a mirror
+    fits a mirrored image equally well with mirrored labels.
     """
     h, w = shape
     s = float(min(spacing_mm))
@@ -519,10 +523,17 @@ def _identify(X, blobs, shape, *, spacing_mm, view, sdd, table_to_det, max_rms_p
     gate0 = 2.0 * bin_px
     tree = cKDTree(blobs)
     best = None
+    def excellent(ident):
+        n_vis = int(inside(ident.result.camera.project(X)).sum())
+        return ident.ok and ident.rms < 0.5 * max_rms_px and ident.n >= 0.9 * n_vis
+
     hyps = sorted(_hypotheses(view), key=lambda hp: not hp.nominal)
-    for hyp in hyps:
+    stages = [dict(dist_factors=(1.0, 0.7, 1.4), rolls_deg=(0.0,)), {}]
+    for stage, hyp in ((st, hp) for st in stages for hp in hyps):
+        if stage is stages[1] and best is not None and excellent(best):
+            break  # the wider search is for when the first found nothing good
         cands = _vote(X, blobs, tree, hyp, spacing_mm=spacing_mm, dist0=dist0, mags=mags,
-                      bin_px=bin_px, gate=gate0, inside=inside)
+                      bin_px=bin_px, gate=gate0, inside=inside, **stage)
         cands.sort(key=lambda c: -c[0])
         tried = []
         for score, theta0 in cands:
@@ -556,9 +567,7 @@ def _identify(X, blobs, shape, *, spacing_mm, view, sdd, table_to_det, max_rms_p
             ident.ok = acceptable(ident)
             if best is None or quality(ident) > quality(best):
                 best = ident
-            n_vis = int(inside(best.result.camera.project(X)).sum())
-            if (best.ok and best.rms < 0.5 * max_rms_px and best.n >= 0.9 * n_vis
-                    and np.linalg.det(best.result.camera.P[:, :3]) > 0):
+            if excellent(best) and np.linalg.det(best.result.camera.P[:, :3]) > 0:
                 return best
     return best
 
