@@ -661,14 +661,6 @@ def find_markers(image, markers, *, spacing_mm, view, hints=None,
         ``[column, row]``, 0-based, pixel centres at integers; at least ``min_markers``
         of them, not coplanar. Ids are in sorted order.
 
-    Notes
-    -----
-    A marker layout symmetric under a mirror (for example panels at x = ±170 mm with
-    the same grid) fits a mirrored radiograph as well with the mirrored labels as with
-    the true ones; the identification then takes the contract's handedness (the image
-    not mirrored). Mirrored radiographs are only identified correctly when the layout
-    is not mirror-symmetric.
-
     Raises
     ------
     ValueError
@@ -679,6 +671,16 @@ def find_markers(image, markers, *, spacing_mm, view, hints=None,
         that contradict each other, no or too few ball-like blobs, or no
         identification reaching ``max_rms_px``; the message gives the number of blobs
         and the best RMS reached, and what to check.
+
+    Notes
+    -----
+    A marker layout symmetric under a mirror (for example panels at x = ±170 mm with
+    the same grid, as in the shared lumbar-conv example) fits a mirrored radiograph as
+    well with mirrored labels as with the true ones: either may be returned (both give
+    a sub-pixel DLT), and where both are found with as many markers, the contract's
+    handedness (an unmirrored image) is preferred. Only for a layout without such a
+    symmetry is the labelling of a mirrored radiograph certain. Radiographs stored as
+    the contract says are not affected.
     """
     if view not in VIEWS:
         raise ValueError(f"view must be 'frontal' or 'lateral', got {view!r}")

@@ -197,10 +197,12 @@ def test_faint_ball_is_found_at_its_predicted_place():
     img = background(rng, spine=False)
     img += render_balls(cam, np.array([markers[i] for i in ids if i != faint]))
     img += render_balls(cam, markers[faint], per_mm=0.009)
-    assert len(detect_blobs(img, spacing_mm=SPACING).xy) < len(ids), "the faint ball should be missed"
+    truth = cam.project(markers[faint])[0]
+    blobs = detect_blobs(img, spacing_mm=SPACING).xy
+    assert np.linalg.norm(blobs - truth, axis=1).min() > 2.0, "the faint ball should escape blob detection"
     found = find_markers(img, markers, spacing_mm=SPACING, view="frontal")
     assert faint in found
-    assert np.linalg.norm(found[faint] - cam.project(markers[faint])[0]) < 0.5
+    assert np.linalg.norm(found[faint] - truth) < 0.5
 
 
 def test_blank_image_is_a_marker_error():
