@@ -107,8 +107,7 @@ def _ray(mode, par, minv, cen, c, r):
     return sx, sy, sz, dx / n, dy / n, dz / n
 
 
-@numba.njit(cache=True, parallel=True)
-def _march(mode, par, minv, cen, r0, r1, c0, c1, vol, W2I, step, out):
+def _march_py(mode, par, minv, cen, r0, r1, c0, c1, vol, W2I, step, out):
     nx, ny, nz = vol.shape
     for r in numba.prange(r0, r1):
         for c in range(c0, c1):
@@ -154,8 +153,7 @@ def _march(mode, par, minv, cen, r0, r1, c0, c1, vol, W2I, step, out):
             out[r, c] += acc * step
 
 
-@numba.njit(cache=True, parallel=True)
-def _solids(mode, par, minv, cen, r0, r1, c0, c1, kinds, S, out, sub):
+def _solids_py(mode, par, minv, cen, r0, r1, c0, c1, kinds, S, out, sub):
     for r in numba.prange(r0, r1):
         for c in range(c0, c1):
             acc = 0.0
@@ -199,6 +197,25 @@ def _solids(mode, par, minv, cen, r0, r1, c0, c1, kinds, S, out, sub):
                         if t1 > t0:
                             acc += mu * (t1 - t0)
             out[r, c] += acc / (sub * sub)
+
+
+# Parallel kernels for large pixel boxes, serial ones for small boxes (waking the thread
+# pool costs more than a few thousand rays).
+_march_par = numba.njit(cache=True, parallel=True)(_march_py)
+_march_ser = numba.njit(cache=True)(_march_py)
+_solids_par = numba.njit(cache=True, parallel=True)(_solids_py)
+_solids_ser = numba.njit(cache=True)(_solids_py)
+_SMALL_RAYS = 100_000
+
+
+def _solids(mode, par, minv, cen, r0, r1, c0, c1, kinds, S, out, sub):
+    f = _solids_ser if (r1 - r0) * (c1 - c0) * sub * sub < _SMALL_RAYS else _solids_par
+    f(mode, par, minv, cen, r0, r1, c0, c1, kinds, S, out, sub)
+
+
+def _march(mode, par, minv, cen, r0, r1, c0, c1, vol, W2I, step, out):
+    f = _march_ser if (r1 - r0) * (c1 - c0) < _SMALL_RAYS // 10 else _march_par
+    f(mode, par, minv, cen, r0, r1, c0, c1, vol, W2I, step, out)
 
 
 def _solid_table(solids):

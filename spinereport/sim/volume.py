@@ -162,9 +162,15 @@ def vertebra_subvolume(level, vertices_ct, faces, *, spacing=CT_SPACING_MM, orig
     f_origin = o + lo * s - s / 4.0                 # fine node 0: centre of the first sub-voxel
     occ = voxelise(V, faces, f_origin, fs, 2 * n)
     r = np.maximum(1, np.round(cortical_mm / fs).astype(int))
-    inner = ndimage.uniform_filter(occ.astype(np.float32), size=tuple(2 * r + 1), mode="constant") > 0.999
-    fine = np.where(occ > 0, np.where(inner, hu_cancellous, hu_cortical), hu_soft).astype(np.float32)
-    hu = fine.reshape(n[0], 2, n[1], 2, n[2], 2).mean(axis=(1, 3, 5)).astype(np.float32)
+    # cancellous core: the solid eroded by a box of half-widths r (a shell ~cortical_mm)
+    inner = ndimage.minimum_filter(occ, size=tuple(2 * r + 1), mode="constant", cval=0)
+
+    def blocks(a):
+        return a.reshape(n[0], 2, n[1], 2, n[2], 2).sum(axis=(1, 3, 5), dtype=np.int16).astype(np.float32) / 8.0
+
+    f_bone, f_core = blocks(occ), blocks(inner)
+    hu = (hu_soft + (hu_cortical - hu_soft) * (f_bone - f_core)
+          + (hu_cancellous - hu_soft) * f_core).astype(np.float32)
     A = np.eye(4)
     A[:3, :3] = np.diag(s)
     A[:3, 3] = o + lo * s

@@ -1,0 +1,82 @@
+"""DRR: analytic chords, volume marching, and steel balls landing where the cameras say."""
+import numpy as np
+import pytest
+
+from spinereport.geometry import EOSView, PinholeView
+from spinereport.sim import drr
+from spinereport.sim.simulate import conventional_cameras, marker_panels
+
+
+def _centroid(img, uv, half=12):
+    c0, r0 = int(round(uv[0])) - half, int(round(uv[1])) - half
+    w = img[r0:r0 + 2 * half + 1, c0:c0 + 2 * half + 1]
+    rr, cc = np.mgrid[r0:r0 + 2 * half + 1, c0:c0 + 2 * half + 1]
+    return np.array([(w * cc).sum() / w.sum(), (w * rr).sum() / w.sum()])
+
+
+@pytest.fixture(scope="module")
+def pinholes():
+    cams, _ = conventional_cameras(np.random.default_rng(3), (4230, 2620), 0.2)
+    return cams
+
+
+@pytest.mark.parametrize("view", ["frontal", "lateral"])
+def test_ball_centroid_pinhole(pinholes, view):
+    cam = pinholes[view]
+    markers = marker_panels()
+    for mid in ("A01", "B10", "C18"):
+        X = np.array(markers[mid])
+        uv = cam.project(X[None])[0]
+        img = drr.line_integrals((4230, 2620))
+        drr.add_solids(img, cam, [drr.Solid("ellipsoid", tuple(X), (1.5, 1.5, 1.5), 0.3)], supersample=4)
+        assert img.max() == pytest.approx(0.9, rel=0.02)          # chord 3 mm x 0.3 /mm
+        assert np.linalg.norm(_centroid(img, uv) - uv) < 0.3
+
+
+@pytest.mark.parametrize("view", ["frontal", "lateral"])
+def test_ball_centroid_eos(view):
+    cam = EOSView(view, 1300.0, 987.0, 450.0, 1200, (0.25, 0.25))
+    X = np.array([31.0, -17.0, 150.0])
+    uv = cam.project(X[None])[0]
+    img = drr.line_integrals((1200, 900))
+    drr.add_solids(img, cam, [drr.Solid("ellipsoid", tuple(X), (1.0, 1.0, 1.0), 0.3)], supersample=4)
+    assert np.linalg.norm(_centroid(img, uv) - uv) < 0.3
+
+
+def test_cylinder_slabs_tile_without_seams():
+    cam = EOSView("frontal", 1300.0, 987.0, 99.5, 400, (0.5, 0.5))
+    img = drr.line_integrals((400, 200))
+    solids = [drr.Solid("cylinder", (0.0, 0.0, 0.0), (100.0, 80.0, 1.0), 0.02, (z, z + 5.0))
+              for z in np.arange(0.0, 200.0, 5.0)]
+    drr.add_solids(img, cam, solids)
+    centre = img[:, 100]
+    # the central ray crosses 2 * 80 mm of tissue at every height
+    assert np.allclose(centre[1:-1], 0.02 * 160.0, rtol=1e-4)
+
+
+def test_volume_line_integral_of_a_cube():
+    cam = EOSView("lateral", 1300.0, 987.0, 99.5, 400, (0.5, 0.5))
+    mu = np.zeros((42, 42, 42), np.float32)
+    mu[1:-1, 1:-1, 1:-1] = 0.01                      # 40 voxels of 0.5 mm: a 20 mm cube
+    A = np.diag([0.5, 0.5, 0.5, 1.0])
+    A[:3, 3] = -10.25
+    T = np.eye(4)
+    T[:3, 3] = [0.0, 0.0, 100.0]
+    img = drr.line_integrals((400, 200))
+    drr.add_volume(img, cam, mu, A, T, step_mm=0.1)
+    uv = cam.project(np.array([[0.0, 0.0, 100.0]]))[0]
+    assert img[int(round(uv[1])), int(round(uv[0]))] == pytest.approx(0.2, rel=0.03)
+    assert img[0, 0] == 0.0
+
+
+def test_radiograph_is_bone_bright_16_bit():
+    p = np.zeros((50, 50))
+    p[:, 25:] = 3.0
+    im = drr.radiograph(p, (0.2, 0.2), rng=np.random.default_rng(0), blur_mm=0.0)
+    assert im.dtype == np.uint16
+    assert im[:, 30:].mean() > im[:, :20].mean() + 10000
+
+
+def test_bad_solid_kind():
+    with pytest.raises(ValueError):
+        drr.Solid("cube", (0, 0, 0), (1, 1, 1), 0.1)

@@ -1,0 +1,118 @@
+"""Small simulated cases: the contract (check_case.py, read_case), truth, determinism."""
+import hashlib
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from spinereport.case import read_case
+from spinereport.sim.simulate import ensure_demo_cases, marker_panels, simulate_case
+
+CHECK = Path(__file__).resolve().parents[2] / "shared" / "tools" / "check_case.py"
+SMALL = dict(levels="C6-C7", pixel_mm=1.0)
+
+
+def _digest(case: Path) -> str:
+    h = hashlib.sha256()
+    for f in sorted(case.rglob("*")):
+        if f.is_file() and f.name != "simulation.json":
+            h.update(f.name.encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+@pytest.fixture(scope="module")
+def cases(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sim")
+    return {
+        "eos": simulate_case(root / "eos", modality="eos", seed=5, **SMALL),
+        "conv": simulate_case(root / "conv", modality="conventional", seed=5, **SMALL),
+        "posture": simulate_case(root / "posture", modality="eos", seed=6, mode="posture",
+                                 scoliosis_deg=20.0, axial_rotation_deg=10.0, levels="L1-L2",
+                                 pixel_mm=1.0),
+        "nodet": simulate_case(root / "nodet", modality="conventional", seed=5, detections=False,
+                               levels="C7", pixel_mm=1.0),
+    }
+
+
+@pytest.mark.parametrize("name", ["eos", "conv", "posture"])
+def test_check_case_accepts(cases, name):
+    r = subprocess.run([sys.executable, str(CHECK), str(cases[name])], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "0 problem(s)" in r.stdout
+
+
+@pytest.mark.parametrize("name", ["eos", "conv", "posture", "nodet"])
+def test_read_case(cases, name):
+    case = read_case(cases[name])
+    want = {"eos": ["C6", "C7"], "conv": ["C6", "C7"], "nodet": ["C7"],
+            "posture": ["L1", "L2"]}[name]
+    assert case.levels == want
+    assert not case.level_problems
+    assert set(case.truth) == set(want)
+    assert case.ct_is_truth == (name != "posture")
+    for lv in want:
+        for view in ("frontal", "lateral"):
+            assert len(case.points[lv][view].contour) == 20
+    if name == "conv":
+        assert len(case.markers) == 54
+        assert set(case.detections["frontal"]) == set(case.markers)
+    if name == "nodet":
+        assert not case.detections.get("frontal") and not case.detections.get("lateral")
+
+
+def test_phantom_truth_is_the_ct(cases):
+    case = read_case(cases["eos"])
+    F = {lv: m.frame_ct for lv, m in case.models.items()}
+    rel_truth = np.linalg.inv(case.truth["C7"]) @ case.truth["C6"]
+    rel_ct = np.linalg.inv(F["C7"]) @ F["C6"]
+    assert np.allclose(rel_truth, rel_ct, atol=1e-6)
+
+
+def test_posture_truth_differs_from_ct(cases):
+    case = read_case(cases["posture"])
+    F = {lv: m.frame_ct for lv, m in case.models.items()}
+    rel_truth = np.linalg.inv(case.truth["L2"]) @ case.truth["L1"]
+    rel_ct = np.linalg.inv(F["L2"]) @ F["L1"]
+    assert np.abs(rel_truth[:3, :3] - rel_ct[:3, :3]).max() > 0.02
+
+
+def test_deterministic_per_seed(cases, tmp_path):
+    again = simulate_case(tmp_path / "eos", modality="eos", seed=5, **SMALL)
+    assert _digest(again) == _digest(cases["eos"])
+    other = simulate_case(tmp_path / "eos6", modality="eos", seed=6, **SMALL)
+    assert _digest(other) != _digest(cases["eos"])
+
+
+def test_refuses_to_overwrite_and_bad_input(cases, tmp_path):
+    with pytest.raises(FileExistsError):
+        simulate_case(cases["eos"], modality="eos", seed=5, **SMALL)
+    with pytest.raises(ValueError):
+        simulate_case(tmp_path / "x", modality="mri", seed=1, **SMALL)
+    with pytest.raises(ValueError):
+        simulate_case(tmp_path / "x", modality="eos", seed=1, levels="C1-C2")
+    assert not (tmp_path / "x").exists()
+
+
+def test_marker_panels_not_edge_on():
+    m = marker_panels()
+    assert len(m) == 54
+    for p in "ABC":
+        X = np.array([v for k, v in m.items() if k[0] == p])
+        # each panel spans both world X and world Y: seen at 45 degrees in both views
+        assert np.ptp(X[:, 0]) > 40 and np.ptp(X[:, 1]) > 40
+        assert X[:, 2].min() > 780.0
+
+
+def test_ensure_demo_cases(tmp_path):
+    (tmp_path / "demo.toml").write_text(
+        '[[case]]\nname = "tiny"\nmodality = "eos"\nlevels = "C7"\nseed = 1\npixel_mm = 1.5\n')
+    first = ensure_demo_cases(tmp_path)
+    assert first == [tmp_path / "tiny"]
+    stamp = (tmp_path / "tiny" / "frontal.png").stat().st_mtime_ns
+    assert ensure_demo_cases(tmp_path) == first
+    assert (tmp_path / "tiny" / "frontal.png").stat().st_mtime_ns == stamp
+    assert json.loads((tmp_path / "tiny" / "simulation.json").read_text())["recipe"]["seed"] == 1
