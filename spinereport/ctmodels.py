@@ -37,7 +37,7 @@ from scipy import ndimage
 from .levels import LEVELS, sort_levels
 from .models import LPS_TO_RAS, MeshError, body_frame, mesh_edges
 
-__all__ = ["TOTALSEGMENTATOR_V2", "BONE_THRESHOLD_HU", "BuiltModel", "surface_from_volume",
+__all__ = ["TOTALSEGMENTATOR_V2", "TOTALSEGMENTATOR_V2_INV", "BONE_THRESHOLD_HU", "BuiltModel", "surface_from_volume",
            "read_ct", "read_labels", "build_models", "add_arguments", "run"]
 
 #: TotalSegmentator v2 ("total" task) label value -> level.
@@ -46,6 +46,9 @@ TOTALSEGMENTATOR_V2: dict[int, str] = {
     **{32 + i: f"T{12 - i}" for i in range(12)},        # 32 T12 .. 43 T1
     **{44 + i: f"C{7 - i}" for i in range(7)},          # 44 C7 .. 50 C1
 }
+
+#: level -> TotalSegmentator v2 label value.
+TOTALSEGMENTATOR_V2_INV: dict[str, int] = {lv: k for k, lv in TOTALSEGMENTATOR_V2.items()}
 
 BONE_THRESHOLD_HU = 226.0
 
