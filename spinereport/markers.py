@@ -225,6 +225,9 @@ def detect_blobs(image, *, spacing_mm, ball_sigma_mm=None, min_snr: float = 5.0,
         rr, cc = np.nonzero(peak)
         if len(rr) == 0:
             continue
+        if len(rr) > 20 * max_candidates:  # noise peaks by the thousand: keep the strongest
+            keep = np.argsort(-dog[rr, cc])[:20 * max_candidates]
+            rr, cc = rr[keep], cc[keep]
         amp, snr = _template_snr(img, rr, cc, sig)
         good = (snr > min_snr) & (amp > 0)
         if best is None or good.sum() > best[0]:
