@@ -52,10 +52,9 @@ class FitOptions:
     xatol: float = 0.005
     fatol: float = 1e-5
     restart_tol_mm: float = 1e-4
-    max_restarts: int = 8
-    max_evaluations: int = 6000
-    n_starts: int = 2
-    axial_probe_deg: float = 12.0
+    max_restarts: int = 4
+    max_evaluations: int = 3000
+    axial_probe_deg: float = 10.0
     use_contour_angles: bool = True
 
 
@@ -149,6 +148,19 @@ def _nelder_mead(cost, x0, steps, opts: FitOptions, budget: int):
     return x, f
 
 
+def _translation_search(cost, p, maxfev=60):
+    """Short Nelder–Mead over the translations only, rotations held; ``(D_mean, params)``."""
+    p = np.asarray(p, float)
+
+    def tcost(t):
+        return cost(np.r_[p[:3], t])
+
+    r = minimize(tcost, p[3:], method="Nelder-Mead",
+                 options={"initial_simplex": _simplex(p[3:], [2.0, 2.0, 2.0])[:4],
+                          "xatol": 0.05, "fatol": 1e-3, "maxfev": maxfev})
+    return float(r.fun), np.r_[p[:3], r.x]
+
+
 def _principal_angle(points, weights=None) -> float:
     """Orientation in degrees of the principal axis of 2D points (mm), in (-90, 90]."""
     P = np.asarray(points, float)
@@ -229,34 +241,24 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
     for label, T in extra_starts:
         rel = Rotation.from_matrix(np.asarray(T)[:3, :3] @ base[:3, :3].T).as_euler("xyz", degrees=True)
         starts.append((label, np.r_[rel, 0.0, 0.0, 0.0]))
-    if opts.axial_probe_deg:
-        more = []
-        for label, p in starts:
-            for s in (-1, 1):
-                q = p.copy()
-                R = Rotation.from_euler("xyz", p[:3], degrees=True) * \
-                    Rotation.from_euler("z", s * opts.axial_probe_deg, degrees=True)
-                q[:3] = R.as_euler("xyz", degrees=True)
-                more.append((f"{label}, axial {s * opts.axial_probe_deg:+.0f}°", q))
-        starts += more
-
-    # Score each start after a short translation-only search on the coarse model.
-    scored = []
-    for label, p in starts:
-        def tcost(t, p=p):
-            return c_cost(np.r_[p[:3], t])
-        r = minimize(tcost, p[3:], method="Nelder-Mead",
-                     options={"initial_simplex": _simplex(p[3:], [2.0, 2.0, 2.0])[:4],
-                              "xatol": 0.05, "fatol": 1e-3, "maxfev": 120})
-        scored.append((float(r.fun), label, np.r_[p[:3], r.x]))
-    scored.sort(key=lambda s: s[0])
 
     budget = opts.max_evaluations
-    best = None
-    for f0, label, p in scored[: opts.n_starts]:
-        x, f = _nelder_mead(c_cost, p, opts.coarse_simplex, opts, budget // (2 * opts.n_starts))
-        if best is None or f < best[0]:
-            best = (f, label, x)
+    scored = sorted((_translation_search(c_cost, p) + (label,) for label, p in starts), key=lambda s: s[0])
+    f, x, label = scored[0]
+    x, f = _nelder_mead(c_cost, x, opts.coarse_simplex, opts, budget // 3)
+    # Axial rotation is the least observable turn: probe either side of the optimum and
+    # keep a probe only if it ends lower.
+    if opts.axial_probe_deg:
+        for s in (-1.0, 1.0):
+            q = x.copy()
+            R = Rotation.from_euler("xyz", x[:3], degrees=True)
+            q[:3] = (Rotation.from_euler("z", s * opts.axial_probe_deg, degrees=True) * R).as_euler("xyz", degrees=True)
+            fq, q, _ = _translation_search(c_cost, q) + ("",)
+            if fq < f + 0.5:
+                q, fq = _nelder_mead(c_cost, q, opts.coarse_simplex, opts, budget // 6)
+                if fq < f:
+                    x, f, label = q, fq, f"{label}, axial {s * opts.axial_probe_deg:+.0f}°"
+    best = (f, label, x)
 
     # Fine stage on the full model, about the coarse optimum.
     f_cost = PoseCost(model, views, up=opts.fine_up)
@@ -265,4 +267,4 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
     pose = pose_from_params(x, f_cost.base)
     terms = f_cost.per_view(pose)
     return FitResult(pose, float(sum(terms)), tuple(terms), c_cost.evaluations + f_cost.evaluations,
-                     time.perf_counter() - t0, best[1], [(lbl, f0) for f0, lbl, _ in scored])
+                     time.perf_counter() - t0, best[1], [(lbl, f0) for f0, _, lbl in scored])

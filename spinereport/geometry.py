@@ -222,7 +222,7 @@ def dlt(world, pixels, *, ids=None, min_points: int = 6, planarity_tol: float = 
     A[0::2, 8:12] = -xn[:, 0:1] * Xn
     A[1::2, 4:8] = Xn
     A[1::2, 8:12] = -xn[:, 1:2] * Xn
-    Pn = np.linalg.svd(A)[2][-1].reshape(3, 4)
+    Pn = np.linalg.svd(A, full_matrices=False)[2][-1].reshape(3, 4)
     P = np.linalg.inv(T2) @ Pn @ T3
     # Sign so that w > 0 for the markers (they are in front of the source).
     if np.median(np.c_[X, np.ones(n)] @ P[2]) < 0:

@@ -108,8 +108,12 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
             results[lv] = LevelResult(lv, "failed", reason=case.level_problems[lv])
             say(f"{lv}: failed: {case.level_problems[lv]}")
             continue
+        # The already-fitted neighbour's orientation is one more start: in a deformed
+        # spine neighbours are turned alike, far from the zero-rotation start.
+        extra = [(f"orientation of {nb}", results[nb].pose) for nb in _neighbours(lv, results, span=1)
+                 if results[nb].status == "ok"]
         try:
-            results[lv] = _fit_level(case, acq, lv, options.fit)
+            results[lv] = _fit_level(case, acq, lv, options.fit, extra_starts=extra)
         except Exception as exc:  # one level's failure spares the others
             results[lv] = LevelResult(lv, "failed", reason=f"fit failed: {type(exc).__name__}: {exc}")
             say(traceback.format_exc())
