@@ -49,10 +49,13 @@ class FitOptions:
     fine_up: int = 4
     coarse_simplex: tuple = (4.0, 4.0, 4.0, 2.0, 2.0, 2.0)
     fine_simplex: tuple = (1.0, 1.0, 1.0, 0.5, 0.5, 0.5)
+    coarse_xatol: float = 0.05
+    coarse_fatol: float = 1e-3
     xatol: float = 0.005
     fatol: float = 1e-5
     restart_tol_mm: float = 1e-4
-    max_restarts: int = 4
+    max_restarts: int = 3
+    axial_margin_mm: float = 0.15
     max_evaluations: int = 3000
     axial_probe_deg: float = 10.0
     use_contour_angles: bool = True
@@ -129,20 +132,21 @@ def _simplex(x0, steps):
     return S
 
 
-def _nelder_mead(cost, x0, steps, opts: FitOptions, budget: int):
-    """Nelder–Mead restarted from its best point until it stops improving."""
+def _nelder_mead(cost, x0, steps, budget: int, *, xatol, fatol, restart_tol, max_restarts):
+    """Nelder–Mead restarted from its best point until a restart improves by less than
+    ``restart_tol`` (mm), with a simplex half as large each time."""
     x, f = np.asarray(x0, float), cost(x0)
     steps = np.asarray(steps, float)
-    for _ in range(opts.max_restarts):
+    for _ in range(max_restarts):
         before = cost.evaluations
         res = minimize(cost, x, method="Nelder-Mead",
-                       options={"initial_simplex": _simplex(x, steps), "xatol": opts.xatol,
-                                "fatol": opts.fatol, "maxfev": max(budget, 50), "adaptive": False})
+                       options={"initial_simplex": _simplex(x, steps), "xatol": xatol,
+                                "fatol": fatol, "maxfev": max(budget, 50), "adaptive": False})
         budget -= cost.evaluations - before
         improved = f - res.fun
         if res.fun < f:
             x, f = res.x, float(res.fun)
-        if improved < opts.restart_tol_mm or budget <= 0:
+        if improved < restart_tol or budget <= 0:
             break
         steps = steps * 0.5
     return x, f
@@ -245,7 +249,9 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
     budget = opts.max_evaluations
     scored = sorted((_translation_search(c_cost, p) + (label,) for label, p in starts), key=lambda s: s[0])
     f, x, label = scored[0]
-    x, f = _nelder_mead(c_cost, x, opts.coarse_simplex, opts, budget // 3)
+    coarse_nm = dict(xatol=opts.coarse_xatol, fatol=opts.coarse_fatol, restart_tol=10 * opts.coarse_fatol,
+                     max_restarts=opts.max_restarts)
+    x, f = _nelder_mead(c_cost, x, opts.coarse_simplex, budget // 3, **coarse_nm)
     # Axial rotation is the least observable turn: probe either side of the optimum and
     # keep a probe only if it ends lower.
     if opts.axial_probe_deg:
@@ -254,8 +260,8 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
             R = Rotation.from_euler("xyz", x[:3], degrees=True)
             q[:3] = (Rotation.from_euler("z", s * opts.axial_probe_deg, degrees=True) * R).as_euler("xyz", degrees=True)
             fq, q, _ = _translation_search(c_cost, q) + ("",)
-            if fq < f + 0.5:
-                q, fq = _nelder_mead(c_cost, q, opts.coarse_simplex, opts, budget // 6)
+            if fq < f + opts.axial_margin_mm:
+                q, fq = _nelder_mead(c_cost, q, opts.coarse_simplex, budget // 6, **coarse_nm)
                 if fq < f:
                     x, f, label = q, fq, f"{label}, axial {s * opts.axial_probe_deg:+.0f}°"
     best = (f, label, x)
@@ -263,7 +269,8 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
     # Fine stage on the full model, about the coarse optimum.
     f_cost = PoseCost(model, views, up=opts.fine_up)
     f_cost.base = pose_from_params(best[2], base)
-    x, f = _nelder_mead(f_cost, np.zeros(6), opts.fine_simplex, opts, budget // 2)
+    x, f = _nelder_mead(f_cost, np.zeros(6), opts.fine_simplex, budget // 2, xatol=opts.xatol,
+                        fatol=opts.fatol, restart_tol=opts.restart_tol_mm, max_restarts=opts.max_restarts)
     pose = pose_from_params(x, f_cost.base)
     terms = f_cost.per_view(pose)
     return FitResult(pose, float(sum(terms)), tuple(terms), c_cost.evaluations + f_cost.evaluations,
