@@ -30,10 +30,10 @@ $(STAMP): requirements.lock pyproject.toml
 	@touch $(STAMP)
 
 demo: setup
-	PYOPENGL_PLATFORM=osmesa $(VENV)/bin/spinereport batch cases --out out/demo
+	PYOPENGL_PLATFORM=osmesa $(VENV)/bin/spinereport demo --cases cases --out out/demo
 
 test: setup
-	PYOPENGL_PLATFORM=osmesa $(PY) -m pytest -q -n 2 tests
+	PYOPENGL_PLATFORM=osmesa $(PY) -m pytest -q -n 2 --durations=15 tests
 
 bench: setup
 	$(PY) benchmarks/accuracy.py ../shared/examples/lumbar-eos ../shared/examples/lumbar-conv

@@ -41,6 +41,33 @@ def _run(args) -> int:
     return status
 
 
+def _demo(args) -> int:
+    """Make the embedded demo cases (first use only), run them as the nightly batch would,
+    and list the reports written."""
+    import json
+    from pathlib import Path
+
+    from . import batch
+    from .sim.simulate import ensure_demo_cases
+
+    cases = Path(args.cases)
+    print(f"spinereport demo: demo cases in {cases}/ (simulated on first use)", file=sys.stderr)
+    ensure_demo_cases(cases, verbose=True)
+    bargs = build_parser().parse_args(["batch", str(cases), "--out", args.out] +
+                                      (["--jobs", str(args.jobs)] if args.jobs else []))
+    status = batch.run(bargs)
+    out = Path(args.out)
+    summary = out / "summary.json"
+    if summary.is_file():
+        names = [c.get("name") for c in json.loads(summary.read_text()).get("cases", [])]
+        for name in names:
+            for f in ("report.html", "report.pdf"):
+                if (out / str(name) / f).is_file():
+                    print(out / str(name) / f)
+    print(out / "index.html")
+    return status
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="spinereport", description=__doc__.splitlines()[0])
     p.add_argument("--version", action="version", version=f"spinereport {__version__}")
@@ -52,6 +79,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-report", action="store_true", help="write results.json only")
     r.add_argument("-v", "--verbose", action="store_true", help="log each level to stderr")
     r.set_defaults(func=_run)
+
+    d = sub.add_parser("demo", help="run the embedded demo cases (simulated on first use) into a report")
+    d.add_argument("--cases", default="cases", help="directory of the demo cases (default: cases)")
+    d.add_argument("--out", default="out/demo", help="output directory (default: out/demo)")
+    d.add_argument("--jobs", type=int, default=None, help="worker processes (default: all CPUs)")
+    d.set_defaults(func=_demo)
 
     for name, module, text in (
         ("batch", "batch", "run every case under a directory, with an index and summary"),

@@ -123,6 +123,7 @@ class FitResult:
     seconds: float
     start_label: str = ""
     starts: list = field(default_factory=list)    # (label, coarse D_mean) tried
+    stage_evaluations: dict = field(default_factory=dict)
 
 
 def _simplex(x0, steps):
@@ -249,6 +250,7 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
     budget = opts.max_evaluations
     scored = sorted((_translation_search(c_cost, p) + (label,) for label, p in starts), key=lambda s: s[0])
     f, x, label = scored[0]
+    stages = {"starts": c_cost.evaluations}
     coarse_nm = dict(xatol=opts.coarse_xatol, fatol=opts.coarse_fatol, restart_tol=10 * opts.coarse_fatol,
                      max_restarts=opts.max_restarts)
     x, f = _nelder_mead(c_cost, x, opts.coarse_simplex, budget // 3, **coarse_nm)
@@ -265,6 +267,7 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
                 if fq < f:
                     x, f, label = q, fq, f"{label}, axial {s * opts.axial_probe_deg:+.0f}°"
     best = (f, label, x)
+    stages["coarse"] = c_cost.evaluations - stages["starts"]
 
     # Fine stage on the full model, about the coarse optimum.
     f_cost = PoseCost(model, views, up=opts.fine_up)
@@ -273,5 +276,6 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
                         fatol=opts.fatol, restart_tol=opts.restart_tol_mm, max_restarts=opts.max_restarts)
     pose = pose_from_params(x, f_cost.base)
     terms = f_cost.per_view(pose)
+    stages["fine"] = f_cost.evaluations
     return FitResult(pose, float(sum(terms)), tuple(terms), c_cost.evaluations + f_cost.evaluations,
-                     time.perf_counter() - t0, best[1], [(lbl, f0) for f0, _, lbl in scored])
+                     time.perf_counter() - t0, best[1], [(lbl, f0) for f0, _, lbl in scored], stages)
