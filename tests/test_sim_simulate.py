@@ -116,3 +116,15 @@ def test_ensure_demo_cases(tmp_path):
     assert ensure_demo_cases(tmp_path) == first
     assert (tmp_path / "tiny" / "frontal.png").stat().st_mtime_ns == stamp
     assert json.loads((tmp_path / "tiny" / "simulation.json").read_text())["recipe"]["seed"] == 1
+
+
+def test_marker_shadows_apart():
+    from spinereport.sim.simulate import conventional_cameras
+
+    cams, _ = conventional_cameras(np.random.default_rng(0), (4230, 2620), 0.2)
+    X = np.array(list(marker_panels().values()))
+    for cam in cams.values():
+        uv = cam.project(X)
+        assert (uv > 50).all() and (uv < [2570, 4180]).all()          # all inside the image
+        d = np.linalg.norm(uv[:, None] - uv[None], axis=2) + 1e9 * np.eye(len(X))
+        assert d.min() * 0.2 > 6.0                                     # mm at the detector
