@@ -125,6 +125,6 @@ def test_marker_shadows_apart():
     X = np.array(list(marker_panels().values()))
     for cam in cams.values():
         uv = cam.project(X)
-        assert (uv > 50).all() and (uv < [2570, 4180]).all()          # all inside the image
+        assert (uv > 100).all() and (uv < [2520, 4130]).all()         # well inside the image
         d = np.linalg.norm(uv[:, None] - uv[None], axis=2) + 1e9 * np.eye(len(X))
         assert d.min() * 0.2 > 6.0                                     # mm at the detector

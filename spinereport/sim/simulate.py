@@ -27,7 +27,7 @@ frame. The case directory is written atomically (a temporary directory, then a r
 World frames: EOS as the contract says (isocentre at the height of the bottom image row);
 conventional: the table frame, origin on the table's rotation axis at the table top, +Z
 up, oriented as the EOS world at table angle 0°. The marker panels stand on the table,
-their lower edge 780 mm above it (balls from 930 mm up), around the torso at 45°, 135° and
+their lower edge 780 mm above it (balls from 970 mm up), around the torso at 45°, 135° and
 315° so that no panel is edge-on in either view, and rotate with the subject
 (:func:`marker_panels`).
 """
@@ -73,25 +73,26 @@ BALL_RADIUS_MM = 1.5
 
 # ------------------------------------------------------------------ geometry
 
-def marker_panels(*, radius_mm: float = 230.0, bottom_mm: float = 780.0) -> dict:
+def marker_panels(*, radius_mm: float = 210.0, bottom_mm: float = 780.0) -> dict:
     """World (table-frame) centres of the 54 steel balls, ``{id: [x, y, z]}`` mm.
 
     Three vertical planar panels (A, B, C) of 3 × 6 balls (40 mm apart across, 100 mm
     apart up), tangent to a circle of ``radius_mm`` about the table axis at azimuths
     45°, 135° and 315° from +X, so that each is seen at 45° in both views (none
-    edge-on); their lower edge ``bottom_mm`` above the table, the lowest balls 150 mm
-    higher. Panel B is raised by 95 mm and panel C shifted 20 mm along itself: with
-    the nominal cameras no two ball shadows come closer than ~9 mm at the detector in
-    either view (A and C overlap in the frontal view, A and B in the lateral).
+    edge-on); their lower edge ``bottom_mm`` above the table, the lowest balls 190 mm
+    higher. Panel B is raised by 55 mm and panel C shifted 20 mm along itself: with
+    the nominal cameras of :func:`conventional_cameras` no two ball shadows come closer
+    than ~9 mm at the detector in either view (A and C overlap in the frontal view, A
+    and B in the lateral), and every ball is at least 30 mm inside the image.
     """
     out = {}
-    for name, az, dz, shift in (("A", 45.0, 0.0, 0.0), ("B", 135.0, 95.0, 0.0), ("C", 315.0, 0.0, -20.0)):
+    for name, az, dz, shift in (("A", 45.0, 0.0, 0.0), ("B", 135.0, 55.0, 0.0), ("C", 315.0, 0.0, -20.0)):
         a = np.radians(az)
         centre = radius_mm * np.array([np.cos(a), np.sin(a)])
         tangent = np.array([-np.sin(a), np.cos(a)])
         k = 1
         for row in range(6):
-            z = bottom_mm + 150.0 + 100.0 * row + dz
+            z = bottom_mm + 190.0 + 100.0 * row + dz
             for col in (-1, 0, 1):
                 xy = centre + (40.0 * col + shift) * tangent
                 out[f"{name}{k:02d}"] = [float(xy[0]), float(xy[1]), float(z)]
