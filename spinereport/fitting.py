@@ -13,16 +13,23 @@ Search (:func:`fit_vertebra`):
 1. *starts* — the paper's zero rotation; the in-plane angles read from the picked
    contours (principal axis of the picked points against that of the model's outline,
    per view: the frontal view gives the rotation about Y, the lateral about X); any
-   poses handed in (e.g. an already-fitted neighbour's orientation); each also turned
-   axially by ±``axial_probe_deg``. Every start is scored on the coarse model after a
-   short translation-only search, and the best ``n_starts`` go on.
-2. *coarse* — Nelder–Mead in 6-D on a decimated model, restarted from the best point
-   with a fresh simplex until a restart improves D_mean by less than ``restart_tol_mm``.
-3. *fine* — the same on the full model, with a smaller simplex. The reported D_mean is
-   the full model's, at the optimum.
+   poses handed in (the pipeline hands in the already-fitted neighbour's orientation).
+   Each is scored on a decimated model after a short translation-only search; the best
+   goes on.
+2. *coarse* — Nelder–Mead in 6-D on the decimated model (``coarse_faces`` triangles),
+   restarted from its best point with a simplex half as large until a restart gains
+   less than ``10 · coarse_fatol``. Axial rotation is the least observable turn, so the
+   optimum is then turned by ±``axial_probe_deg`` about Z; a probe that scores within
+   ``axial_margin_mm`` after a translation search is optimised too, and kept if lower.
+3. *fine* — Nelder–Mead on the full model from the coarse optimum, restarted (and
+   re-centred) until a restart gains less than ``restart_tol_mm``. Evaluations near the
+   current centre use the active sets of :class:`PoseCost`, which give the full model's
+   value exactly. The reported D_mean is the full model's at the optimum, with the
+   outline classified at ``report_up`` times the detector resolution.
 
-Tolerances (:class:`FitOptions`): simplex ``xatol`` 0.005 (deg, mm), ``fatol`` 1e-5 mm;
-restarts stop below ``restart_tol_mm`` = 1e-4 mm improvement, or after ``max_restarts``.
+Tolerances (:class:`FitOptions`): coarse simplex ``xatol`` 0.05 (deg, mm), ``fatol``
+1e-3 mm; fine ``xatol`` 0.005, ``fatol`` 1e-5 mm; restarts stop below 1e-4 mm
+improvement, or after ``max_restarts``; ``max_evaluations`` bounds the whole search.
 """
 from __future__ import annotations
 
@@ -47,6 +54,7 @@ class FitOptions:
     coarse_faces: int = 4000
     coarse_up: int = 2
     fine_up: int = 4
+    report_up: int = 4
     coarse_simplex: tuple = (4.0, 4.0, 4.0, 2.0, 2.0, 2.0)
     fine_simplex: tuple = (1.0, 1.0, 1.0, 0.5, 0.5, 0.5)
     coarse_xatol: float = 0.05
@@ -56,6 +64,7 @@ class FitOptions:
     restart_tol_mm: float = 1e-4
     max_restarts: int = 3
     axial_margin_mm: float = 0.15
+    active_deg: float | None = 4.0
     max_evaluations: int = 3000
     axial_probe_deg: float = 10.0
     use_contour_angles: bool = True
@@ -86,24 +95,72 @@ def pose_from_params(params, base: np.ndarray) -> np.ndarray:
 class PoseCost:
     """D_mean of a model at a pose over a set of views (equation 1), mm at the detector.
 
-    Calling it with parameters counts an evaluation. ``per_view(pose)`` gives the terms.
+    Calling it with parameters (about ``base``) counts an evaluation; ``per_view(pose)``
+    gives the terms.
+
+    With ``active_deg``, each view keeps an *active set*: the edges that can be on the
+    silhouette while the model turns by at most ``active_deg`` from ``base`` (an edge
+    whose two faces both face the beam, or both face away, by more than
+    ``active_deg + 1°`` at ``base`` cannot flip), with their faces and vertices. Poses
+    within that turn of ``base`` are evaluated on the active set only — the same outline,
+    far fewer vertices — and others on the whole model, so the value is always the whole
+    model's D_mean. :meth:`set_base` rebuilds the sets.
     """
 
-    def __init__(self, model: VertebraModel, views, *, up: int):
+    def __init__(self, model: VertebraModel, views, *, up: int, active_deg: float | None = None):
         self.model = model
         self.views = list(views)
         self.up = up
         self.edges, self.edge_faces = model.edges
         self.evaluations = 0
-        self.base = np.eye(4)
+        self.active_deg = active_deg
         self._scales = [(v.spacing_mm[1], v.spacing_mm[0]) for v in self.views]
+        self._active = None
+        self.set_base(np.eye(4))
+
+    def set_base(self, base: np.ndarray):
+        self.base = np.array(base, dtype=np.float64)
+        self._active = None
+        if self.active_deg is not None:
+            self._active = [self._active_set(v) for v in self.views]
+
+    def _active_set(self, view):
+        m = self.model
+        W = m.world_vertices(self.base)
+        tri = W[m.faces]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        c = (n * view.camera.ray_direction(tri.mean(axis=1))).sum(axis=1)
+        lim = np.sin(np.radians(self.active_deg + 1.0))
+        c0, c1 = c[self.edge_faces[:, 0]], c[self.edge_faces[:, 1]]
+        cand = (np.sign(c0) != np.sign(c1)) | (np.abs(c0) < lim) | (np.abs(c1) < lim)
+        edges, ef = self.edges[cand], self.edge_faces[cand]
+        fid, f_inv = np.unique(ef, return_inverse=True)
+        faces = m.faces[fid]
+        vid, v_inv = np.unique(faces, return_inverse=True)
+        faces = v_inv.reshape(faces.shape).astype(np.int64)
+        remap = np.full(len(m.vertices), -1, np.int64)
+        remap[vid] = np.arange(len(vid))
+        return (m.vertices[vid], faces, remap[edges], f_inv.reshape(ef.shape).astype(np.int64))
+
+    def _within(self, pose) -> bool:
+        dR = pose[:3, :3] @ self.base[:3, :3].T
+        ang = np.degrees(np.arccos(np.clip((np.trace(dR) - 1.0) / 2.0, -1.0, 1.0)))
+        return ang <= self.active_deg
 
     def per_view(self, pose: np.ndarray) -> list[float]:
-        W = self.model.world_vertices(pose)
+        active = self._active is not None and self._within(pose)
+        R, t = pose[:3, :3], pose[:3, 3]
+        W = None if active else self.model.world_vertices(pose)
         out = []
-        for v, scale in zip(self.views, self._scales):
-            uv = v.camera.project(W)
-            seg = outer_segments(uv, self.model.faces, self.edges, self.edge_faces, up=self.up)
+        for i, (v, scale) in enumerate(zip(self.views, self._scales)):
+            if active:
+                V, F, E, EF = self._active[i]
+                uv = v.camera.project(V @ R.T + t)
+            else:
+                F, E, EF = self.model.faces, self.edges, self.edge_faces
+                uv = v.camera.project(W)
+            seg = outer_segments(uv, F, E, EF, up=self.up)
             out.append(float(point_segment_distances(v.contour, seg, scale).mean()))
         return out
 
@@ -238,7 +295,7 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
     coarse = coarse_model or model.decimated(opts.coarse_faces)
     c_cost = PoseCost(coarse, views, up=opts.coarse_up)
     base = np.array(start_pose, dtype=np.float64)
-    c_cost.base = base
+    c_cost.set_base(base)
 
     starts = [("zero rotation", np.zeros(6))]
     if opts.use_contour_angles:
@@ -269,13 +326,29 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
     best = (f, label, x)
     stages["coarse"] = c_cost.evaluations - stages["starts"]
 
-    # Fine stage on the full model, about the coarse optimum.
-    f_cost = PoseCost(model, views, up=opts.fine_up)
-    f_cost.base = pose_from_params(best[2], base)
-    x, f = _nelder_mead(f_cost, np.zeros(6), opts.fine_simplex, budget // 2, xatol=opts.xatol,
-                        fatol=opts.fatol, restart_tol=opts.restart_tol_mm, max_restarts=opts.max_restarts)
-    pose = pose_from_params(x, f_cost.base)
-    terms = f_cost.per_view(pose)
+    # Fine stage on the full model, about the coarse optimum; each restart re-centres the
+    # parameters (and the active sets) on the best pose so far.
+    f_cost = PoseCost(model, views, up=opts.fine_up, active_deg=opts.active_deg)
+    pose = pose_from_params(best[2], base)
+    f_cost.set_base(pose)
+    f = f_cost(np.zeros(6))
+    steps = np.asarray(opts.fine_simplex, float)
+    fine_budget = budget // 2
+    for _ in range(opts.max_restarts):
+        before = f_cost.evaluations
+        res = minimize(f_cost, np.zeros(6), method="Nelder-Mead",
+                       options={"initial_simplex": _simplex(np.zeros(6), steps), "xatol": opts.xatol,
+                                "fatol": opts.fatol, "maxfev": max(fine_budget, 50)})
+        fine_budget -= f_cost.evaluations - before
+        improved = f - res.fun
+        if res.fun < f:
+            pose, f = pose_from_params(res.x, f_cost.base), float(res.fun)
+            f_cost.set_base(pose)
+        if improved < opts.restart_tol_mm or fine_budget <= 0:
+            break
+        steps = steps * 0.5
+    full = PoseCost(model, views, up=opts.report_up)
+    terms = full.per_view(pose)
     stages["fine"] = f_cost.evaluations
     return FitResult(pose, float(sum(terms)), tuple(terms), c_cost.evaluations + f_cost.evaluations,
                      time.perf_counter() - t0, best[1], [(lbl, f0) for f0, _, lbl in scored], stages)

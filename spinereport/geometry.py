@@ -55,6 +55,9 @@ class Camera(Protocol):
     def depth(self, points: np.ndarray) -> np.ndarray:
         """Distance-like depth along the beam, ``(n,)``; larger is farther from the source."""
 
+    def ray_direction(self, points: np.ndarray) -> np.ndarray:
+        """Unit direction of the ray through each point, ``(n, 3)``, source to detector."""
+
 
 @dataclass(frozen=True)
 class EOSView:
@@ -108,6 +111,16 @@ class EOSView:
         p = _points3(points)
         return self.source_to_isocenter_mm + p[:, self._axes()[1]]
 
+    def ray_direction(self, points) -> np.ndarray:
+        """Unit direction of the beam through each point, ``(n, 3)``: horizontal, from the
+        vertical focal line toward the detector."""
+        p = _points3(points)
+        h, b = self._axes()
+        v = np.zeros_like(p)
+        v[:, h] = p[:, h]
+        v[:, b] = self.source_to_isocenter_mm + p[:, b]
+        return v / np.linalg.norm(v, axis=1, keepdims=True)
+
 
 @dataclass(frozen=True)
 class PinholeView:
@@ -132,6 +145,11 @@ class PinholeView:
     def depth(self, points) -> np.ndarray:
         p = _points3(points)
         return p @ self.P[2, :3] + self.P[2, 3]
+
+    def ray_direction(self, points) -> np.ndarray:
+        """Unit direction from the source through each point, ``(n, 3)``."""
+        v = _points3(points) - self.center
+        return v / np.linalg.norm(v, axis=1, keepdims=True)
 
     @property
     def center(self) -> np.ndarray:
