@@ -106,7 +106,7 @@ def conventional_cameras(rng, shape, pixel_mm, *, source_to_detector_mm=2000.0,
 
     At 0° the tube is on the -Y side, the detector on +Y; at 90° the table (subject and
     panels) has turned so that, in the table frame, the tube is on the -X side. Each
-    pose is perturbed (tube position by a few mm, detector orientation by ~0.5°,
+    pose is perturbed (tube position by a few mm, detector orientation by ~0.2°,
     principal point by a few pixels). The lateral image is stored mirrored, as the
     contract asks (its column grows with world +Y), so its ``P`` is a mirrored camera.
 
@@ -122,7 +122,7 @@ def conventional_cameras(rng, shape, pixel_mm, *, source_to_detector_mm=2000.0,
     for view, C0, R0 in (("frontal", np.array([0.0, -a, detector_centre_height_mm]), np.array([ex, -ez, ey])),
                          ("lateral", np.array([-a, 0.0, detector_centre_height_mm]), np.array([ey, -ez, ex]))):
         C = C0 + rng.normal(0.0, 3.0, 3)
-        Rp = Rotation.from_rotvec(rng.normal(0.0, np.radians(0.5), 3)).as_matrix()
+        Rp = Rotation.from_rotvec(rng.normal(0.0, np.radians(0.2), 3)).as_matrix()
         R = Rp @ R0
         K = np.array([[f, 0.0, (W - 1) / 2 + rng.normal(0, 4)],
                       [0.0, f, (H - 1) / 2 + rng.normal(0, 4)],
