@@ -65,6 +65,9 @@ CONVENTIONAL_DEFAULTS = dict(source_to_detector_mm=2000.0, table_axis_to_detecto
                              pixel_mm=0.2, width_mm=524.0, height_mm=846.0, l5_height_mm=1000.0, spine_y_mm=-10.0,
                              detector_centre_height_mm=1250.0, blur_mm=0.35, photons=2.0e4)
 
+#: Version of the simulator's output; demo cases written by another version are remade.
+SIM_VERSION = 2
+
 MU_W = 0.0206              # water, 1/mm (see drr.MU_WATER_PER_MM)
 HU_SOFT, HU_LUNG = 40.0, -800.0
 MU_STEEL = 0.30            # 1/mm
@@ -446,7 +449,7 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
         (tmp / "case.toml").write_text(_case_toml(name or out.name, modality, spacing, d, mode))
         times["total_s"] = time.perf_counter() - t_start
         _dump(tmp / "simulation.json", {
-            "generator": "spinereport.sim.simulate", "recipe": recipe, "recipe_hash": recipe_hash(recipe),
+            "generator": "spinereport.sim.simulate", "sim_version": SIM_VERSION, "recipe": recipe, "recipe_hash": recipe_hash(recipe),
             "standing_posture": asdict(standing), "ct_posture": asdict(ct_posture),
             "image_shape": [Hd, Wd], "cameras": cam_desc, "seconds": times,
             "anatomical_pose_world": {lv: W[lv].tolist() for lv in lv_names},
@@ -549,7 +552,8 @@ _DEMO_KEYS = {"modality", "levels", "seed", "mode", "scoliosis_deg", "axial_rota
 
 
 def ensure_demo_cases(cases_dir, *, recipe_file=None, verbose: bool = False) -> list[Path]:
-    """Generate every demo case listed in ``cases/demo.toml`` that is missing or stale.
+    """Generate every demo case listed in ``cases/demo.toml`` that is missing or stale
+    (another recipe, or written by another :data:`SIM_VERSION`).
 
     Parameters
     ----------
@@ -590,8 +594,11 @@ def _up_to_date(path: Path, entry: dict) -> bool:
     if not (path / "case.toml").is_file() or not sj.is_file():
         return False
     try:
-        rec = json.loads(sj.read_text())["recipe"]
+        sim = json.loads(sj.read_text())
+        rec = sim["recipe"]
     except (ValueError, KeyError):
+        return False
+    if sim.get("sim_version") != SIM_VERSION:
         return False
     want = dict(entry)
     if "levels" in want:
