@@ -80,3 +80,35 @@ def test_radiograph_is_bone_bright_16_bit():
 def test_bad_solid_kind():
     with pytest.raises(ValueError):
         drr.Solid("cube", (0, 0, 0), (1, 1, 1), 0.1)
+
+
+@pytest.mark.parametrize("kind", ["eos-frontal", "eos-lateral", "pinhole-frontal", "pinhole-lateral"])
+def test_bone_shadow_matches_projected_surface(kind, pinholes):
+    """The DRR of a vertebra lies where the camera model projects its true surface."""
+    import cv2
+
+    from spinereport.sim.anatomy import procedural_vertebra
+    from spinereport.sim.volume import vertebra_subvolume
+
+    v = procedural_vertebra("T12")
+    sv = vertebra_subvolume("T12", v.vertices, v.faces)
+    mu = np.maximum(sv.hu - 40.0, 0.0) * 2e-5
+    T = np.eye(4)
+    T[:3, :3] = np.array([[0.96, -0.28, 0.0], [0.28, 0.96, 0.0], [0.0, 0.0, 1.0]])
+    if kind.startswith("eos"):
+        cam = EOSView(kind.split("-")[1], 1300.0, 987.0, 160.0, 500, (0.5, 0.5))
+        T[:3, 3] = [12.0, -20.0, 120.0]
+        shape = (500, 320)
+    else:
+        cam = pinholes[kind.split("-")[1]]
+        T[:3, 3] = [12.0, -20.0, 1200.0]
+        shape = (4230, 2620)
+    img = drr.line_integrals(shape)
+    drr.add_volume(img, cam, mu, sv.affine, T)
+    shadow = img > 0.03 * img.max()
+    uv = cam.project(v.vertices @ T[:3, :3].T + T[:3, 3])
+    mask = np.zeros(shape, np.uint8)
+    cv2.fillPoly(mask, list(np.round(uv[v.faces]).astype(np.int32)), 1)
+    inter = (shadow & (mask > 0)).sum()
+    union = (shadow | (mask > 0)).sum()
+    assert inter / union > 0.85
