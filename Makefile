@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 APT_PACKAGES := libosmesa6 libgl1 libglu1-mesa libpango-1.0-0 libpangoft2-1.0-0 \
-                libharfbuzz0b fonts-dejavu-core poppler-utils chromium
+                libharfbuzz0b fonts-dejavu-core poppler-utils chromium openssl
 STAMP  := $(VENV)/.installed
 
 .PHONY: setup system-packages demo test bench clean

@@ -1,0 +1,75 @@
+import numpy as np
+import pytest
+import trimesh
+
+from spinereport.models import MeshError, VertebraModel, body_frame, load_mesh, mesh_edges
+
+
+def _vertebra_like():
+    """A thick body (box 40x30x25 mm centred at (0, 10, 0)) with a thin posterior arch
+    and spinous rod: the body centroid is (0, 10, 0)."""
+    body = trimesh.creation.box(extents=(40, 30, 25))
+    body.apply_translation((0, 10, 0))
+    ped_l = trimesh.creation.box(extents=(6, 14, 8))
+    ped_l.apply_translation((-12, -11, 0))
+    ped_r = trimesh.creation.box(extents=(6, 14, 8))
+    ped_r.apply_translation((12, -11, 0))
+    lamina = trimesh.creation.box(extents=(30, 5, 8))
+    lamina.apply_translation((0, -20, 0))
+    spine = trimesh.creation.box(extents=(5, 30, 8))
+    spine.apply_translation((0, -37, -3))
+    parts = [body, ped_l, ped_r, lamina, spine]
+    # a closed surface per part is enough here: body_frame voxelises the union
+    return trimesh.util.concatenate(parts)
+
+
+def test_body_frame_finds_the_body_centroid():
+    m = _vertebra_like()
+    F = body_frame(m.vertices, m.faces, voxel_mm=0.5)
+    np.testing.assert_allclose(F[:3, :3], np.eye(3))
+    np.testing.assert_allclose(F[:3, 3], [0, 10, 0], atol=0.6)
+    # the centroid of the whole solid is well behind the body: the posterior part was removed
+    assert m.center_mass[1] < 8
+
+
+def test_body_frame_on_real_anatomy_matches_the_examples(lumbar_eos_case):
+    """The shared examples' frames (body centroids from the true shapes) against ours."""
+    case, _ = lumbar_eos_case
+    for lv in ("L2", "L3", "L4"):
+        m = case.models[lv]
+        V_ct = m.vertices @ m.frame_ct[:3, :3].T + m.frame_ct[:3, 3]
+        F = body_frame(V_ct, m.faces)
+        assert np.linalg.norm(F[:3, 3] - m.frame_ct[:3, 3]) < 2.0, lv
+
+
+def test_mesh_edges_of_a_closed_mesh():
+    m = trimesh.creation.icosphere(subdivisions=2)
+    E, EF = mesh_edges(m.faces)
+    assert len(E) == len(m.faces) * 3 // 2
+    # every edge's two faces both hold its two vertices
+    for (a, b), (f0, f1) in zip(E[:50], EF[:50]):
+        assert {a, b} <= set(m.faces[f0]) and {a, b} <= set(m.faces[f1])
+
+
+def test_mesh_edges_rejects_open_mesh():
+    m = trimesh.creation.icosphere(subdivisions=1)
+    with pytest.raises(MeshError, match="not shared by exactly two"):
+        mesh_edges(m.faces[1:])
+
+
+def test_load_mesh_turns_inside_out_surfaces(tmp_path):
+    m = trimesh.creation.box(extents=(1, 2, 3))
+    m.faces = m.faces[:, ::-1]
+    path = tmp_path / "L1.ply"
+    m.export(path)
+    V, F = load_mesh(path)
+    assert trimesh.Trimesh(V, F).volume > 0
+
+
+def test_decimated_model_stays_closed():
+    m = trimesh.creation.icosphere(subdivisions=5)
+    vm = VertebraModel("L1", np.asarray(m.vertices) * 20, np.asarray(m.faces))
+    d = vm.decimated(1000)
+    assert len(d.faces) <= 1100
+    mesh_edges(d.faces)        # raises when not closed
+    assert trimesh.Trimesh(d.vertices, d.faces).is_watertight
