@@ -10,7 +10,7 @@ from spinereport.sim.volume import voxelise
 from spinereport.sim.spine import STANDING, Posture, parse_levels, spine_poses
 
 
-@pytest.mark.parametrize("level", ["C3", "T6", "L5"])
+@pytest.mark.parametrize("level", ["C1", "C2", "C3", "T6", "L5"])
 def test_procedural_closed_and_oriented(level):
     v = procedural_vertebra(level)
     m = trimesh.Trimesh(v.vertices, v.faces)
@@ -21,14 +21,16 @@ def test_procedural_closed_and_oriented(level):
     assert V[:, 1].max() > 5.0 and V[:, 1].min() < -35.0
     # left-right symmetric about the origin, origin inside the body
     assert abs(V[:, 0].max() + V[:, 0].min()) < 1.0
-    assert voxelise(v.vertices, v.faces, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), (1, 1, 1))[0, 0, 0] == 1
+    inside = voxelise(v.vertices, v.faces, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), (1, 1, 1))[0, 0, 0]
+    # C1 has no body: its origin (centroid of anterior arch and lateral masses) is in the ring
+    assert inside == (0 if level == "C1" else 1)
 
 
 def test_morphometry_grows_caudally():
     w = [morphometry(lv).epw for lv in ("C3", "T1", "T12", "L5")]
     assert w == sorted(w)
     with pytest.raises(ValueError):
-        morphometry("C1")
+        morphometry("S1")
 
 
 def test_mean_lumbar_rotated_not_mirrored():
@@ -58,7 +60,7 @@ def test_spine_curves():
     z = [P[lv][2, 3] for lv in PROCEDURAL_LEVELS]
     assert all(a > b for a, b in zip(z, z[1:]))          # cranial first, going down
     assert np.allclose(P["L5"][:3, 3], 0.0)
-    assert 450.0 < P["C3"][2, 3] < 650.0
+    assert 450.0 < P["C3"][2, 3] < 650.0 and P["C1"][2, 3] > P["C2"][2, 3] + 10.0
     assert np.allclose([P[lv][0, 3] for lv in PROCEDURAL_LEVELS], 0.0)
     S = spine_poses(chain, Posture(scoliosis_deg=30.0, axial_rotation_deg=15.0))
     assert max(abs(S[lv][0, 3]) for lv in PROCEDURAL_LEVELS) > 20.0

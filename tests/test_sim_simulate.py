@@ -93,7 +93,7 @@ def test_refuses_to_overwrite_and_bad_input(cases, tmp_path):
     with pytest.raises(ValueError):
         simulate_case(tmp_path / "x", modality="mri", seed=1, **SMALL)
     with pytest.raises(ValueError):
-        simulate_case(tmp_path / "x", modality="eos", seed=1, levels="C1-C2")
+        simulate_case(tmp_path / "x", modality="eos", seed=1, levels="C7-S1")
     assert not (tmp_path / "x").exists()
 
 

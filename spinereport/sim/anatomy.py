@@ -4,10 +4,11 @@ Every surface is returned in its **anatomical local frame**: RAS axes of the ver
 itself (X right, Y anterior, Z cranial), millimetres, origin at the centroid of the
 vertebral body. Two sources:
 
-``procedural`` (C3-L5)
+``procedural`` (C1-L5)
     A signed-distance union of simple parts (body with a waist and rounded rims,
     pedicles, laminae, spinous process, transverse processes, superior and inferior
-    articular processes; the vertebral foramen cut out), sized per level from published
+    articular processes; the vertebral foramen cut out; C1 a ring of anterior arch,
+    lateral masses and posterior arch, C2 with its dens), sized per level from published
     morphometry and meshed by marching cubes. Dimensions are interpolated between
     anchor levels read (rounded) from:
 
@@ -45,7 +46,7 @@ __all__ = ["Vertebra", "Morphometry", "morphometry", "procedural_vertebra",
            "mean_lumbar_vertebrae", "default_mean_shape_dir", "PROCEDURAL_LEVELS",
            "MEAN_LUMBAR_LEVELS"]
 
-PROCEDURAL_LEVELS: tuple[str, ...] = LEVELS[2:]          # C3 .. L5
+PROCEDURAL_LEVELS: tuple[str, ...] = LEVELS               # C1 .. L5
 MEAN_LUMBAR_LEVELS: tuple[str, ...] = ("L2", "L3", "L4", "L5")
 
 
@@ -97,6 +98,9 @@ class Morphometry:
 # heights and spinous inclinations from standard anatomy texts).
 _ANCHORS = {
     #        epw   epd   vbh   scw   scd   pdw   pdh   tpw   spl  ang  disc
+    # C1: no body; epd/vbh size the anterior arch and lateral masses, disc the C1-C2 gap
+    "C1": (34.0, 20.0, 12.0, 28.0, 30.0, 7.0, 8.0, 78.0, 6.0, 0.0, 3.0),
+    "C2": (17.0, 15.5, 14.0, 23.5, 15.0, 7.5, 8.5, 55.0, 24.0, 15.0, 5.0),
     "C3": (15.5, 15.5, 11.5, 23.5, 14.0, 5.5, 7.0, 48.0, 16.0, 20.0, 5.0),
     "C5": (17.0, 16.0, 11.5, 24.5, 14.0, 5.5, 7.0, 52.0, 18.0, 20.0, 5.5),
     "C7": (20.0, 16.5, 13.5, 23.5, 14.0, 6.0, 7.5, 70.0, 32.0, 30.0, 5.5),
@@ -111,10 +115,8 @@ _ANCHORS = {
 
 
 def morphometry(level: str) -> Morphometry:
-    """Dimensions of ``level`` (C3-L5), linearly interpolated between anchor levels."""
+    """Dimensions of ``level`` (C1-L5), linearly interpolated between anchor levels."""
     i = level_index(level)
-    if level not in PROCEDURAL_LEVELS:
-        raise ValueError(f"no procedural model for {level}; levels C3..L5 are modelled")
     anchors = sorted((level_index(k), np.asarray(v)) for k, v in _ANCHORS.items())
     idx = np.array([a[0] for a in anchors], float)
     vals = np.array([a[1] for a in anchors])
@@ -184,8 +186,36 @@ class _Part:
         return _capsule(p, *self.args)
 
 
+def _union(parts):
+    def f(p):
+        d = parts[0](p)
+        for q in parts[1:]:
+            d = _smin(d, q(p), 1.5)
+        return d
+    return f
+
+
+def _parts_atlas(m: Morphometry):
+    """C1: anterior arch and lateral masses (its "body" for the frame), posterior arch,
+    transverse processes; a ring around the dens of C2."""
+    xl = 17.0                                         # lateral-mass centres
+    front = [_Part((-12.0, 9.0, 0.0), (0.0, 13.0, 0.0), 3.0, 5.0),
+             _Part((0.0, 13.0, 0.0), (12.0, 9.0, 0.0), 3.0, 5.0)]
+    masses = [_Part((s * xl, 1.0, -m.vbh / 2 + 3.0), (s * xl, 1.0, m.vbh / 2 - 3.0), 5.5, 6.5,
+                    up=(0.0, 1.0, 0.0)) for s in (-1, 1)]
+    parts = []
+    for s in (-1, 1):
+        parts.append(_Part((s * xl, -4.0, 0.0), (s * 11.0, -26.0, 1.0), 3.0, 4.0))
+        parts.append(_Part((s * 11.0, -26.0, 1.0), (0.0, -31.0, 1.0), 3.0, 4.0))
+        parts.append(_Part((s * (xl + 3.0), 0.0, 1.0), (s * (m.tpw / 2 - 4.0), -3.0, 2.0), 3.5, 4.0))
+    body = _union(front + masses)
+    return body, parts, None
+
+
 def _parts(m: Morphometry, level: str):
-    """The body field, a list of posterior-element parts and the canal field."""
+    """The body field, a list of posterior-element parts and the canal field (or None)."""
+    if level == "C1":
+        return _parts_atlas(m)
     cervical, thoracic = level.startswith("C"), level.startswith("T")
     yb = -m.epd / 2                                   # posterior wall of the body
     xp = m.scw / 2 + m.pdw / 2 - 0.5                  # pedicle axis, lateral
@@ -239,6 +269,14 @@ def _parts(m: Morphometry, level: str):
                                                  2.8, 3.5, up=(0.0, 1.0, 0.0)))
             parts.append(_Part((s * xi, yi + 2.0, zc - 2.0), (s * xi, yi, lo_z),
                                                  2.8, 3.5, up=(0.0, 1.0, 0.0)))
+    if level == "C2":
+        # dens, and broad superior articular surfaces carrying C1
+        parts.append(_Part((0.0, -1.0, m.vbh / 2 - 3.0), (0.0, -1.0, m.vbh / 2 + 10.0), 4.5, 4.8,
+                           up=(0.0, 1.0, 0.0)))
+        for s in (-1, 1):
+            parts.append(_Part((s * (m.epw / 2 + 1.5), -1.0, m.vbh / 2 - 5.0),
+                               (s * (m.epw / 2 + 2.5), -1.0, m.vbh / 2 - 1.0), 5.0, 6.0,
+                               up=(0.0, 1.0, 0.0)))
     canal = lambda p: _ellipsoid(p * np.array([1, 1, 0.0]) + np.array([0, 0, 0.0]),
                                  np.array([0.0, yb - m.scd / 2 + 1.5, 0.0]),
                                  np.array([m.scw / 2, m.scd / 2, 1.0]))
@@ -255,11 +293,11 @@ def _field(axes, P, m, level):
                    for ax, lo, hi in zip(axes, f.lo, f.hi))
         post[sl] = _smin(post[sl], f(P[sl]), 1.5)
     d = _smin(db, post, 1.5)
-    return np.maximum(d, -canal(P)), db
+    return (d if canal is None else np.maximum(d, -canal(P))), db
 
 
 def procedural_vertebra(level: str, *, voxel_mm: float = 0.9) -> Vertebra:
-    """A procedural closed surface of ``level`` (C3-L5) in its anatomical local frame.
+    """A procedural closed surface of ``level`` (C1-L5) in its anatomical local frame.
 
     Parameters
     ----------
@@ -271,7 +309,8 @@ def procedural_vertebra(level: str, *, voxel_mm: float = 0.9) -> Vertebra:
     -------
     Vertebra
         Origin at the centroid of the vertebral-body part (the body field, less the
-        foramen), axes RAS.
+        foramen; for C1, which has no body, the anterior arch and lateral masses), axes
+        RAS.
     """
     from skimage.measure import marching_cubes
 

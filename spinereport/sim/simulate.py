@@ -66,7 +66,7 @@ CONVENTIONAL_DEFAULTS = dict(source_to_detector_mm=2000.0, table_axis_to_detecto
                              detector_centre_height_mm=1250.0, blur_mm=0.35, photons=2.0e4)
 
 #: Version of the simulator's output; demo cases written by another version are remade.
-SIM_VERSION = 2
+SIM_VERSION = 3
 
 MU_W = 0.0206              # water, 1/mm (see drr.MU_WATER_PER_MM)
 HU_SOFT, HU_LUNG = 40.0, -800.0
@@ -143,7 +143,8 @@ def torso_solids(spine_world: dict) -> list:
 
     The torso is a stack of 5 mm elliptic-cylinder slabs (semi-axes 160 × 120 mm) that
     follow the spine in the sagittal plane (centre 35 mm anterior of the bodies), from
-    150 mm below L5 to T1; a neck (60 × 60 mm) above; a head ellipsoid above C3; lungs
+    150 mm below L5 to T1; a neck (65 × 72 mm, centred 5 mm anterior of the bodies)
+    above; a head ellipsoid above the top level; lungs
     (ellipsoids, -800 HU) either side of the thoracic spine.
     """
     from .drr import Solid
@@ -168,7 +169,7 @@ def torso_solids(spine_world: dict) -> list:
     ztop = z.max() + 70.0
     for z0 in np.arange(top_trunk, ztop, dz):
         zc = min(z0 + dz / 2, z.max())
-        solids.append(Solid("cylinder", (at(zc, 0), at(zc, 1) + 15.0, 0.0), (60.0, 60.0, 1.0),
+        solids.append(Solid("cylinder", (at(zc, 0), at(zc, 1) + 5.0, 0.0), (65.0, 72.0, 1.0),
                             mu_soft, (float(z0), float(z0 + dz))))
     solids.append(Solid("ellipsoid", (at(z.max(), 0), at(z.max(), 1) + 30.0, ztop + 80.0),
                         (75.0, 95.0, 105.0), mu_soft))
@@ -192,7 +193,7 @@ def _anatomy(levels, anatomy):
         raise ValueError(f"anatomy must be 'procedural' or 'mean-lumbar', got {anatomy!r}")
     bad = [lv for lv in levels if lv not in PROCEDURAL_LEVELS]
     if bad:
-        raise ValueError(f"levels {bad} are not modelled; use levels within C3-L5")
+        raise ValueError(f"levels {bad} are not modelled; use levels within C1-L5")
     out = {}
     real = mean_lumbar_vertebrae() if anatomy == "mean-lumbar" and set(levels) & set(MEAN_LUMBAR_LEVELS) else {}
     for lv in levels:
@@ -238,7 +239,8 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
         The case directory to create (its parent must exist or is created).
     modality : {"eos", "conventional"}
     levels : str or sequence of str
-        ``"C3-L5"``, ``"L1-L5"``, ``"T11,T12"`` ...; levels within C3-L5.
+        ``"C3-L5"``, ``"L1-L5"``, ``"C1-C7"``, ``"T11,T12"`` ...; levels within C1-L5
+        (C1 and C2 are fitted but belong to no region).
     seed : int
         Everything random follows from it: the same seed writes the same case.
     mode : {"phantom", "posture"}
@@ -386,7 +388,7 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
             table_axis_to_detector_mm=d["table_axis_to_detector_mm"],
             detector_centre_height_mm=d["detector_centre_height_mm"])
         markers = marker_panels()
-    # the torso follows the whole C3-L5 spine of the standing posture, whatever is simulated
+    # the torso follows the whole C1-L5 spine of the standing posture, whatever is simulated
     from .anatomy import morphometry
 
     chain = {lv: verts.get(lv) or Vertebra(lv, None, None, morphometry(lv).vbh, morphometry(lv).disc)
@@ -497,7 +499,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``spinereport simulate``."""
     parser.add_argument("out_case", help="case directory to write")
     parser.add_argument("--modality", choices=("eos", "conventional"), required=True)
-    parser.add_argument("--levels", default="C3-L5", help="e.g. C3-L5, L1-L5, T11,T12 (within C3-L5)")
+    parser.add_argument("--levels", default="C3-L5", help="e.g. C3-L5, C1-L5, L1-L5, T11,T12")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--mode", choices=("phantom", "posture"), default="phantom",
                         help="phantom: the CT's relative positions are the truth; posture: standing differs")

@@ -141,7 +141,7 @@ def spine_poses(vertebrae: dict, posture: Posture) -> dict:
         lv = LEVELS[k]
         if lv in vertebrae:
             return vertebrae[lv].height_mm, vertebrae[lv].disc_below_mm
-        m = morphometry(lv if level_index(lv) >= 2 else "C3")
+        m = morphometry(lv)
         return m.vbh, m.disc
 
     poses = {}
