@@ -245,7 +245,11 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
         Everything random follows from it: the same seed writes the same case.
     mode : {"phantom", "posture"}
         Phantom: standing = CT shape moved rigidly (``ct_is_truth``); posture: the CT is
-        supine, the standing shape differs.
+        supine (:data:`~spinereport.sim.spine.SUPINE`, 60 % of the scoliosis, 70 % of the
+        axial rotation), the standing shape differs. The standing shape is
+        :data:`~spinereport.sim.spine.STANDING` with its region totals jittered per seed
+        (SD 3°; the supine one by 2°); the subject stands turned by a few degrees
+        (SD 1°, 1°, 2.5° about X, Y, Z) and shifted by a few mm.
     scoliosis_deg, axial_rotation_deg : float
         Standing scoliosis (Cobb, deg) and apical axial rotation (deg).
     contour_noise_mm : float
