@@ -128,3 +128,16 @@ def test_marker_shadows_apart():
         assert (uv > 100).all() and (uv < [2520, 4130]).all()         # well inside the image
         d = np.linalg.norm(uv[:, None] - uv[None], axis=2) + 1e9 * np.eye(len(X))
         assert d.min() * 0.2 > 6.0                                     # mm at the detector
+
+
+def test_cli_bad_arguments_exit_2(tmp_path, capsys):
+    import argparse
+
+    from spinereport.sim import simulate
+
+    ap = argparse.ArgumentParser()
+    simulate.add_arguments(ap)
+    args = ap.parse_args([str(tmp_path / "c"), "--modality", "eos", "--levels", "L9", "--quiet"])
+    assert simulate.run(args) == 2
+    assert "L9" in capsys.readouterr().err
+    assert not (tmp_path / "c").exists()
