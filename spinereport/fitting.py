@@ -28,7 +28,8 @@ Search (:func:`fit_vertebra`):
    outline classified at ``report_up`` times the detector resolution.
 
 Tolerances (:class:`FitOptions`): coarse simplex ``xatol`` 0.05 (deg, mm), ``fatol``
-1e-3 mm; fine ``xatol`` 0.005, ``fatol`` 1e-5 mm; restarts stop below 1e-4 mm
+1e-3 mm; fine ``xatol`` 0.02, ``fatol`` 1e-4 mm (well below the spread of the optimum
+under 0.5 mm picking noise); restarts stop below 1e-4 mm
 improvement, or after ``max_restarts``; ``max_evaluations`` bounds the whole search.
 """
 from __future__ import annotations
@@ -56,11 +57,11 @@ class FitOptions:
     fine_up: int = 4
     report_up: int = 4
     coarse_simplex: tuple = (4.0, 4.0, 4.0, 2.0, 2.0, 2.0)
-    fine_simplex: tuple = (1.0, 1.0, 1.0, 0.5, 0.5, 0.5)
+    fine_simplex: tuple = (0.5, 0.5, 0.5, 0.25, 0.25, 0.25)
     coarse_xatol: float = 0.05
     coarse_fatol: float = 1e-3
-    xatol: float = 0.005
-    fatol: float = 1e-5
+    xatol: float = 0.02
+    fatol: float = 1e-4
     restart_tol_mm: float = 1e-4
     max_restarts: int = 3
     axial_margin_mm: float = 0.15
