@@ -121,10 +121,41 @@ def _load_json(path: Path, where: str):
         return json.loads(path.read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         _fail(path.name, f"not valid JSON ({exc})")
+    except RecursionError:
+        _fail(path.name, "not valid JSON (nested too deeply)")
+
+
+def _leaves(value):
+    if isinstance(value, (list, tuple)):
+        for v in value:
+            yield from _leaves(v)
+    else:
+        yield value
+
+
+def _float_array(value) -> np.ndarray:
+    """``value`` (nested lists of numbers) as float64; ValueError for anything else
+    (strings, booleans, null, objects, ragged lists, integers beyond float range)."""
+    try:
+        if any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in _leaves(value)):
+            raise ValueError("not a number")
+    except RecursionError:
+        raise ValueError("nested too deeply") from None
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except OverflowError:
+        raise ValueError("number out of range") from None
+
+
+def _finite(value) -> bool:
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an integer beyond float range
+        return False
 
 
 def _number(value, where: str, *, positive=False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not _finite(value):
         _fail(where, f"must be a finite number, got {value!r}")
     if positive and value <= 0:
         _fail(where, f"must be positive, got {value!r}")
@@ -133,7 +164,7 @@ def _number(value, where: str, *, positive=False) -> float:
 
 def _matrix4(value, where: str) -> np.ndarray:
     try:
-        M = np.asarray(value, dtype=np.float64)
+        M = _float_array(value)
     except (TypeError, ValueError):
         _fail(where, "must be a 4x4 matrix of numbers")
     if M.shape != (4, 4) or not np.isfinite(M).all():
@@ -287,6 +318,8 @@ def read_case(root, *, compute_frame=body_frame) -> Case:
     space = mcfg.get("space", "RAS")
     if space not in ("RAS", "LPS"):
         _fail("case.toml: models.space", f"must be \"RAS\" or \"LPS\", got {space!r}")
+    if not isinstance(mcfg.get("dir", "models"), str):
+        _fail("case.toml: models.dir", f"must be a directory name, got {mcfg['dir']!r}")
     models_dir = root / mcfg.get("dir", "models")
 
     points = _load_json(root / "points.json", "points.json")
@@ -312,8 +345,12 @@ def read_case(root, *, compute_frame=body_frame) -> Case:
     present |= set(points)
 
     val = cfg.get("validation", {})
+    if not isinstance(val, dict):
+        _fail("case.toml: [validation]", "must be a table")
     truth_raw = {}
     if val.get("truth"):
+        if not isinstance(val["truth"], str):
+            _fail("case.toml: validation.truth", f"must be a file name, got {val['truth']!r}")
         truth_raw = _load_json(root / val["truth"], f"case.toml: validation.truth")
         if not isinstance(truth_raw, dict):
             _fail(str(val["truth"]), "must be an object keyed by level name")
@@ -369,9 +406,8 @@ def _read_conventional(cfg, case: Case):
     if not isinstance(cal, dict) or not isinstance(cal.get("markers"), dict) or not cal["markers"]:
         _fail(f"{fname}: markers", "required: the world coordinates of every steel ball")
     for mid, xyz in cal["markers"].items():
-        arr = np.asarray(xyz, dtype=object)
         try:
-            arr = np.asarray(xyz, dtype=np.float64)
+            arr = _float_array(xyz)
         except (TypeError, ValueError):
             _fail(f"{fname}: markers.{mid}", f"must be [x, y, z], got {xyz!r}")
         if arr.shape != (3,) or not np.isfinite(arr).all():
@@ -386,7 +422,7 @@ def _read_conventional(cfg, case: Case):
             if mid not in case.markers:
                 _fail(f"{fname}: {view}.{mid}", "detection of a marker not listed in markers")
             try:
-                arr = np.asarray(cr, dtype=np.float64)
+                arr = _float_array(cr)
             except (TypeError, ValueError):
                 _fail(f"{fname}: {view}.{mid}", f"must be [column, row], got {cr!r}")
             if arr.shape != (2,) or not np.isfinite(arr).all():
@@ -401,7 +437,7 @@ def _read_conventional(cfg, case: Case):
 def _read_picks(case: Case, lv: str, entry) -> tuple[dict, str | None]:
     """Picks of both views for a level, or the reason they cannot be used."""
     if entry is None:
-        return {}, "no entry in points.json"
+        return {}, f"no entry for {lv} in points.json"
     if not isinstance(entry, dict):
         return {}, f"points.json: {lv} must be an object with 'frontal' and 'lateral'"
     out, problem = {}, None
@@ -412,9 +448,11 @@ def _read_picks(case: Case, lv: str, entry) -> tuple[dict, str | None]:
             continue
         H, W = case.images[view].shape
         try:
-            center = np.asarray(v.get("center", [np.nan, np.nan]), dtype=np.float64)
-            contour = np.asarray(v.get("contour", []), dtype=np.float64).reshape(-1, 2) \
-                if len(v.get("contour", [])) else np.zeros((0, 2))
+            center = _float_array(v.get("center", [np.nan, np.nan]))
+            contour = _float_array(v.get("contour", [])) if len(v.get("contour", [])) else np.zeros((0, 2))
+            if contour.ndim > 2 or (contour.ndim == 2 and contour.shape[1] != 2):
+                raise ValueError("not [column, row] pairs")
+            contour = contour.reshape(-1, 2)
         except (TypeError, ValueError):
             problem = problem or f"points.json: {lv}.{view}: points must be [column, row] number pairs"
             continue
