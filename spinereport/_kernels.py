@@ -89,16 +89,91 @@ def _at(mask, x, y):
 
 
 @njit(cache=True, nogil=True)
-def classify_pieces(seg, third, q, qthird, outside, near, max_len, steps):
-    """Outer pieces of the silhouette segments (see :func:`spinereport.silhouette.outer_segments`).
+def _grid(q, cell):
+    """Bucket the segments ``q (s, 2, 2)`` (raster coordinates) by the grid cells their
+    bounding boxes touch: CSR ``(start, items)`` over ``gw * gh`` cells."""
+    s_n = q.shape[0]
+    gw = int(np.ceil((max(q[:, :, 0].max(), 1.0) + 1) / cell))
+    gh = int(np.ceil((max(q[:, :, 1].max(), 1.0) + 1) / cell))
+    counts = np.zeros(gw * gh + 1, np.int64)
+    for s in range(s_n):
+        x0 = int(min(q[s, 0, 0], q[s, 1, 0]) // cell)
+        x1 = int(max(q[s, 0, 0], q[s, 1, 0]) // cell)
+        y0 = int(min(q[s, 0, 1], q[s, 1, 1]) // cell)
+        y1 = int(max(q[s, 0, 1], q[s, 1, 1]) // cell)
+        for gy in range(max(y0, 0), min(y1, gh - 1) + 1):
+            for gx in range(max(x0, 0), min(x1, gw - 1) + 1):
+                counts[gy * gw + gx + 1] += 1
+    start = np.cumsum(counts)
+    fill = start[:-1].copy()
+    items = np.empty(start[-1], np.int64)
+    for s in range(s_n):
+        x0 = int(min(q[s, 0, 0], q[s, 1, 0]) // cell)
+        x1 = int(max(q[s, 0, 0], q[s, 1, 0]) // cell)
+        y0 = int(min(q[s, 0, 1], q[s, 1, 1]) // cell)
+        y1 = int(max(q[s, 0, 1], q[s, 1, 1]) // cell)
+        for gy in range(max(y0, 0), min(y1, gh - 1) + 1):
+            for gx in range(max(x0, 0), min(x1, gw - 1) + 1):
+                c = gy * gw + gx
+                items[fill[c]] = s
+                fill[c] += 1
+    return start, items, gw, gh
 
-    Each segment is cut into equal pieces no longer than ``max_len`` raster pixels; a piece
-    is kept when ``near`` (the outside grown by one pixel) holds at its middle, or the
-    outside holds at its middle moved by each of ``steps`` along the segment's outward
-    normal (away from its faces' third vertex). Returns the kept parts, pixels
-    ``(p, 2, 2)``: runs of consecutive kept pieces of a segment joined into one.
+
+@njit(cache=True, nogil=True)
+def _blocked(ax, ay, bx, by, own, q, nrm, start, items, gw, gh, cell):
+    """Does the ray ``a -> b`` cross a silhouette segment other than ``own`` from the side
+    of that segment's faces (leaving it along its outward normal ``nrm``)? Crossing a
+    line from its outer side (the far wall of a notch) does not count."""
+    x0 = max(int(min(ax, bx) // cell), 0)
+    x1 = min(int(max(ax, bx) // cell), gw - 1)
+    y0 = max(int(min(ay, by) // cell), 0)
+    y1 = min(int(max(ay, by) // cell), gh - 1)
+    rx, ry = bx - ax, by - ay
+    for gy in range(y0, y1 + 1):
+        for gx in range(x0, x1 + 1):
+            c = gy * gw + gx
+            for k in range(start[c], start[c + 1]):
+                s = items[k]
+                if s == own:
+                    continue
+                cx, cy = q[s, 0, 0], q[s, 0, 1]
+                dx, dy = q[s, 1, 0] - cx, q[s, 1, 1] - cy
+                den = rx * dy - ry * dx
+                if den == 0.0:
+                    continue
+                t = ((cx - ax) * dy - (cy - ay) * dx) / den
+                u = ((cx - ax) * ry - (cy - ay) * rx) / den
+                if 1e-9 < t <= 1.0 and 0.0 <= u <= 1.0 and rx * nrm[s, 0] + ry * nrm[s, 1] > 0.0:
+                    return True
+    return False
+
+
+@njit(cache=True, nogil=True)
+def classify_pieces(seg, third, q, qthird, outside, max_len, steps):
+    """Outer parts of the silhouette segments (see :func:`spinereport.silhouette.outer_segments`).
+
+    Each segment is cut into equal pieces no longer than ``max_len`` raster pixels. A piece
+    is outer when a short ray from its middle along the segment's outward normal (away
+    from its faces' third vertex) reaches the flood-filled ``outside`` at one of the
+    distances ``steps`` (raster pixels) and crosses, exactly, no other silhouette segment
+    from that segment's inner side. Returns the kept parts, pixels ``(p, 2, 2)``: runs of consecutive kept pieces
+    of a segment joined into one.
     """
     n_seg = seg.shape[0]
+    reach = steps[-1]
+    cell = max(4.0, reach)
+    start, items, gw, gh = _grid(q, cell)
+    nrm = np.zeros((n_seg, 2))
+    for s in range(n_seg):
+        dx = q[s, 1, 0] - q[s, 0, 0]
+        dy = q[s, 1, 1] - q[s, 0, 1]
+        L = np.sqrt(dx * dx + dy * dy)
+        if L > 0:
+            nx, ny = -dy / L, dx / L
+            if nx * (qthird[s, 0] - q[s, 0, 0]) + ny * (qthird[s, 1] - q[s, 0, 1]) > 0:
+                nx, ny = -nx, -ny
+            nrm[s, 0], nrm[s, 1] = nx, ny
     total = 0
     counts = np.empty(n_seg, np.int64)
     for s in range(n_seg):
@@ -114,25 +189,22 @@ def classify_pieces(seg, third, q, qthird, outside, near, max_len, steps):
         dx = q[s, 1, 0] - q[s, 0, 0]
         dy = q[s, 1, 1] - q[s, 0, 1]
         L = np.sqrt(dx * dx + dy * dy)
-        nx, ny = 0.0, 0.0
-        if L > 0:
-            nx, ny = -dy / L, dx / L
-        if nx * (qthird[s, 0] - q[s, 0, 0]) + ny * (qthird[s, 1] - q[s, 0, 1]) > 0:
-            nx, ny = -nx, -ny
+        nx, ny = nrm[s, 0], nrm[s, 1]
         n = counts[s]
         run = -1                       # first piece of the current run of kept pieces
         for k in range(n + 1):
             keep = False
-            if k < n:
+            if k < n and L > 0:
                 tm = (k + 0.5) / n
                 mx = q[s, 0, 0] + tm * dx
                 my = q[s, 0, 1] + tm * dy
-                keep = _at(near, mx, my)
-                if not keep:
-                    for st in steps:
-                        if _at(outside, mx + st * nx, my + st * ny):
-                            keep = True
-                            break
+                for st in steps:
+                    if _at(outside, mx + st * nx, my + st * ny):
+                        keep = True
+                        break
+                if keep:
+                    keep = not _blocked(mx, my, mx + reach * nx, my + reach * ny, s, q, nrm, start,
+                                        items, gw, gh, cell)
             if keep and run < 0:
                 run = k
             elif not keep and run >= 0:

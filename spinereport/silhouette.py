@@ -9,13 +9,17 @@ triangle. :func:`outer_segments` therefore
 1. projects nothing itself: it takes pixel coordinates ``uv`` of the vertices;
 2. finds the silhouette edges from the signed areas and the edge → face table
    (computed once per mesh, :func:`spinereport.models.mesh_edges`);
-3. separates the *outer* ones from those inside the shadow with a small raster of the
-   vertebra's own region only (never the whole radiograph): the silhouette edges are
-   drawn as lines at ``up`` times the detector resolution, the outside flood-filled
-   from the region's border, and an edge is outer when the outside touches it.
+3. separates the *outer* parts from those inside the shadow. A small raster of the
+   vertebra's own region only (never the whole radiograph) holds the silhouette edges
+   drawn as lines at ``up`` times the detector resolution, and the outside flood-filled
+   from the region's border. Each edge is cut into pieces of at most one raster pixel;
+   a piece is outer when, stepping outward from it (away from its two faces), the
+   outside is reached and no other silhouette edge is crossed on the way — the crossing
+   is tested exactly, so of several lines closer together than the raster resolves
+   only the outermost counts.
 
-The result is a set of exact 2D segments, so distances to it are sub-pixel: the raster
-only decides which segments count, to within ``1/up`` pixel.
+The result is a set of exact 2D segments, so distances to it are sub-pixel; the raster
+only decides, per piece of ``1/up`` pixel, which segments count.
 
 The loops are compiled (:mod:`spinereport._kernels`, numba); OpenCV flood-fills.
 
@@ -31,9 +35,9 @@ from . import _kernels as K
 
 __all__ = ["silhouette_edges", "outer_segments", "point_segment_distances", "d_mean_view"]
 
-#: Outward probe distances, raster pixels: a kept inner line lies at most 2.5 raster
-#: pixels inside the outline.
-PROBE_STEPS = np.array([1.5, 2.5])
+#: Outward probe distances, raster pixels; the last is also the length of the exact
+#: "is anything in the way" ray.
+PROBE_STEPS = np.array([1.5, 2.5, 3.5])
 
 
 def silhouette_edges(uv: np.ndarray, faces: np.ndarray, edges: np.ndarray,
@@ -87,12 +91,12 @@ def outer_segments(uv, faces, edges, edge_faces, *, up: int = 4, margin_px: int 
     # Outside = what the border reaches without crossing a silhouette line.
     cv2.floodFill(img, None, (0, 0), 128, flags=4)
     outside = img == 128
-    near = cv2.dilate(outside.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
     # A long edge can be outer over part of its length only (where another part of the
     # shadow crosses it), so pieces of at most one raster pixel are classified. A piece is
-    # outer when the outside touches its middle, or lies just beyond it on its outward
-    # side (near-coincident silhouette lines stack up along flat end plates).
-    return K.classify_pieces(seg, third, q, (third - lo) * up + margin_px, outside, near, 1.0, PROBE_STEPS)
+    # outer when the outside lies just beyond it on its outward side and nothing is in the
+    # way: near-coincident silhouette lines stack up along flat end plates, closer than
+    # the raster resolves, and the exact crossing test tells the outermost one.
+    return K.classify_pieces(seg, third, q, (third - lo) * up + margin_px, outside, 1.0, PROBE_STEPS)
 
 
 def point_segment_distances(points, segments, scale=(1.0, 1.0)) -> np.ndarray:

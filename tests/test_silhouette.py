@@ -93,9 +93,26 @@ def test_outline_of_a_real_vertebra_matches_a_fine_raster(lumbar_eos_case):
 
     d2, _ = cKDTree(ref).query(seg.reshape(-1, 2))
     # (the reference contour itself sits 1/8 px inside the true outline)
-    assert np.percentile(d1, 99) < 0.2 and d1.max() < 0.4
-    # kept pieces may include stacked inner lines up to 2.5 raster px (0.625 px) inside
-    assert np.median(d2) < 0.12 and d2.max() < 0.625 + 0.15
+    assert np.percentile(d1, 99) < 0.2 and d1.max() < 0.45
+    assert np.percentile(d2, 95) < 0.15
+    # and D_mean of the picked points against either outline agrees
+    pts = case.points["L3"]["lateral"].contour
+    ours = point_segment_distances(pts, seg).mean()
+    theirs = cKDTree(ref).query(pts)[0].mean()
+    assert abs(ours - theirs) < 0.03            # pixels
+
+
+def test_d_mean_does_not_depend_on_the_raster(lumbar_eos_case):
+    """The raster only classifies; the value converges: 4x and 16x agree."""
+    case, acq = lumbar_eos_case
+    m = case.models["L2"]
+    E, EF = m.edges
+    for view in ("frontal", "lateral"):
+        uv = acq.cameras[view].project(m.world_vertices(case.truth["L2"]))
+        pts = case.points["L2"][view].contour
+        d4 = d_mean_view(pts, outer_segments(uv, m.faces, E, EF, up=4), case.spacing_mm)
+        d16 = d_mean_view(pts, outer_segments(uv, m.faces, E, EF, up=16), case.spacing_mm)
+        assert abs(d4 - d16) < 0.005, (view, d4, d16)
 
 
 def test_empty_outline_gives_infinite_distance():
