@@ -162,7 +162,7 @@ def classify_pieces(seg, third, q, qthird, outside, max_len, steps):
     """
     n_seg = seg.shape[0]
     reach = steps[-1]
-    cell = max(4.0, reach)
+    cell = max(8.0, reach)
     start, items, gw, gh = _grid(q, cell)
     nrm = np.zeros((n_seg, 2))
     for s in range(n_seg):

@@ -53,7 +53,7 @@ class FitOptions:
     """Knobs of the search; defaults are the product's settings."""
 
     coarse_faces: int = 4000
-    coarse_up: int = 2
+    coarse_up: int = 1
     fine_up: int = 4
     report_up: int = 4
     coarse_simplex: tuple = (4.0, 4.0, 4.0, 2.0, 2.0, 2.0)

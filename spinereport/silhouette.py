@@ -12,14 +12,14 @@ triangle. :func:`outer_segments` therefore
 3. separates the *outer* parts from those inside the shadow. A small raster of the
    vertebra's own region only (never the whole radiograph) holds the silhouette edges
    drawn as lines at ``up`` times the detector resolution, and the outside flood-filled
-   from the region's border. Each edge is cut into pieces of at most one raster pixel;
+   from the region's border. Each edge is cut into pieces of at most ``PIECE_PX`` raster pixels;
    a piece is outer when, stepping outward from it (away from its two faces), the
    outside is reached and no other silhouette edge is crossed on the way — the crossing
    is tested exactly, so of several lines closer together than the raster resolves
    only the outermost counts.
 
 The result is a set of exact 2D segments, so distances to it are sub-pixel; the raster
-only decides, per piece of ``1/up`` pixel, which segments count.
+only decides, per piece of ``PIECE_PX / up`` pixel, which segments count.
 
 The loops are compiled (:mod:`spinereport._kernels`, numba); OpenCV flood-fills.
 
@@ -35,6 +35,8 @@ from . import _kernels as K
 
 __all__ = ["silhouette_edges", "outer_segments", "point_segment_distances", "d_mean_view"]
 
+#: Length of the pieces classified, raster pixels.
+PIECE_PX = 2.0
 #: Outward probe distances, raster pixels; the last is also the length of the exact
 #: "is anything in the way" ray.
 PROBE_STEPS = np.array([1.5, 2.5, 3.5])
@@ -74,7 +76,7 @@ def outer_segments(uv, faces, edges, edge_faces, *, up: int = 4, margin_px: int 
     -------
     (s, 2, 2) float64
         Parts of silhouette edges on the outline, pixels ``[column, row]``, resolved to
-        ``1/up`` pixel along each edge; empty when nothing projects.
+        ``PIECE_PX / up`` pixel along each edge; empty when nothing projects.
     """
     uv = np.ascontiguousarray(uv, dtype=np.float64)
     seg, third = K.silhouette_segments(uv, faces, edges, edge_faces)
@@ -92,11 +94,11 @@ def outer_segments(uv, faces, edges, edge_faces, *, up: int = 4, margin_px: int 
     cv2.floodFill(img, None, (0, 0), 128, flags=4)
     outside = img == 128
     # A long edge can be outer over part of its length only (where another part of the
-    # shadow crosses it), so pieces of at most one raster pixel are classified. A piece is
+    # shadow crosses it), so pieces of at most PIECE_PX raster pixels are classified. A piece is
     # outer when the outside lies just beyond it on its outward side and nothing is in the
     # way: near-coincident silhouette lines stack up along flat end plates, closer than
     # the raster resolves, and the exact crossing test tells the outermost one.
-    return K.classify_pieces(seg, third, q, (third - lo) * up + margin_px, outside, 1.0, PROBE_STEPS)
+    return K.classify_pieces(seg, third, q, (third - lo) * up + margin_px, outside, PIECE_PX, PROBE_STEPS)
 
 
 def point_segment_distances(points, segments, scale=(1.0, 1.0)) -> np.ndarray:
