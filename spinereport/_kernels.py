@@ -97,27 +97,31 @@ def _grid(q, cell):
     gh = int(np.ceil((max(q[:, :, 1].max(), 1.0) + 1) / cell))
     counts = np.zeros(gw * gh + 1, np.int64)
     for s in range(s_n):
-        x0 = int(min(q[s, 0, 0], q[s, 1, 0]) // cell)
-        x1 = int(max(q[s, 0, 0], q[s, 1, 0]) // cell)
-        y0 = int(min(q[s, 0, 1], q[s, 1, 1]) // cell)
-        y1 = int(max(q[s, 0, 1], q[s, 1, 1]) // cell)
-        for gy in range(max(y0, 0), min(y1, gh - 1) + 1):
-            for gx in range(max(x0, 0), min(x1, gw - 1) + 1):
+        x0, x1, y0, y1 = _cells(q, s, cell, gw, gh)
+        for gy in range(y0, y1 + 1):
+            for gx in range(x0, x1 + 1):
                 counts[gy * gw + gx + 1] += 1
     start = np.cumsum(counts)
     fill = start[:-1].copy()
     items = np.empty(start[-1], np.int64)
     for s in range(s_n):
-        x0 = int(min(q[s, 0, 0], q[s, 1, 0]) // cell)
-        x1 = int(max(q[s, 0, 0], q[s, 1, 0]) // cell)
-        y0 = int(min(q[s, 0, 1], q[s, 1, 1]) // cell)
-        y1 = int(max(q[s, 0, 1], q[s, 1, 1]) // cell)
-        for gy in range(max(y0, 0), min(y1, gh - 1) + 1):
-            for gx in range(max(x0, 0), min(x1, gw - 1) + 1):
+        x0, x1, y0, y1 = _cells(q, s, cell, gw, gh)
+        for gy in range(y0, y1 + 1):
+            for gx in range(x0, x1 + 1):
                 c = gy * gw + gx
                 items[fill[c]] = s
                 fill[c] += 1
     return start, items, gw, gh
+
+
+@njit(cache=True, nogil=True)
+def _cells(q, s, cell, gw, gh):
+    """Grid cell range ``(x0, x1, y0, y1)`` of segment ``s``'s bounding box."""
+    x0 = max(int(min(q[s, 0, 0], q[s, 1, 0]) // cell), 0)
+    x1 = min(int(max(q[s, 0, 0], q[s, 1, 0]) // cell), gw - 1)
+    y0 = max(int(min(q[s, 0, 1], q[s, 1, 1]) // cell), 0)
+    y1 = min(int(max(q[s, 0, 1], q[s, 1, 1]) // cell), gh - 1)
+    return x0, x1, y0, y1
 
 
 @njit(cache=True, nogil=True)
