@@ -112,3 +112,13 @@ def test_bone_shadow_matches_projected_surface(kind, pinholes):
     inter = (shadow & (mask > 0)).sum()
     union = (shadow | (mask > 0)).sum()
     assert inter / union > 0.85
+
+
+def test_torso_slabs_do_not_overlap():
+    from spinereport.sim.simulate import torso_solids
+
+    spine = {"T1": np.array([0.0, -40.0, 700.0]), "C3": np.array([0.0, -30.0, 800.0]),
+             "L5": np.array([0.0, 0.0, 260.0])}
+    cyl = sorted((s.z_range for s in torso_solids(spine) if s.kind == "cylinder"))
+    for (a0, a1), (b0, b1) in zip(cyl, cyl[1:]):
+        assert b0 >= a1 - 1e-9

@@ -66,7 +66,7 @@ CONVENTIONAL_DEFAULTS = dict(source_to_detector_mm=2000.0, table_axis_to_detecto
                              detector_centre_height_mm=1250.0, blur_mm=0.35, photons=2.0e4)
 
 #: Version of the simulator's output; demo cases written by another version are remade.
-SIM_VERSION = 3
+SIM_VERSION = 4
 
 MU_W = 0.0206              # water, 1/mm (see drr.MU_WATER_PER_MM)
 HU_SOFT, HU_LUNG = 40.0, -800.0
@@ -167,7 +167,8 @@ def torso_solids(spine_world: dict) -> list:
         solids.append(Solid("cylinder", (at(zc, 0) * 0.5, at(zc, 1) + 35.0, 0.0), (160.0, 120.0, 1.0),
                             mu_soft, (float(z0), float(z0 + dz))))
     ztop = z.max() + 70.0
-    for z0 in np.arange(top_trunk, ztop, dz):
+    neck0 = zlo + dz * np.ceil((top_trunk - zlo) / dz)        # where the last trunk slab ends
+    for z0 in np.arange(neck0, ztop, dz):
         zc = min(z0 + dz / 2, z.max())
         solids.append(Solid("cylinder", (at(zc, 0), at(zc, 1) + 5.0, 0.0), (65.0, 72.0, 1.0),
                             mu_soft, (float(z0), float(z0 + dz))))
