@@ -42,6 +42,10 @@ class RunOptions:
     """Options of a run; saved in results.json beside the output."""
 
     fit: FitOptions = field(default_factory=FitOptions)
+    #: The reference vertebrae (C7, T12, L5) are searched harder: their orientation error
+    #: is multiplied by the distance to every level of their region.
+    reference_fit: FitOptions = field(default_factory=lambda: FitOptions(
+        xatol=0.005, fatol=1e-5, restart_tol_mm=1e-5, max_restarts=6, max_evaluations=6000))
     report: bool = True
 
 
@@ -112,8 +116,9 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
         # spine neighbours are turned alike, far from the zero-rotation start.
         extra = [(f"orientation of {nb}", results[nb].pose) for nb in _neighbours(lv, results, span=1)
                  if results[nb].status == "ok"]
+        fit_opts = options.reference_fit if lv in case.references.values() else options.fit
         try:
-            results[lv] = _fit_level(case, acq, lv, options.fit, extra_starts=extra)
+            results[lv] = _fit_level(case, acq, lv, fit_opts, extra_starts=extra)
         except Exception as exc:  # one level's failure spares the others
             results[lv] = LevelResult(lv, "failed", reason=f"fit failed: {type(exc).__name__}: {exc}")
             say(traceback.format_exc())
@@ -125,8 +130,9 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
     for lv in [lv for lv, r in results.items() if r.status == "ok" and _doubt(lv, results)]:
         extra = [(f"orientation of {nb}", results[nb].pose)
                  for nb in _neighbours(lv, [k for k, r in results.items() if r.status == "ok"], span=1)]
+        fit_opts = options.reference_fit if lv in case.references.values() else options.fit
         try:
-            again = _fit_level(case, acq, lv, options.fit, extra_starts=extra)
+            again = _fit_level(case, acq, lv, fit_opts, extra_starts=extra)
         except Exception:
             continue
         if again.status == "ok" and again.d_mean_mm < results[lv].d_mean_mm:

@@ -175,12 +175,9 @@ def test_end_to_end_batch_with_the_pipeline(tmp_path):
     from synthetic import write_case
 
     write_case(tmp_path / "cases" / "e2e", levels=("L4", "L5"), seed=3, contour_noise_px=0.5)
-    # a short search (only the knobs this version of FitOptions has)
-    import dataclasses
-
-    short = {"max_evaluations": 300, "n_starts": 1, "max_restarts": 1, "use_contour_angles": False}
-    names = {f.name for f in dataclasses.fields(FitOptions)}
-    opts = RunOptions(fit=FitOptions(**{k: v for k, v in short.items() if k in names}))
+    # a short search
+    short = FitOptions(max_evaluations=300, max_restarts=1, use_contour_angles=False)
+    opts = RunOptions(fit=short, reference_fit=short)
     s = batch.run_batch(tmp_path / "cases", tmp_path / "out", jobs=1, options=opts, progress=False)
     assert s.exit_code == 0, s.rows
     d = tmp_path / "out" / "e2e"
