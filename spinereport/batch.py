@@ -32,6 +32,7 @@ import json
 import math
 import os
 import shutil
+import signal
 import sys
 import tempfile
 import time
@@ -139,6 +140,45 @@ def _replace_dir(new: Path, target: Path):
         os.replace(new, target)
 
 
+#: The temporary directory of the case this (worker) process is running, if any.
+_CURRENT_WORK = None
+
+
+def _worker_init():
+    """Set-up of a local pool's worker process: Ctrl-C is left to the main process (which
+    stops the workers); SIGTERM removes the running case's temporary directory, then ends
+    the process as SIGTERM does."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _worker_sigterm)
+
+
+def _worker_sigterm(signum, frame):
+    if _CURRENT_WORK is not None:
+        shutil.rmtree(_CURRENT_WORK, ignore_errors=True)
+    signal.signal(signum, signal.SIG_DFL)
+    os.kill(os.getpid(), signum)
+    os._exit(128 + signum)
+
+
+def _new_pool(workers: int) -> ProcessPoolExecutor:
+    import multiprocessing as mp
+
+    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                               initializer=_worker_init)
+
+
+def _stop_pool(ex: ProcessPoolExecutor):
+    """Stop a local pool at once: SIGTERM to its workers (each removes its case's
+    temporary directory), wait for them, shut the pool down."""
+    procs = list((getattr(ex, "_processes", None) or {}).values())
+    for proc in procs:
+        if proc.is_alive():
+            proc.terminate()
+    for proc in procs:
+        proc.join(10)
+    ex.shutdown(wait=True, cancel_futures=True)
+
+
 def _status(code: int) -> str:
     return {0: "ok", 1: "failed", 2: "unreadable"}.get(code, "error")
 
@@ -149,13 +189,14 @@ def run_one(task: CaseTask) -> dict:
     Never raises for a problem with the case: an unreadable case or a crash is recorded
     in the row, in ``case.log`` and in ``batch.json``.
     """
+    global _CURRENT_WORK
     from .case import CaseError
 
     out_root = Path(task.out_root)
     runner = task.runner
     if runner is None:
         from .pipeline import run_to_dir as runner
-    work = Path(tempfile.mkdtemp(prefix=f".{task.name}.batch-", dir=out_root))
+    work = _CURRENT_WORK = Path(tempfile.mkdtemp(prefix=f".{task.name}.batch-", dir=out_root))
     target = work / "case"
     log_path = work / "case.log"
     started = _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
@@ -191,6 +232,7 @@ def run_one(task: CaseTask) -> dict:
         _replace_dir(target, out_root / task.name)
     finally:
         shutil.rmtree(work, ignore_errors=True)
+        _CURRENT_WORK = None
     return _row(out_root, task.name, task.case_dir, ran=True)
 
 
@@ -365,8 +407,11 @@ def run_batch(root, out, *, jobs: int | None = None, force: bool = False, execut
     if not cases:
         raise ValueError(f"{root}: no case directory (holding case.toml) found")
     out.mkdir(parents=True, exist_ok=True)
-    for stale in out.glob(".*.batch-*"):       # left by a batch that was killed
-        shutil.rmtree(stale, ignore_errors=True)
+    for pattern in (".*.batch-*", ".*.old-*"):   # left by a batch that was killed
+        for stale in out.glob(pattern):
+            shutil.rmtree(stale, ignore_errors=True)
+    for stale in [out / ".index.html.tmp", *out.glob(".summary.json.*.tmp")]:
+        stale.unlink(missing_ok=True)
 
     summary = BatchSummary(str(root), str(out), software_version=version,
                            created=_dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat())
@@ -390,12 +435,15 @@ def run_batch(root, out, *, jobs: int | None = None, force: bool = False, execut
     with _progress(len(tasks), progress) as bar:
         if tasks:
             own = executor is None
-            import multiprocessing as mp
-
-            ex = executor or ProcessPoolExecutor(max_workers=jobs or os.cpu_count() or 1,
-                                                 mp_context=mp.get_context("spawn"))
+            ex = executor or _new_pool(jobs or os.cpu_count() or 1)
             try:
                 done, broken = _execute(ex, tasks, out, bar)
+            except BaseException:       # interrupted (Ctrl-C, SIGTERM): stop, clean up, re-raise
+                if own:
+                    _stop_pool(ex)
+                    for t in tasks:
+                        _remove_temps(out, t.name)
+                raise
             finally:
                 if own:
                     ex.shutdown(wait=True, cancel_futures=True)
@@ -403,8 +451,15 @@ def run_batch(root, out, *, jobs: int | None = None, force: bool = False, execut
             # time, each in a fresh process, so only the culprit is lost.
             for t in broken:
                 _remove_temps(out, t.name)
-                with ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn")) as one:
+                one = _new_pool(1)
+                try:
                     more, again = _execute(one, [t], out, bar)
+                except BaseException:
+                    _stop_pool(one)
+                    _remove_temps(out, t.name)
+                    raise
+                finally:
+                    one.shutdown(wait=True, cancel_futures=True)
                 if again:
                     _remove_temps(out, t.name)
                     more = [_record_failure(out, t, "the process running this case died "
