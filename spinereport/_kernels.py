@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["silhouette_segments", "draw_segments", "classify_pieces", "min_distances"]
+__all__ = ["silhouette_segments", "bounds", "draw_segments", "classify_pieces", "min_distances"]
 
 
 @njit(cache=True, nogil=True)
@@ -52,15 +52,31 @@ def silhouette_segments(uv, faces, edges, edge_faces):
 
 
 @njit(cache=True, nogil=True)
+def bounds(seg):
+    """``(lo (2,), hi (2,))``: the smallest and largest column and row of ``seg``."""
+    lo = np.full(2, np.inf)
+    hi = np.full(2, -np.inf)
+    for s in range(seg.shape[0]):
+        for e in range(2):
+            for c in range(2):
+                v = seg[s, e, c]
+                if v < lo[c]:
+                    lo[c] = v
+                if v > hi[c]:
+                    hi[c] = v
+    return lo, hi
+
+
+@njit(cache=True, nogil=True)
 def draw_segments(img, q):
     """Draw 8-connected lines (value 255) between the rounded end points of ``q (s, 2, 2)``
     (raster coordinates) into ``img (h, w) uint8``."""
     h, w = img.shape
     for s in range(q.shape[0]):
-        x0 = int(np.round(q[s, 0, 0]))
-        y0 = int(np.round(q[s, 0, 1]))
-        x1 = int(np.round(q[s, 1, 0]))
-        y1 = int(np.round(q[s, 1, 1]))
+        x0 = int(np.floor(q[s, 0, 0] + 0.5))
+        y0 = int(np.floor(q[s, 0, 1] + 0.5))
+        x1 = int(np.floor(q[s, 1, 0] + 0.5))
+        y1 = int(np.floor(q[s, 1, 1] + 0.5))
         dx = abs(x1 - x0)
         dy = -abs(y1 - y0)
         sx = 1 if x0 < x1 else -1
@@ -83,8 +99,8 @@ def draw_segments(img, q):
 @njit(cache=True, nogil=True)
 def _at(mask, x, y):
     h, w = mask.shape
-    c = min(max(int(np.round(x)), 0), w - 1)
-    r = min(max(int(np.round(y)), 0), h - 1)
+    c = min(max(int(np.floor(x + 0.5)), 0), w - 1)
+    r = min(max(int(np.floor(y + 0.5)), 0), h - 1)
     return mask[r, c]
 
 
@@ -116,11 +132,13 @@ def _grid(q, cell):
 
 @njit(cache=True, nogil=True)
 def _cells(q, s, cell, gw, gh):
-    """Grid cell range ``(x0, x1, y0, y1)`` of segment ``s``'s bounding box."""
-    x0 = max(int(min(q[s, 0, 0], q[s, 1, 0]) // cell), 0)
-    x1 = min(int(max(q[s, 0, 0], q[s, 1, 0]) // cell), gw - 1)
-    y0 = max(int(min(q[s, 0, 1], q[s, 1, 1]) // cell), 0)
-    y1 = min(int(max(q[s, 0, 1], q[s, 1, 1]) // cell), gh - 1)
+    """Grid cell range ``(x0, x1, y0, y1)`` of segment ``s``'s bounding box (raster
+    coordinates are non-negative, so truncation is the floor)."""
+    inv = 1.0 / cell
+    x0 = max(int(min(q[s, 0, 0], q[s, 1, 0]) * inv), 0)
+    x1 = min(int(max(q[s, 0, 0], q[s, 1, 0]) * inv), gw - 1)
+    y0 = max(int(min(q[s, 0, 1], q[s, 1, 1]) * inv), 0)
+    y1 = min(int(max(q[s, 0, 1], q[s, 1, 1]) * inv), gh - 1)
     return x0, x1, y0, y1
 
 
@@ -129,10 +147,11 @@ def _blocked(ax, ay, bx, by, own, q, nrm, start, items, gw, gh, cell):
     """Does the ray ``a -> b`` cross a silhouette segment other than ``own`` from the side
     of that segment's faces (leaving it along its outward normal ``nrm``)? Crossing a
     line from its outer side (the far wall of a notch) does not count."""
-    x0 = max(int(min(ax, bx) // cell), 0)
-    x1 = min(int(max(ax, bx) // cell), gw - 1)
-    y0 = max(int(min(ay, by) // cell), 0)
-    y1 = min(int(max(ay, by) // cell), gh - 1)
+    inv = 1.0 / cell
+    x0 = max(int(max(min(ax, bx), 0.0) * inv), 0)
+    x1 = min(int(max(max(ax, bx), 0.0) * inv), gw - 1)
+    y0 = max(int(max(min(ay, by), 0.0) * inv), 0)
+    y1 = min(int(max(max(ay, by), 0.0) * inv), gh - 1)
     rx, ry = bx - ax, by - ay
     for gy in range(y0, y1 + 1):
         for gx in range(x0, x1 + 1):

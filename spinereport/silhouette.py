@@ -82,9 +82,9 @@ def outer_segments(uv, faces, edges, edge_faces, *, up: int = 4, margin_px: int 
     seg, third = K.silhouette_segments(uv, faces, edges, edge_faces)
     if len(seg) == 0:
         return np.zeros((0, 2, 2))
-    lo = seg.reshape(-1, 2).min(axis=0)
+    lo, hi = K.bounds(seg)
     q = (seg - lo) * up + margin_px                          # raster coordinates
-    size = np.ceil(q.reshape(-1, 2).max(axis=0)).astype(int) + margin_px + 1
+    size = np.ceil((hi - lo) * up).astype(int) + 2 * margin_px + 1
     w, h = int(size[0]), int(size[1])
     if w * h > 60_000_000:
         raise ValueError(f"projected model spans {w // up}x{h // up} pixels; is the pose sensible?")
