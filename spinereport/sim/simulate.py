@@ -231,7 +231,7 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
                   marker_noise_px: float = 0.3, detections: bool = True,
                   anatomy: str = "procedural", n_contour: int = 20, pixel_mm: float | None = None,
                   ct_noise_hu: float = 15.0, threshold_hu: float = 400.0, step_mm: float = 0.5, name: str | None = None,
-                  overwrite: bool = False, verbose: bool = False) -> Path:
+                  write_ct: bool = False, overwrite: bool = False, verbose: bool = False) -> Path:
     """Write a simulated case with ground truth.
 
     Parameters
@@ -279,6 +279,10 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
         DRR ray-marching step.
     name : str, optional
         Case name in case.toml (default the directory's name).
+    write_ct : bool
+        Also write the simulated CT (``ct/ct.nii.gz``, int16 HU with noise, RAS affine) and
+        its label map (``ct/labels.nii.gz``, TotalSegmentator v2 values) into the case, as
+        input for ``spinereport models`` (about 30-60 MB for a full spine).
     overwrite : bool
         Replace an existing ``out_dir``.
 
@@ -366,7 +370,7 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
 
     # 3. CT and models --------------------------------------------------------
     t = time.perf_counter()
-    subvols, models = {}, {}
+    subvols, models, noisy_ct = {}, {}, {}
     for lv in lv_names:
         v = verts[lv]
         Vct = v.vertices @ A[lv][:3, :3].T + A[lv][:3, 3]
@@ -374,6 +378,8 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
         noisy = sv.hu + rng_ct.normal(0.0, ct_noise_hu, sv.hu.shape).astype(np.float32)
         models[lv] = surface_from_volume(noisy, sv.affine, threshold=threshold_hu)
         subvols[lv] = sv
+        if write_ct:
+            noisy_ct[lv] = noisy
     times["ct_and_models_s"] = time.perf_counter() - t
     log("CT and models")
 
@@ -443,6 +449,8 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
         (tmp / "models").mkdir()
+        if write_ct:
+            _write_ct(tmp / "ct", subvols, noisy_ct, rng_ct, ct_noise_hu)
         for lv, (V, F) in models.items():
             trimesh.Trimesh(V, F, process=False).export(str(tmp / "models" / f"{lv}.stl"))
         for view, im in images.items():
@@ -469,6 +477,38 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
         raise
     log("written")
     return out
+
+
+def _write_ct(directory: Path, subvols: dict, noisy: dict, rng, noise_hu: float, *,
+              hu_soft: float = HU_SOFT):
+    """One CT volume holding every vertebra's window, and its label map (NIfTI, RAS).
+
+    Bone voxels carry the very noisy values the case's models were segmented from;
+    the soft tissue around them gets its own noise.
+    """
+    import nibabel as nib
+
+    from ..ctmodels import TOTALSEGMENTATOR_V2_INV
+
+    directory.mkdir()
+    first = next(iter(subvols.values()))
+    spacing = np.diag(first.affine)[:3]
+    lo = np.min([sv.affine[:3, 3] for sv in subvols.values()], axis=0)
+    hi = np.max([sv.affine[:3, 3] + (np.array(sv.hu.shape) - 1) * spacing for sv in subvols.values()], axis=0)
+    shape = tuple(np.round((hi - lo) / spacing).astype(int) + 1)
+    hu = (hu_soft + rng.normal(0.0, noise_hu, shape)).astype(np.float32)
+    lab = np.zeros(shape, np.uint8)
+    for lv, sv in subvols.items():
+        o = np.round((sv.affine[:3, 3] - lo) / spacing).astype(int)
+        sl = tuple(slice(a, a + n) for a, n in zip(o, sv.hu.shape))
+        bone = sv.hu > hu_soft + 1.0
+        hu[sl][bone] = noisy[lv][bone]
+        lab[sl][sv.hu > hu_soft + 60.0] = TOTALSEGMENTATOR_V2_INV[lv]
+    A = np.eye(4)
+    A[:3, :3] = np.diag(spacing)
+    A[:3, 3] = lo
+    nib.save(nib.Nifti1Image(np.clip(np.rint(hu), -1024, 3071).astype(np.int16), A), str(directory / "ct.nii.gz"))
+    nib.save(nib.Nifti1Image(lab, A), str(directory / "labels.nii.gz"))
 
 
 def _dump(path, data):
@@ -523,6 +563,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--contour-points", type=int, default=20)
     parser.add_argument("--pixel-mm", type=float, default=None,
                         help="detector pixel size (default the paper's); coarser is faster")
+    parser.add_argument("--write-ct", action="store_true",
+                        help="also write the simulated CT and its labels (ct/*.nii.gz) into the case")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--quiet", action="store_true")
 
@@ -536,7 +578,7 @@ def run(args) -> int:
             contour_noise_mm=args.contour_noise_mm, centre_noise_mm=args.centre_noise_mm,
             marker_noise_px=args.marker_noise_px, detections=not args.no_detections,
             anatomy=args.anatomy, n_contour=args.contour_points, pixel_mm=args.pixel_mm,
-            overwrite=args.overwrite, verbose=not args.quiet)
+            write_ct=args.write_ct, overwrite=args.overwrite, verbose=not args.quiet)
     except (ValueError, FileExistsError) as exc:
         print(f"spinereport simulate: {exc}", file=sys.stderr)
         return 2
