@@ -240,37 +240,45 @@ def _wrap90(a):
     return (a + 90.0) % 180.0 - 90.0
 
 
-def contour_angle_start(model: VertebraModel, views, base: np.ndarray, *, up: int = 2) -> np.ndarray:
+def contour_angle_start(model: VertebraModel, views, base: np.ndarray, *, up: int = 2,
+                        probe_deg: float = 20.0, max_deg: float = 45.0) -> np.ndarray:
     """Rotation parameters read from the picked contours (see the module docstring).
 
     For each view the principal axis of the picked points is compared with that of the
-    model's projected outline at ``base``; the difference is an in-plane turn: about
-    world Y for the frontal view, about world X for the lateral view. Returns ``(6,)``
-    parameters (rotations only; translations zero).
+    model's projected outline at ``base``, and the difference turned into a rotation
+    about the view's beam axis (world Y for the frontal view, world X for the lateral).
+    The image angle does not follow the 3D turn one to one (EOS magnifies only
+    horizontally), so the response is measured: the model is turned by ``probe_deg``
+    and the outline's axis measured again; the turn is the difference divided by that
+    slope, clipped to ``±max_deg``. Returns ``(6,)`` parameters (translations zero).
     """
     edges, edge_faces = model.edges
-    W = model.world_vertices(base)
+
+    def axis_angle(view, params):
+        uv = view.camera.project(model.world_vertices(pose_from_params(params, base)))
+        seg = outer_segments(uv, model.faces, edges, edge_faces, up=up)
+        if len(seg) < 3:
+            return None
+        mm = np.array([view.spacing_mm[1], view.spacing_mm[0]])
+        return _principal_angle(seg.mean(axis=1) * mm,
+                                np.linalg.norm((seg[:, 1] - seg[:, 0]) * mm, axis=1) + 1e-9)
+
     p = np.zeros(6)
     for v in views:
-        uv = v.camera.project(W)
-        seg = outer_segments(uv, model.faces, edges, edge_faces, up=up)
-        if len(seg) < 3 or len(v.contour) < 3:
+        k = 1 if v.name == "frontal" else 0          # beam along world Y, or along world X
+        if len(v.contour) < 3:
+            continue
+        probe = np.zeros(6)
+        probe[k] = probe_deg
+        a0, a1 = axis_angle(v, np.zeros(6)), axis_angle(v, probe)
+        if a0 is None or a1 is None:
+            continue
+        slope = _wrap90(a1 - a0) / probe_deg
+        if abs(slope) < 0.2:                          # the outline's axis hardly turns
             continue
         mm = np.array([v.spacing_mm[1], v.spacing_mm[0]])
-        mids = seg.mean(axis=1) * mm
-        lengths = np.linalg.norm((seg[:, 1] - seg[:, 0]) * mm, axis=1) + 1e-9
-        a_model = _principal_angle(mids, lengths)
-        a_picked = _principal_angle(v.contour * mm)
-        # Image angle measured from +column toward +row (rows grow downward).
-        da = _wrap90(a_picked - a_model)
-        # A turn by +theta about world Y moves +X toward -Z (up in the image is -row):
-        # in the frontal image (col ~ +X, row ~ -Z) that is +theta in image angle.
-        # About world X, +theta moves +Y toward +Z: in the lateral image (col ~ +Y,
-        # row ~ -Z) that is -theta in image angle.
-        if v.name == "frontal":
-            p[1] = da
-        else:
-            p[0] = -da
+        turn = _wrap90(_principal_angle(v.contour * mm) - a0) / slope
+        p[k] = float(np.clip(turn, -max_deg, max_deg))
     return p
 
 
