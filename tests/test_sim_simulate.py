@@ -148,10 +148,10 @@ def test_written_ct_gives_the_models_back(tmp_path):
     and frames near the true body centroids."""
     from spinereport.ctmodels import build_models
 
-    case = simulate_case(tmp_path / "c", modality="eos", seed=2, levels="T11-T12", pixel_mm=1.5,
+    case = simulate_case(tmp_path / "c", modality="eos", seed=2, levels="T12-L1", pixel_mm=2.0,
                          write_ct=True)
     built = build_models(case / "ct" / "ct.nii.gz", case / "ct" / "labels.nii.gz", tmp_path / "m")
-    assert list(built) == ["T11", "T12"]
+    assert list(built) == ["T12", "L1"]
     frames = json.loads((case / "frames.json").read_text())
     for lv, b in built.items():
         assert np.linalg.norm(b.frame[:3, 3] - np.asarray(frames[lv])[:3, 3]) < 1.0
