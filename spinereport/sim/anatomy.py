@@ -277,9 +277,10 @@ def _parts(m: Morphometry, level: str):
             parts.append(_Part((s * (m.epw / 2 + 1.5), -1.0, m.vbh / 2 - 5.0),
                                (s * (m.epw / 2 + 2.5), -1.0, m.vbh / 2 - 1.0), 5.0, 6.0,
                                up=(0.0, 1.0, 0.0)))
-    canal = lambda p: _ellipsoid(p * np.array([1, 1, 0.0]) + np.array([0, 0, 0.0]),
-                                 np.array([0.0, yb - m.scd / 2 + 1.5, 0.0]),
-                                 np.array([m.scw / 2, m.scd / 2, 1.0]))
+    def canal(p):       # the vertebral foramen: a vertical elliptic cylinder
+        return _ellipsoid(p * np.array([1.0, 1.0, 0.0]), np.array([0.0, yb - m.scd / 2 + 1.5, 0.0]),
+                          np.array([m.scw / 2, m.scd / 2, 1.0]))
+
     return (lambda p: _body(p, m)), parts, canal
 
 

@@ -159,7 +159,7 @@ def torso_solids(spine_world: dict) -> list:
         return float(np.interp(zq, z[order], pts[order, k]))
 
     zlo = z.min() - 150.0
-    top_trunk = at_level(spine_world, "T1", default=z.max() - 60.0)
+    top_trunk = _at_level(spine_world, "T1", default=z.max() - 60.0)
     solids = []
     dz = 5.0
     for z0 in np.arange(zlo, top_trunk, dz):
@@ -183,7 +183,7 @@ def torso_solids(spine_world: dict) -> list:
     return solids
 
 
-def at_level(d, name, *, default):
+def _at_level(d, name, *, default):
     return float(d[name][2]) if name in d else float(default)
 
 
