@@ -8,6 +8,7 @@ place), and returns the contract's exit status.
 from __future__ import annotations
 
 import datetime as _dt
+import glob
 import os
 import shutil
 import tempfile
@@ -194,7 +195,8 @@ def run_to_dir(case_dir, out_dir, *, options: RunOptions = RunOptions(), log=Non
     out_dir = Path(out_dir)
     run = run_case(case_dir, options=options, log=log)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial-", dir=out_dir.parent))
+    _remove_stale(out_dir)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial-{os.getpid()}-", dir=out_dir.parent))
     try:
         data = run.result.to_json()
         data["options"] = _jsonable(asdict(options))
@@ -216,6 +218,26 @@ def _jsonable(x):
     if isinstance(x, (list, tuple)):
         return [_jsonable(v) for v in x]
     return x
+
+
+def _remove_stale(out_dir: Path):
+    """Remove the ``.NAME.partial-PID-*`` and ``.NAME.old-PID`` directories that a killed
+    run into ``out_dir`` left beside it (those of processes still alive are kept)."""
+    for kind in ("partial", "old"):
+        for p in out_dir.parent.glob(f".{glob.escape(out_dir.name)}.{kind}-*"):
+            pid = p.name[len(f".{out_dir.name}.{kind}-"):].split("-")[0]
+            if pid.isdigit() and not _alive(int(pid)):
+                shutil.rmtree(p, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _replace_dir(new: Path, target: Path):
