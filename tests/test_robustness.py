@@ -560,21 +560,29 @@ def test_run_twice_same_results(batch_root, tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_run_terminated_leaves_no_partial(batch_root, tmp_path):
-    """``spinereport run`` stopped by SIGTERM while writing its report: the output
-    directory is absent (never half-written) and run_to_dir's ``.NAME.partial-*`` is gone."""
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=["SIGTERM", "SIGKILL"])
+def test_run_interrupted_leaves_no_partial(batch_root, tmp_path, sig):
+    """``spinereport run`` stopped while writing its report: the output directory is
+    absent (never half-written); run_to_dir's ``.NAME.partial-*`` is removed at once
+    (SIGTERM) or by the next run into the same directory (SIGKILL)."""
     out = tmp_path / "out"
     proc = subprocess.Popen(_cli("run", batch_root / "beta", "--out", out), cwd=REPO, env=_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     try:
         _wait_for(lambda: any(tmp_path.glob(".out.partial-*")), proc, what="the report")
-        os.killpg(proc.pid, signal.SIGTERM)
+        os.killpg(proc.pid, sig)
         _, err = proc.communicate(timeout=20)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-    assert proc.returncode == 128 + signal.SIGTERM, err.decode()
-    assert "Traceback" not in err.decode()
     assert not out.exists() or all((out / f).is_file() for f in OUTPUTS)
-    assert sorted(p.name for p in tmp_path.iterdir()) in ([], ["out"])
+    if sig == signal.SIGTERM:
+        assert proc.returncode == 128 + signal.SIGTERM, err.decode()
+        assert "Traceback" not in err.decode()
+        assert sorted(p.name for p in tmp_path.iterdir()) in ([], ["out"])
+        return
+    assert any(tmp_path.glob(".out.partial-*"))
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert main(["run", str(batch_root / "beta"), "--out", str(out), "--no-report"]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
