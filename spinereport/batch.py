@@ -13,6 +13,8 @@ into place at the end, so a crash never leaves half a report: ``OUT/<name>/`` th
 log) and ``batch.json`` (how and from what it was made: the content hash of the case's
 files and the software version). A case whose hash and version match its ``batch.json``
 is not run again (``--force`` runs it anyway); its previous outputs are kept and listed.
+An interrupted batch (Ctrl-C, SIGTERM) stops its workers at once and removes their
+temporary directories; what a killed one (SIGKILL) left is removed by the next batch.
 
 ``OUT/index.html`` has a row per case (status, levels fitted, worst D_mean, regional RMSE
 where a truth exists, links) and ``OUT/summary.json`` the same for CI.
