@@ -339,19 +339,28 @@ def test_deeply_nested_json_is_a_case_error(base_cases, tmp_path):
         read_case(case_dir)
 
 
-@settings(max_examples=12, deadline=None, database=None,
+@settings(max_examples=15, deadline=None, database=None,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 @given(data=st.data())
 def test_perturbed_case_cli_run(base_cases, data):
     """``spinereport run``: exit status 0, 1 or 2 and no traceback, whatever was perturbed."""
     src = base_cases[data.draw(st.sampled_from(["eos", "conventional"]), label="modality")]
+    import tomllib
+
     docs = _load_docs(src)
-    fname = data.draw(st.sampled_from(sorted(docs)), label="file")
-    doc = data.draw(perturbed(docs[fname]), label=fname)
+    fname = data.draw(st.sampled_from(sorted(docs) + ["case.toml"]), label="file")
+    if fname == "case.toml":
+        doc = data.draw(perturbed(tomllib.loads((src / fname).read_text())).filter(
+            lambda d: isinstance(d, dict) and _toml_ok(d)), label=fname)
+    else:
+        doc = data.draw(perturbed(docs[fname]), label=fname)
     with tempfile.TemporaryDirectory() as tmp:
         case_dir = Path(tmp) / "case"
         shutil.copytree(src, case_dir)
-        _write_json(case_dir / fname, doc)
+        if fname == "case.toml":
+            (case_dir / fname).write_text(_toml_dumps(doc))
+        else:
+            _write_json(case_dir / fname, doc)
         err = io.StringIO()
         with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
             code = main(["run", str(case_dir), "--out", str(Path(tmp) / "out"), "--no-report"])
