@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from . import __version__
+from .results import public_mode
 
 __all__ = ["CaseTask", "BatchSummary", "find_cases", "case_name", "input_hash", "run_one",
            "run_batch", "write_index", "add_arguments", "run", "SUMMARY_FORMAT"]
@@ -199,6 +200,7 @@ def run_one(task: CaseTask) -> dict:
     if runner is None:
         from .pipeline import run_to_dir as runner
     work = _CURRENT_WORK = Path(tempfile.mkdtemp(prefix=f".{task.name}.batch-", dir=out_root))
+    public_mode(work, directory=True)
     target = work / "case"
     log_path = work / "case.log"
     started = _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
@@ -247,6 +249,7 @@ def _remove_temps(out_root: Path, name: str):
 def _record_failure(out_root: Path, task: CaseTask, message: str) -> dict:
     """Record a case whose worker died (no Python exception to catch)."""
     work = Path(tempfile.mkdtemp(prefix=f".{task.name}.batch-", dir=out_root))
+    public_mode(work, directory=True)
     try:
         (work / "case.log").write_text(f"worker process died: {message}\n")
         meta = {"name": task.name, "case_dir": str(task.case_dir), "input_hash": task.digest,

@@ -26,7 +26,7 @@ from .case import VIEWS, Case, read_case
 from .fitting import FitOptions, ViewData, fit_vertebra
 from .geometry import triangulate
 from .levels import level_index
-from .results import CaseResult, LevelResult, write_json_atomic
+from .results import CaseResult, LevelResult, public_mode, write_json_atomic
 
 __all__ = ["RunOptions", "RunOutput", "fit_case", "run_case", "run_to_dir", "MAX_CENTRE_RESIDUAL_MM"]
 
@@ -197,6 +197,7 @@ def run_to_dir(case_dir, out_dir, *, options: RunOptions = RunOptions(), log=Non
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     _remove_stale(out_dir)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial-{os.getpid()}-", dir=out_dir.parent))
+    public_mode(tmp, directory=True)
     try:
         data = run.result.to_json()
         data["options"] = _jsonable(asdict(options))

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["FORMAT", "LevelResult", "RelativePose", "RegionStats", "ViewCalibration",
-           "CaseResult", "write_json_atomic"]
+           "CaseResult", "write_json_atomic", "public_mode"]
 
 FORMAT = "spinereport-results/1"
 NAN = float("nan")
@@ -176,6 +176,15 @@ class CaseResult:
         return d
 
 
+def public_mode(path, *, directory: bool) -> None:
+    """Give a file or directory made by ``tempfile`` (0600/0700) the permissions an
+    ordinary one would have under the process umask, so reports are readable by the
+    people and web servers they are for."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, (0o777 if directory else 0o666) & ~umask)
+
+
 def write_json_atomic(path, data) -> Path:
     """Write JSON to ``path`` through a temporary file in the same directory and a rename,
     so a reader never sees a half-written file."""
@@ -185,6 +194,7 @@ def write_json_atomic(path, data) -> Path:
         with os.fdopen(fd, "w") as fh:
             json.dump(data, fh, indent=1, allow_nan=False)
             fh.write("\n")
+        public_mode(tmp, directory=False)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

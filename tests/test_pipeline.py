@@ -66,3 +66,17 @@ def test_run_to_dir_writes_results_atomically(tmp_path):
     # nothing left behind beside the output, nothing written into the case
     assert sorted(p.name for p in tmp_path.iterdir()) == ["case", "out"]
     assert sorted(p.name for p in root.rglob("*")) == before
+
+
+def test_outputs_are_readable_by_others(tmp_path):
+    import os
+    import stat
+
+    root, _, _ = write_case(tmp_path / "case", levels=("L4", "L5"), seed=1)
+    old = os.umask(0o022)
+    try:
+        run_to_dir(root, tmp_path / "out", options=RunOptions(report=False))
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "out").stat().st_mode) == 0o755
+    assert stat.S_IMODE((tmp_path / "out" / "results.json").stat().st_mode) == 0o644
