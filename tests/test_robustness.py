@@ -459,6 +459,12 @@ def _mid_case(out: Path, moment: str):
     return cond
 
 
+def _as_in_a_terminal():
+    """Child: SIGINT as a terminal delivers it. pytest-xdist workers ignore SIGINT, and an
+    ignored signal is inherited (Python then installs no KeyboardInterrupt handler)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("sig, moment, group", [
     (signal.SIGKILL, "report", True), (signal.SIGTERM, "fit", True), (signal.SIGINT, "report", True),
@@ -471,7 +477,7 @@ def test_interrupted_batch(batch_root, tmp_path, sig, moment, group):
     out = tmp_path / "out"
     before = _snapshot(batch_root)
     proc = subprocess.Popen(_batch(batch_root, out), cwd=REPO, env=_env(), stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, start_new_session=True)
+                            stderr=subprocess.PIPE, start_new_session=True, preexec_fn=_as_in_a_terminal)
     try:
         work = _wait_for(_mid_case(out, moment), proc, what=f"a case's {moment}")
         t0 = time.monotonic()
