@@ -191,37 +191,41 @@ def _simplex(x0, steps):
     return S
 
 
-def _nelder_mead(cost, x0, steps, budget: int, *, xatol, fatol, restart_tol, max_restarts):
-    """Nelder–Mead restarted from its best point until a restart improves by less than
-    ``restart_tol`` (mm), with a simplex half as large each time."""
-    x, f = np.asarray(x0, float), cost(x0)
+def _nelder_mead(cost, pose, steps, budget: int, *, xatol, fatol, restart_tol, max_restarts):
+    """Nelder–Mead about ``pose``, restarted from its best point (the cost re-centred on
+    it, which also rebuilds its active sets) until a restart improves by less than
+    ``restart_tol`` (mm), with a simplex half as large each time. Returns
+    ``(pose, D_mean)``."""
+    cost.set_base(pose)
+    f = cost(np.zeros(6))
     steps = np.asarray(steps, float)
     for _ in range(max_restarts):
         before = cost.evaluations
-        res = minimize(cost, x, method="Nelder-Mead",
-                       options={"initial_simplex": _simplex(x, steps), "xatol": xatol,
-                                "fatol": fatol, "maxfev": max(budget, 50), "adaptive": False})
+        res = minimize(cost, np.zeros(6), method="Nelder-Mead",
+                       options={"initial_simplex": _simplex(np.zeros(6), steps), "xatol": xatol,
+                                "fatol": fatol, "maxfev": max(budget, 50)})
         budget -= cost.evaluations - before
         improved = f - res.fun
         if res.fun < f:
-            x, f = res.x, float(res.fun)
+            pose, f = pose_from_params(res.x, cost.base), float(res.fun)
+            cost.set_base(pose)
         if improved < restart_tol or budget <= 0:
             break
         steps = steps * 0.5
-    return x, f
+    return pose, f
 
 
-def _translation_search(cost, p, maxfev=60):
-    """Short Nelder–Mead over the translations only, rotations held; ``(D_mean, params)``."""
-    p = np.asarray(p, float)
+def _translation_search(cost, pose, maxfev=60):
+    """Short Nelder–Mead over the translation only, the rotation held; ``(D_mean, pose)``."""
+    cost.set_base(pose)
 
     def tcost(t):
-        return cost(np.r_[p[:3], t])
+        return cost(np.r_[0.0, 0.0, 0.0, t])
 
-    r = minimize(tcost, p[3:], method="Nelder-Mead",
-                 options={"initial_simplex": _simplex(p[3:], [2.0, 2.0, 2.0])[:4],
+    r = minimize(tcost, np.zeros(3), method="Nelder-Mead",
+                 options={"initial_simplex": _simplex(np.zeros(3), [2.0, 2.0, 2.0])[:4],
                           "xatol": 0.05, "fatol": 1e-3, "maxfev": maxfev})
-    return float(r.fun), np.r_[p[:3], r.x]
+    return float(r.fun), pose_from_params(np.r_[0.0, 0.0, 0.0, r.x], pose)
 
 
 def _principal_angle(points, weights=None) -> float:
@@ -304,60 +308,40 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
     coarse = coarse_model or model.decimated(opts.coarse_faces)
     c_cost = PoseCost(coarse, views, up=opts.coarse_up)
     base = np.array(start_pose, dtype=np.float64)
-    c_cost.set_base(base)
 
-    starts = [("zero rotation", np.zeros(6))]
+    starts = [("zero rotation", base)]
     if opts.use_contour_angles:
-        starts.append(("contour angles", contour_angle_start(coarse, views, base, up=opts.coarse_up)))
+        starts.append(("contour angles",
+                       pose_from_params(contour_angle_start(coarse, views, base, up=opts.coarse_up), base)))
     for label, T in extra_starts:
-        rel = Rotation.from_matrix(np.asarray(T)[:3, :3] @ base[:3, :3].T).as_euler("xyz", degrees=True)
-        starts.append((label, np.r_[rel, 0.0, 0.0, 0.0]))
+        P = base.copy()
+        P[:3, :3] = np.asarray(T, dtype=np.float64)[:3, :3]
+        starts.append((label, P))
 
     budget = opts.max_evaluations
-    scored = sorted((_translation_search(c_cost, p) + (label,) for label, p in starts), key=lambda s: s[0])
-    f, x, label = scored[0]
+    scored = sorted(((*_translation_search(c_cost, P), label) for label, P in starts), key=lambda s: s[0])
+    f, pose, label = scored[0]
     stages = {"starts": c_cost.evaluations}
     coarse_nm = dict(xatol=opts.coarse_xatol, fatol=opts.coarse_fatol, restart_tol=10 * opts.coarse_fatol,
                      max_restarts=opts.max_restarts)
-    x, f = _nelder_mead(c_cost, x, opts.coarse_simplex, budget // 3, **coarse_nm)
+    pose, f = _nelder_mead(c_cost, pose, opts.coarse_simplex, budget // 3, **coarse_nm)
     # Axial rotation is the least observable turn: probe either side of the optimum and
     # keep a probe only if it ends lower.
     if opts.axial_probe_deg:
-        for s in (-1.0, 1.0):
-            q = x.copy()
-            R = Rotation.from_euler("xyz", x[:3], degrees=True)
-            q[:3] = (Rotation.from_euler("z", s * opts.axial_probe_deg, degrees=True) * R).as_euler("xyz", degrees=True)
-            fq, q, _ = _translation_search(c_cost, q) + ("",)
+        for sign in (-1.0, 1.0):
+            turn = pose_from_params([0.0, 0.0, sign * opts.axial_probe_deg, 0.0, 0.0, 0.0], pose)
+            fq, turned = _translation_search(c_cost, turn)
             if fq < f + opts.axial_margin_mm:
-                q, fq = _nelder_mead(c_cost, q, opts.coarse_simplex, budget // 6, **coarse_nm)
+                turned, fq = _nelder_mead(c_cost, turned, opts.coarse_simplex, budget // 6, **coarse_nm)
                 if fq < f:
-                    x, f, label = q, fq, f"{label}, axial {s * opts.axial_probe_deg:+.0f}°"
-    best = (f, label, x)
+                    pose, f, label = turned, fq, f"{label}, axial {sign * opts.axial_probe_deg:+.0f}°"
     stages["coarse"] = c_cost.evaluations - stages["starts"]
 
-    # Fine stage on the full model, about the coarse optimum; each restart re-centres the
-    # parameters (and the active sets) on the best pose so far.
+    # Fine stage on the full model, from the coarse optimum, on exact active sets.
     f_cost = PoseCost(model, views, up=opts.fine_up, active_deg=opts.active_deg)
-    pose = pose_from_params(best[2], base)
-    f_cost.set_base(pose)
-    f = f_cost(np.zeros(6))
-    steps = np.asarray(opts.fine_simplex, float)
-    fine_budget = budget // 2
-    for _ in range(opts.max_restarts):
-        before = f_cost.evaluations
-        res = minimize(f_cost, np.zeros(6), method="Nelder-Mead",
-                       options={"initial_simplex": _simplex(np.zeros(6), steps), "xatol": opts.xatol,
-                                "fatol": opts.fatol, "maxfev": max(fine_budget, 50)})
-        fine_budget -= f_cost.evaluations - before
-        improved = f - res.fun
-        if res.fun < f:
-            pose, f = pose_from_params(res.x, f_cost.base), float(res.fun)
-            f_cost.set_base(pose)
-        if improved < opts.restart_tol_mm or fine_budget <= 0:
-            break
-        steps = steps * 0.5
-    full = PoseCost(model, views, up=opts.report_up)
-    terms = full.per_view(pose)
+    pose, f = _nelder_mead(f_cost, pose, opts.fine_simplex, budget // 2, xatol=opts.xatol, fatol=opts.fatol,
+                           restart_tol=opts.restart_tol_mm, max_restarts=opts.max_restarts)
+    terms = PoseCost(model, views, up=opts.report_up).per_view(pose)
     stages["fine"] = f_cost.evaluations
     return FitResult(pose, float(sum(terms)), tuple(terms), c_cost.evaluations + f_cost.evaluations,
-                     time.perf_counter() - t0, best[1], [(lbl, f0) for f0, _, lbl in scored], stages)
+                     time.perf_counter() - t0, label, [(lbl, f0) for f0, _, lbl in scored], stages)
