@@ -4,8 +4,9 @@ The optimiser is handed a cost (:class:`PoseCost`: a model, its views, a pose
 parameterisation) and implements none of them.
 
 Parameterisation: ``p = (rx, ry, rz, tx, ty, tz)`` (degrees, mm) about a base pose
-``T0`` (local → world): ``R = Rx(rx) Ry(ry) Rz(rz) · R0`` (world axes, rotation about the
-vertebra's local origin, the body centroid) and ``t = t0 + (tx, ty, tz)``. The paper's
+``T0`` (local → world): ``R = Rz(rz) Ry(ry) Rx(rx) · R0`` (turns about the world axes,
+x first, about the vertebra's local origin, the body centroid) and
+``t = t0 + (tx, ty, tz)``. Every Nelder–Mead restart re-centres ``T0`` on the best pose. The paper's
 start is ``R0 = I`` at the body centre triangulated from the two views.
 
 Search (:func:`fit_vertebra`):
@@ -16,13 +17,14 @@ Search (:func:`fit_vertebra`):
    poses handed in (the pipeline hands in the already-fitted neighbour's orientation).
    Each is scored on a decimated model after a short translation-only search; the best
    goes on.
-2. *coarse* — Nelder–Mead in 6-D on the decimated model (``coarse_faces`` triangles),
-   restarted from its best point with a simplex half as large until a restart gains
+2. *coarse* — Nelder–Mead in 6-D on the decimated model (``coarse_faces`` triangles, the
+   outline classified at the detector's resolution), restarted from its best point with
+   a simplex half as large until a restart gains
    less than ``10 · coarse_fatol``. Axial rotation is the least observable turn, so the
    optimum is then turned by ±``axial_probe_deg`` about Z; a probe that scores within
    ``axial_margin_mm`` after a translation search is optimised too, and kept if lower.
-3. *fine* — Nelder–Mead on the full model from the coarse optimum, restarted (and
-   re-centred) until a restart gains less than ``restart_tol_mm``. Evaluations near the
+3. *fine* — Nelder–Mead on the full model from the coarse optimum, restarted until a
+   restart gains less than ``restart_tol_mm``. Evaluations near the
    current centre use the active sets of :class:`PoseCost`, which give the full model's
    value exactly. The reported D_mean is the full model's at the optimum, with the
    outline classified at ``report_up`` times the detector resolution.
