@@ -18,7 +18,7 @@ Search (:func:`fit_vertebra`):
    Each is scored on a decimated model after a short translation-only search; the best
    goes on.
 2. *coarse* — Nelder–Mead in 6-D on the decimated model (``coarse_faces`` triangles, the
-   outline classified at the detector's resolution), restarted from its best point with
+   outline classified on a raster of ``coarse_raster_mm``), restarted from its best point with
    a simplex half as large until a restart gains
    less than ``10 · coarse_fatol``. Axial rotation is the least observable turn, so the
    optimum is then turned by ±``axial_probe_deg`` about Z; a probe that scores within
@@ -26,8 +26,11 @@ Search (:func:`fit_vertebra`):
 3. *fine* — Nelder–Mead on the full model from the coarse optimum, restarted until a
    restart gains less than ``restart_tol_mm``. Evaluations near the
    current centre use the active sets of :class:`PoseCost`, which give the full model's
-   value exactly. The reported D_mean is the full model's at the optimum, with the
-   outline classified at ``report_up`` times the detector resolution.
+   value exactly. The reported D_mean is the full model's at the optimum.
+
+The outline is classified on a raster whose pixel is about ``fine_raster_mm`` (0.09 mm)
+at the detector (``coarse_raster_mm`` in the coarse stages): at that size D_mean no longer
+changes with the raster (0.35 mm pixels: 4 raster pixels per detector pixel).
 
 Tolerances (:class:`FitOptions`): coarse simplex ``xatol`` 0.05 (deg, mm), ``fatol``
 1e-3 mm; fine ``xatol`` 0.02, ``fatol`` 1e-4 mm (well below the spread of the optimum
@@ -47,7 +50,7 @@ from .models import VertebraModel
 from .silhouette import outer_segments, point_segment_distances
 
 __all__ = ["FitOptions", "ViewData", "PoseCost", "FitResult", "fit_vertebra", "pose_from_params",
-           "contour_angle_start"]
+           "contour_angle_start", "raster_factor"]
 
 
 @dataclass(frozen=True)
@@ -55,9 +58,9 @@ class FitOptions:
     """Knobs of the search; defaults are the product's settings."""
 
     coarse_faces: int = 4000
-    coarse_up: int = 1
-    fine_up: int = 4
-    report_up: int = 4
+    coarse_raster_mm: float = 0.35
+    fine_raster_mm: float = 0.09
+    report_raster_mm: float = 0.09
     coarse_simplex: tuple = (4.0, 4.0, 4.0, 2.0, 2.0, 2.0)
     fine_simplex: tuple = (0.5, 0.5, 0.5, 0.25, 0.25, 0.25)
     coarse_xatol: float = 0.05
@@ -186,6 +189,13 @@ class FitResult:
     stage_evaluations: dict = field(default_factory=dict)
 
 
+def raster_factor(views, raster_mm: float) -> int:
+    """Raster resolution (per detector pixel) whose pixel is about ``raster_mm`` at the
+    detector: what the outline's classification needs is set in mm, not in pixels."""
+    pixel = min(min(v.spacing_mm) for v in views)
+    return max(1, int(round(pixel / raster_mm)))
+
+
 def _simplex(x0, steps):
     S = np.tile(np.asarray(x0, float), (7, 1))
     for i, s in enumerate(steps):
@@ -308,13 +318,14 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
     t0 = time.perf_counter()
     opts = options
     coarse = coarse_model or model.decimated(opts.coarse_faces)
-    c_cost = PoseCost(coarse, views, up=opts.coarse_up)
+    c_up = raster_factor(views, opts.coarse_raster_mm)
+    c_cost = PoseCost(coarse, views, up=c_up)
     base = np.array(start_pose, dtype=np.float64)
 
     starts = [("zero rotation", base)]
     if opts.use_contour_angles:
         starts.append(("contour angles",
-                       pose_from_params(contour_angle_start(coarse, views, base, up=opts.coarse_up), base)))
+                       pose_from_params(contour_angle_start(coarse, views, base, up=c_up), base)))
     for label, T in extra_starts:
         P = base.copy()
         P[:3, :3] = np.asarray(T, dtype=np.float64)[:3, :3]
@@ -340,10 +351,10 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
     stages["coarse"] = c_cost.evaluations - stages["starts"]
 
     # Fine stage on the full model, from the coarse optimum, on exact active sets.
-    f_cost = PoseCost(model, views, up=opts.fine_up, active_deg=opts.active_deg)
+    f_cost = PoseCost(model, views, up=raster_factor(views, opts.fine_raster_mm), active_deg=opts.active_deg)
     pose, f = _nelder_mead(f_cost, pose, opts.fine_simplex, budget // 2, xatol=opts.xatol, fatol=opts.fatol,
                            restart_tol=opts.restart_tol_mm, max_restarts=opts.max_restarts)
-    terms = PoseCost(model, views, up=opts.report_up).per_view(pose)
+    terms = PoseCost(model, views, up=raster_factor(views, opts.report_raster_mm)).per_view(pose)
     stages["fine"] = f_cost.evaluations
     return FitResult(pose, float(sum(terms)), tuple(terms), c_cost.evaluations + f_cost.evaluations,
                      time.perf_counter() - t0, label, [(lbl, f0) for f0, _, lbl in scored], stages)
