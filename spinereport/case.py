@@ -356,6 +356,9 @@ def read_case(root, *, compute_frame=body_frame) -> Case:
             _fail(str(val["truth"]), "must be an object keyed by level name")
     case.ct_is_truth = bool(val.get("ct_is_truth", False))
 
+    if not present:
+        _fail("points.json", f"the case has no levels: no entries in points.json and no models in "
+                             f"{mcfg.get('dir', 'models')}/")
     for lv in sort_levels(present):
         _read_level(case, lv, models_dir, space, points.get(lv), frames.get(lv), compute_frame)
 

@@ -276,3 +276,11 @@ def test_read_case_error_names_the_field(case):
     edit_toml(case, 'source_to_detector_mm = 1300.0', 'source_to_detector_mm = "far"')
     with pytest.raises(CaseError, match="eos.source_to_detector_mm"):
         read_case(case)
+
+
+def test_case_without_levels(case, tmp_path, capsys):
+    (case / "points.json").write_text("{}")
+    for f in (case / "models").iterdir():
+        f.unlink()
+    code, err = run(case, tmp_path, capsys)
+    assert code == 2 and "no levels" in err
