@@ -158,7 +158,7 @@ class VertebraModel:
         return self.vertices @ pose[:3, :3].T + pose[:3, 3]
 
 
-def body_frame(vertices, faces, *, voxel_mm: float = 0.75) -> np.ndarray:
+def body_frame(vertices, faces, *, voxel_mm: float = 1.0) -> np.ndarray:
     """Local frame of a vertebra whose case gives none (see the module docstring).
 
     Parameters
