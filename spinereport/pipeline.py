@@ -107,6 +107,10 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
     """Fit every level of a read case and compute its relative poses and errors."""
     t0 = time.perf_counter()
     say = log or (lambda msg: None)
+
+    def options_for(level):
+        return options.reference_fit if level in case.references.values() else options.fit
+
     results = {}
     for lv in case.levels:
         if lv in case.level_problems:
@@ -117,9 +121,8 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
         # spine neighbours are turned alike, far from the zero-rotation start.
         extra = [(f"orientation of {nb}", results[nb].pose) for nb in _neighbours(lv, results, span=1)
                  if results[nb].status == "ok"]
-        fit_opts = options.reference_fit if lv in case.references.values() else options.fit
         try:
-            results[lv] = _fit_level(case, acq, lv, fit_opts, extra_starts=extra)
+            results[lv] = _fit_level(case, acq, lv, options_for(lv), extra_starts=extra)
         except Exception as exc:  # one level's failure spares the others
             results[lv] = LevelResult(lv, "failed", reason=f"fit failed: {type(exc).__name__}: {exc}")
             say(traceback.format_exc())
@@ -131,9 +134,8 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
     for lv in [lv for lv, r in results.items() if r.status == "ok" and _doubt(lv, results)]:
         extra = [(f"orientation of {nb}", results[nb].pose)
                  for nb in _neighbours(lv, [k for k, r in results.items() if r.status == "ok"], span=1)]
-        fit_opts = options.reference_fit if lv in case.references.values() else options.fit
         try:
-            again = _fit_level(case, acq, lv, fit_opts, extra_starts=extra)
+            again = _fit_level(case, acq, lv, options_for(lv), extra_starts=extra)
         except Exception:
             continue
         if again.status == "ok" and again.d_mean_mm < results[lv].d_mean_mm:
