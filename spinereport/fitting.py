@@ -68,7 +68,7 @@ class FitOptions:
     xatol: float = 0.02
     fatol: float = 1e-4
     restart_tol_mm: float = 1e-4
-    max_restarts: int = 3
+    max_restarts: int = 2
     axial_margin_mm: float = 0.15
     active_deg: float | None = 4.0
     max_evaluations: int = 3000
