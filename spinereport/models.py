@@ -10,7 +10,7 @@ column vectors, translation in ``M[:3, 3]``, composition by matrix product.
 Where a case gives no frame for a level, :func:`body_frame` builds one: axes parallel
 to the RAS patient axes, origin at the centroid of the vertebral-body part, found as the
 largest thick part of the solid. The solid is voxelised (``voxel_mm``), its inner
-distance map computed, and the solid *opened* by a ball of radius ``0.6 · R_max``
+distance map computed, and the solid *opened* by a ball of radius ``0.7 · R_max``
 (``R_max`` the radius of the largest inscribed ball, which lies in the body): the thin
 posterior elements, pedicles and processes vanish, the body stays. The origin is the
 centroid of the largest connected part of that opening.
@@ -183,7 +183,7 @@ def body_frame(vertices, faces, *, voxel_mm: float = 1.0) -> np.ndarray:
     solid = np.asarray(vox.matrix, dtype=bool)
     solid = np.pad(solid, 2)
     inner = ndimage.distance_transform_edt(solid)
-    r = 0.6 * inner.max()
+    r = 0.7 * inner.max()
     seeds = inner >= r
     opened = ndimage.distance_transform_edt(~seeds) <= r
     opened &= solid

@@ -73,3 +73,18 @@ def test_decimated_model_stays_closed():
     assert len(d.faces) <= 1100
     mesh_edges(d.faces)        # raises when not closed
     assert trimesh.Trimesh(d.vertices, d.faces).is_watertight
+
+
+def test_body_frame_on_simulated_cervical_and_thoracic(tmp_path):
+    """Cervical lateral masses and upper-thoracic pedicles are thick: they must not stay
+    joined to the body (the simulator knows the true body centroid)."""
+    import json
+
+    from spinereport.sim.simulate import simulate_case
+
+    case = simulate_case(tmp_path / "c", modality="eos", levels="C3-T1", seed=5, pixel_mm=0.7)
+    frames = json.loads((case / "frames.json").read_text())
+    for lv in ("C3", "C5", "T1"):
+        V, F = load_mesh(case / "models" / f"{lv}.stl")
+        F_est = body_frame(V, F)
+        assert np.linalg.norm(F_est[:3, 3] - np.asarray(frames[lv])[:3, 3]) < 1.5, lv
