@@ -32,8 +32,8 @@ The outline is classified on a raster whose pixel is about ``fine_raster_mm`` (0
 at the detector (``coarse_raster_mm`` in the coarse stages): at that size D_mean no longer
 changes with the raster (0.35 mm pixels: 4 raster pixels per detector pixel).
 
-Tolerances (:class:`FitOptions`): coarse simplex ``xatol`` 0.05 (deg, mm), ``fatol``
-1e-3 mm; fine ``xatol`` 0.02, ``fatol`` 1e-4 mm (well below the spread of the optimum
+Tolerances (:class:`FitOptions`): coarse simplex ``xatol`` 0.1 (deg, mm), ``fatol``
+3e-3 mm (the fine stage finishes the job); fine ``xatol`` 0.02, ``fatol`` 1e-4 mm (well below the spread of the optimum
 under 0.5 mm picking noise); restarts stop below 1e-4 mm
 improvement, or after ``max_restarts``; ``max_evaluations`` bounds the whole search.
 """
@@ -63,8 +63,8 @@ class FitOptions:
     report_raster_mm: float = 0.09
     coarse_simplex: tuple = (4.0, 4.0, 4.0, 2.0, 2.0, 2.0)
     fine_simplex: tuple = (0.5, 0.5, 0.5, 0.25, 0.25, 0.25)
-    coarse_xatol: float = 0.05
-    coarse_fatol: float = 1e-3
+    coarse_xatol: float = 0.1
+    coarse_fatol: float = 3e-3
     xatol: float = 0.02
     fatol: float = 1e-4
     restart_tol_mm: float = 1e-4
