@@ -9,7 +9,21 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["silhouette_segments", "bounds", "draw_segments", "classify_pieces", "min_distances"]
+__all__ = ["project_rational", "silhouette_segments", "bounds", "draw_segments", "outer_pieces", "outer_distances", "min_distances"]
+
+
+@njit(cache=True, nogil=True)
+def project_rational(V, A, B):
+    """Pixels ``(n, 2)`` of the points ``V (n, 3)``: ``(A[k]·[v, 1]) / (B[k]·[v, 1])``
+    (see :meth:`spinereport.geometry.Camera.rational`)."""
+    n = V.shape[0]
+    uv = np.empty((n, 2))
+    for i in range(n):
+        x, y, z = V[i, 0], V[i, 1], V[i, 2]
+        for k in range(2):
+            uv[i, k] = ((A[k, 0] * x + A[k, 1] * y + A[k, 2] * z + A[k, 3])
+                        / (B[k, 0] * x + B[k, 1] * y + B[k, 2] * z + B[k, 3]))
+    return uv
 
 
 @njit(cache=True, nogil=True)
@@ -17,34 +31,38 @@ def silhouette_segments(uv, faces, edges, edge_faces):
     """Silhouette edges of a projected closed mesh.
 
     Returns ``seg (s, 2, 2)`` end points (pixels) and ``third (s, 2)``: the projected third
-    vertex of the first face beside each edge (both faces fold to that side).
+    vertex of the larger face beside each edge (both faces fold to that side).
     """
     m = faces.shape[0]
-    front = np.empty(m, np.bool_)
+    area = np.empty(m)
     for f in range(m):
         a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
         abx = uv[b, 0] - uv[a, 0]
         aby = uv[b, 1] - uv[a, 1]
         acx = uv[c, 0] - uv[a, 0]
         acy = uv[c, 1] - uv[a, 1]
-        front[f] = abx * acy - aby * acx > 0.0
+        area[f] = abx * acy - aby * acx
     k = edges.shape[0]
     count = 0
     for e in range(k):
-        if front[edge_faces[e, 0]] != front[edge_faces[e, 1]]:
+        if (area[edge_faces[e, 0]] > 0.0) != (area[edge_faces[e, 1]] > 0.0):
             count += 1
     seg = np.empty((count, 2, 2))
     third = np.empty((count, 2))
     j = 0
     for e in range(k):
         f0 = edge_faces[e, 0]
-        if front[f0] != front[edge_faces[e, 1]]:
+        f1 = edge_faces[e, 1]
+        if (area[f0] > 0.0) != (area[f1] > 0.0):
             i0, i1 = edges[e, 0], edges[e, 1]
             seg[j, 0, 0] = uv[i0, 0]
             seg[j, 0, 1] = uv[i0, 1]
             seg[j, 1, 0] = uv[i1, 0]
             seg[j, 1, 1] = uv[i1, 1]
-            t = faces[f0, 0] + faces[f0, 1] + faces[f0, 2] - i0 - i1
+            # both faces fold to one side; a face seen edge-on has its third vertex on
+            # the edge's line, so the larger one says which side
+            f = f0 if abs(area[f0]) >= abs(area[f1]) else f1
+            t = faces[f, 0] + faces[f, 1] + faces[f, 2] - i0 - i1
             third[j, 0] = uv[t, 0]
             third[j, 1] = uv[t, 1]
             j += 1
@@ -105,145 +123,6 @@ def _at(mask, x, y):
 
 
 @njit(cache=True, nogil=True)
-def _grid(q, cell):
-    """Bucket the segments ``q (s, 2, 2)`` (raster coordinates) by the grid cells their
-    bounding boxes touch: CSR ``(start, items)`` over ``gw * gh`` cells."""
-    s_n = q.shape[0]
-    gw = int(np.ceil((max(q[:, :, 0].max(), 1.0) + 1) / cell))
-    gh = int(np.ceil((max(q[:, :, 1].max(), 1.0) + 1) / cell))
-    counts = np.zeros(gw * gh + 1, np.int64)
-    for s in range(s_n):
-        x0, x1, y0, y1 = _cells(q, s, cell, gw, gh)
-        for gy in range(y0, y1 + 1):
-            for gx in range(x0, x1 + 1):
-                counts[gy * gw + gx + 1] += 1
-    start = np.cumsum(counts)
-    fill = start[:-1].copy()
-    items = np.empty(start[-1], np.int64)
-    for s in range(s_n):
-        x0, x1, y0, y1 = _cells(q, s, cell, gw, gh)
-        for gy in range(y0, y1 + 1):
-            for gx in range(x0, x1 + 1):
-                c = gy * gw + gx
-                items[fill[c]] = s
-                fill[c] += 1
-    return start, items, gw, gh
-
-
-@njit(cache=True, nogil=True)
-def _cells(q, s, cell, gw, gh):
-    """Grid cell range ``(x0, x1, y0, y1)`` of segment ``s``'s bounding box (raster
-    coordinates are non-negative, so truncation is the floor)."""
-    inv = 1.0 / cell
-    x0 = max(int(min(q[s, 0, 0], q[s, 1, 0]) * inv), 0)
-    x1 = min(int(max(q[s, 0, 0], q[s, 1, 0]) * inv), gw - 1)
-    y0 = max(int(min(q[s, 0, 1], q[s, 1, 1]) * inv), 0)
-    y1 = min(int(max(q[s, 0, 1], q[s, 1, 1]) * inv), gh - 1)
-    return x0, x1, y0, y1
-
-
-@njit(cache=True, nogil=True)
-def _blocked(ax, ay, bx, by, own, q, nrm, start, items, gw, gh, cell):
-    """Does the ray ``a -> b`` cross a silhouette segment other than ``own`` from the side
-    of that segment's faces (leaving it along its outward normal ``nrm``)? Crossing a
-    line from its outer side (the far wall of a notch) does not count."""
-    inv = 1.0 / cell
-    x0 = max(int(max(min(ax, bx), 0.0) * inv), 0)
-    x1 = min(int(max(max(ax, bx), 0.0) * inv), gw - 1)
-    y0 = max(int(max(min(ay, by), 0.0) * inv), 0)
-    y1 = min(int(max(max(ay, by), 0.0) * inv), gh - 1)
-    rx, ry = bx - ax, by - ay
-    for gy in range(y0, y1 + 1):
-        for gx in range(x0, x1 + 1):
-            c = gy * gw + gx
-            for k in range(start[c], start[c + 1]):
-                s = items[k]
-                if s == own:
-                    continue
-                cx, cy = q[s, 0, 0], q[s, 0, 1]
-                dx, dy = q[s, 1, 0] - cx, q[s, 1, 1] - cy
-                den = rx * dy - ry * dx
-                if den == 0.0:
-                    continue
-                t = ((cx - ax) * dy - (cy - ay) * dx) / den
-                u = ((cx - ax) * ry - (cy - ay) * rx) / den
-                if 1e-9 < t <= 1.0 and 0.0 <= u <= 1.0 and rx * nrm[s, 0] + ry * nrm[s, 1] > 0.0:
-                    return True
-    return False
-
-
-@njit(cache=True, nogil=True)
-def classify_pieces(seg, third, q, qthird, outside, max_len, steps):
-    """Outer parts of the silhouette segments (see :func:`spinereport.silhouette.outer_segments`).
-
-    Each segment is cut into equal pieces no longer than ``max_len`` raster pixels. A piece
-    is outer when a short ray from its middle along the segment's outward normal (away
-    from its faces' third vertex) reaches the flood-filled ``outside`` at one of the
-    distances ``steps`` (raster pixels) and crosses, exactly, no other silhouette segment
-    from that segment's inner side. Returns the kept parts, pixels ``(p, 2, 2)``: runs of consecutive kept pieces
-    of a segment joined into one.
-    """
-    n_seg = seg.shape[0]
-    reach = steps[-1]
-    cell = max(8.0, reach)
-    start, items, gw, gh = _grid(q, cell)
-    nrm = np.zeros((n_seg, 2))
-    for s in range(n_seg):
-        dx = q[s, 1, 0] - q[s, 0, 0]
-        dy = q[s, 1, 1] - q[s, 0, 1]
-        L = np.sqrt(dx * dx + dy * dy)
-        if L > 0:
-            nx, ny = -dy / L, dx / L
-            if nx * (qthird[s, 0] - q[s, 0, 0]) + ny * (qthird[s, 1] - q[s, 0, 1]) > 0:
-                nx, ny = -nx, -ny
-            nrm[s, 0], nrm[s, 1] = nx, ny
-    total = 0
-    counts = np.empty(n_seg, np.int64)
-    for s in range(n_seg):
-        dx = q[s, 1, 0] - q[s, 0, 0]
-        dy = q[s, 1, 1] - q[s, 0, 1]
-        L = np.sqrt(dx * dx + dy * dy)
-        n = max(1, int(np.ceil(L / max_len)))
-        counts[s] = n
-        total += n
-    out = np.empty((total, 2, 2))
-    j = 0
-    for s in range(n_seg):
-        dx = q[s, 1, 0] - q[s, 0, 0]
-        dy = q[s, 1, 1] - q[s, 0, 1]
-        L = np.sqrt(dx * dx + dy * dy)
-        nx, ny = nrm[s, 0], nrm[s, 1]
-        n = counts[s]
-        run = -1                       # first piece of the current run of kept pieces
-        for k in range(n + 1):
-            keep = False
-            if k < n and L > 0:
-                tm = (k + 0.5) / n
-                mx = q[s, 0, 0] + tm * dx
-                my = q[s, 0, 1] + tm * dy
-                for st in steps:
-                    if _at(outside, mx + st * nx, my + st * ny):
-                        keep = True
-                        break
-                if keep:
-                    keep = not _blocked(mx, my, mx + reach * nx, my + reach * ny, s, q, nrm, start,
-                                        items, gw, gh, cell)
-            if keep and run < 0:
-                run = k
-            elif not keep and run >= 0:
-                # consecutive kept pieces of one segment are emitted as one piece
-                t0 = run / n
-                t1 = k / n
-                for c in range(2):
-                    d = seg[s, 1, c] - seg[s, 0, c]
-                    out[j, 0, c] = seg[s, 0, c] + t0 * d
-                    out[j, 1, c] = seg[s, 0, c] + t1 * d
-                j += 1
-                run = -1
-    return out[:j]
-
-
-@njit(cache=True, nogil=True)
 def min_distances(points, segments, sx, sy):
     """Distance from each point to its nearest segment after scaling columns by ``sx``
     and rows by ``sy``; ``inf`` when there are no segments."""
@@ -269,4 +148,279 @@ def min_distances(points, segments, sx, sy):
             if d2 < best:
                 best = d2
         out[i] = np.sqrt(best)
+    return out
+
+
+
+
+# --- Which pieces of silhouette edge are on the outer outline ------------------------
+#
+# Each silhouette segment is cut into equal pieces of at most ``max_len`` raster pixels and
+# a piece is judged at its middle ``m``, just outside it (``m + 1e-4 n``, ``n`` the
+# outward normal, away from the segment's faces):
+#
+# * covered — the number of shadow layers there is counted exactly along a ray to
+#   infinity: each silhouette segment crossed changes it by one pair of layers, up or
+#   down by the side its faces are on. A covered point is inside the shadow, so the piece
+#   is inner. This also tells, of several lines stacked closer than any raster resolves
+#   (an end plate seen edge-on), the outermost.
+# * uncovered — the piece borders the shadow; it is outer when that empty space reaches
+#   the region's border, which the flood-filled raster says: a probe at one of ``steps``
+#   raster pixels along ``n`` lands in the filled outside (128).
+#
+# D_mean needs per picked point only its nearest outer piece, so :func:`outer_distances`
+# walks the segments near each point nearest first and classifies only pieces that
+# could beat the best found; :func:`outer_pieces` classifies them all (for drawing).
+
+@njit(cache=True, nogil=True)
+def _normals(q, qthird):
+    """Outward unit normal of each segment: away from its faces' third vertex."""
+    n_seg = q.shape[0]
+    nrm = np.zeros((n_seg, 2))
+    for s in range(n_seg):
+        dx = q[s, 1, 0] - q[s, 0, 0]
+        dy = q[s, 1, 1] - q[s, 0, 1]
+        L = np.sqrt(dx * dx + dy * dy)
+        if L > 0:
+            nx, ny = -dy / L, dx / L
+            if nx * (qthird[s, 0] - q[s, 0, 0]) + ny * (qthird[s, 1] - q[s, 0, 1]) > 0:
+                nx, ny = -nx, -ny
+            nrm[s, 0], nrm[s, 1] = nx, ny
+    return nrm
+
+
+@njit(cache=True, nogil=True)
+def _pieces(q, max_len):
+    """Number of pieces of each segment and the offset of its first in a flat array."""
+    n_seg = q.shape[0]
+    counts = np.empty(n_seg, np.int64)
+    offset = np.empty(n_seg, np.int64)
+    total = 0
+    for s in range(n_seg):
+        dx = q[s, 1, 0] - q[s, 0, 0]
+        dy = q[s, 1, 1] - q[s, 0, 1]
+        counts[s] = max(1, int(np.ceil(np.sqrt(dx * dx + dy * dy) / max_len)))
+        offset[s] = total
+        total += counts[s]
+    return counts, offset, total
+
+
+@njit(cache=True, nogil=True)
+def _bands(q, width):
+    """Bucket the segments by horizontal bands of ``width`` rows: CSR ``(start, items, n)``."""
+    n_seg = q.shape[0]
+    top = 1.0
+    for s in range(n_seg):
+        top = max(top, q[s, 0, 1], q[s, 1, 1])
+    nb = int(top / width) + 1
+    counts = np.zeros(nb + 1, np.int64)
+    for s in range(n_seg):
+        b0 = max(int(min(q[s, 0, 1], q[s, 1, 1]) / width), 0)
+        b1 = min(int(max(q[s, 0, 1], q[s, 1, 1]) / width), nb - 1)
+        for b in range(b0, b1 + 1):
+            counts[b + 1] += 1
+    start = np.cumsum(counts)
+    fill = start[:-1].copy()
+    items = np.empty(start[-1], np.int64)
+    for s in range(n_seg):
+        b0 = max(int(min(q[s, 0, 1], q[s, 1, 1]) / width), 0)
+        b1 = min(int(max(q[s, 0, 1], q[s, 1, 1]) / width), nb - 1)
+        for b in range(b0, b1 + 1):
+            items[fill[b]] = s
+            fill[b] += 1
+    return start, items, nb
+
+
+@njit(cache=True, nogil=True)
+def _coverage(x, y, sign, q, nrm, start, items, nb, width):
+    """Shadow layers at ``(x, y)``, in pairs, counted along the horizontal ray towards
+    ``sign`` · columns: +1 for each segment it leaves from its faces' side, −1 for each
+    it enters. End points are sided half-open, so a ray through a shared vertex counts
+    once."""
+    b = int(np.floor(y / width))
+    if b < 0 or b >= nb:
+        return 0
+    cov = 0
+    for k in range(start[b], start[b + 1]):
+        s = items[k]
+        ay = q[s, 0, 1]
+        by = q[s, 1, 1]
+        if (ay > y) == (by > y):
+            continue
+        w = q[s, 0, 0] + (y - ay) / (by - ay) * (q[s, 1, 0] - q[s, 0, 0])
+        if (w - x) * sign <= 0.0:
+            continue
+        if nrm[s, 0] * sign > 0.0:
+            cov += 1
+        else:
+            cov -= 1
+    return cov
+
+
+@njit(cache=True, nogil=True)
+def _is_outer(mx, my, s, nrm, start, items, nb, width, q, raster, steps):
+    nx, ny = nrm[s, 0], nrm[s, 1]
+    # the raster first: it is one look-up, and most inner pieces fail it
+    for st in steps:
+        if _at(raster, mx + st * nx, my + st * ny) == 128:
+            return _coverage(mx + 1e-4 * nx, my + 1e-4 * ny, 1.0 if nx >= 0.0 else -1.0,
+                             q, nrm, start, items, nb, width) <= 0
+    return False
+
+
+@njit(cache=True, nogil=True)
+def _seg_dist(px, py, ax, ay, bx, by, sx, sy):
+    """Distance from ``p`` to segment ``ab`` after scaling columns by ``sx``, rows by ``sy``."""
+    ax, ay, bx, by = ax * sx, ay * sy, bx * sx, by * sy
+    px, py = px * sx, py * sy
+    dx, dy = bx - ax, by - ay
+    dd = dx * dx + dy * dy
+    t = 0.0
+    if dd > 0:
+        t = min(max(((px - ax) * dx + (py - ay) * dy) / dd, 0.0), 1.0)
+    ex, ey = px - ax - t * dx, py - ay - t * dy
+    return np.sqrt(ex * ex + ey * ey)
+
+
+#: Height of the bands, raster pixels.
+BAND = 4.0
+
+
+@njit(cache=True, nogil=True)
+def outer_pieces(seg, q, qthird, max_len, raster, steps):
+    """Every outer piece of the silhouette segments (see the block comment). ``seg`` in
+    pixels, ``q`` and ``qthird`` the same in raster coordinates. Returns the kept parts,
+    pixels ``(p, 2, 2)``, runs of consecutive kept pieces of a segment joined."""
+    n_seg = q.shape[0]
+    nrm = _normals(q, qthird)
+    start, items, nb = _bands(q, BAND)
+    counts, offset, total = _pieces(q, max_len)
+    out = np.empty((total, 2, 2))
+    j = 0
+    for s in range(n_seg):
+        dx = q[s, 1, 0] - q[s, 0, 0]
+        dy = q[s, 1, 1] - q[s, 0, 1]
+        n = counts[s]
+        run = -1
+        for k in range(n + 1):
+            keep = False
+            if k < n and (dx != 0.0 or dy != 0.0):
+                tm = (k + 0.5) / n
+                keep = _is_outer(q[s, 0, 0] + tm * dx, q[s, 0, 1] + tm * dy, s, nrm, start, items, nb, BAND,
+                                 q, raster, steps)
+            if keep and run < 0:
+                run = k
+            elif not keep and run >= 0:
+                t0 = run / n
+                t1 = k / n
+                for c in range(2):
+                    d = seg[s, 1, c] - seg[s, 0, c]
+                    out[j, 0, c] = seg[s, 0, c] + t0 * d
+                    out[j, 1, c] = seg[s, 0, c] + t1 * d
+                j += 1
+                run = -1
+    return out[:j]
+
+
+@njit(cache=True, nogil=True)
+def outer_distances(q, qthird, pts, sx, sy, max_len, raster, steps):
+    """Distance from each point to its nearest outer piece (see the block comment).
+
+    ``q``, ``qthird``, ``pts`` in raster coordinates; ``sx``, ``sy`` mm per raster pixel
+    along columns and rows. Returns ``(p,)`` mm, ``inf`` without segments. The same values
+    as :func:`min_distances` over :func:`outer_pieces`.
+    """
+    n_seg = q.shape[0]
+    n_pts = pts.shape[0]
+    out = np.full(n_pts, np.inf)
+    if n_seg == 0:
+        return out
+    nrm = _normals(q, qthird)
+    start, items, nb = _bands(q, BAND)
+    counts, offset, total = _pieces(q, max_len)
+    state = np.full(total, -1, np.int8)          # -1 not yet judged, 0 inner, 1 outer
+    stamp = np.full(n_seg, -1, np.int64)
+    cand_d = np.empty(n_seg)
+    cand_s = np.empty(n_seg, np.int64)
+    piece_d = np.empty(int(counts.max()))
+    for i in range(n_pts):
+        px, py = pts[i, 0], pts[i, 1]
+        b0 = min(max(int(np.floor(py / BAND)), 0), nb - 1)
+        lo_b, hi_b = b0, b0 - 1                    # bands gathered so far: none
+        best = np.inf
+        nc = 0
+        while True:
+            # gather the next band on the nearer open side
+            below = lo_b > 0
+            above = hi_b < nb - 1
+            if hi_b < lo_b:
+                b = b0
+                hi_b = b0
+            elif below and (not above or py - lo_b * BAND <= (hi_b + 1) * BAND - py):
+                lo_b -= 1
+                b = lo_b
+            elif above:
+                hi_b += 1
+                b = hi_b
+            else:
+                b = -1
+            if b >= 0:
+                for k in range(start[b], start[b + 1]):
+                    s = items[k]
+                    if stamp[s] == i:
+                        continue
+                    stamp[s] = i
+                    d = _seg_dist(px, py, q[s, 0, 0], q[s, 0, 1], q[s, 1, 0], q[s, 1, 1], sx, sy)
+                    if d < best:
+                        cand_d[nc] = d
+                        cand_s[nc] = s
+                        nc += 1
+            # every segment not gathered lies in a band beyond lo_b .. hi_b
+            lb = np.inf
+            if lo_b > 0:
+                lb = min(lb, max(py - lo_b * BAND, 0.0) * sy)
+            if hi_b < nb - 1:
+                lb = min(lb, max((hi_b + 1) * BAND - py, 0.0) * sy)
+            # judge the gathered segments nearer than that, nearest first
+            while True:
+                j = -1
+                dj = min(lb, best)
+                for c in range(nc):
+                    if cand_d[c] < dj:
+                        dj = cand_d[c]
+                        j = c
+                if j < 0:
+                    break
+                s = cand_s[j]
+                cand_d[j] = np.inf
+                ax, ay = q[s, 0, 0], q[s, 0, 1]
+                bx, by = q[s, 1, 0], q[s, 1, 1]
+                n = counts[s]
+                for kk in range(n):
+                    t0 = kk / n
+                    t1 = (kk + 1) / n
+                    piece_d[kk] = _seg_dist(px, py, ax + t0 * (bx - ax), ay + t0 * (by - ay),
+                                            ax + t1 * (bx - ax), ay + t1 * (by - ay), sx, sy)
+                while True:
+                    kk = -1
+                    dk = best
+                    for k2 in range(n):
+                        if piece_d[k2] < dk:
+                            dk = piece_d[k2]
+                            kk = k2
+                    if kk < 0:
+                        break
+                    piece_d[kk] = np.inf
+                    st = state[offset[s] + kk]
+                    if st < 0:
+                        tm = (kk + 0.5) / n
+                        st = 1 if _is_outer(ax + tm * (bx - ax), ay + tm * (by - ay), s, nrm, start, items, nb,
+                                            BAND, q, raster, steps) else 0
+                        state[offset[s] + kk] = st
+                    if st == 1:
+                        best = dk
+                        break
+            if best <= lb:
+                break
+        out[i] = best
     return out

@@ -46,8 +46,10 @@ import numpy as np
 from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
+from . import _kernels as K
+from .geometry import posed_rational
 from .models import VertebraModel
-from .silhouette import outer_segments, point_segment_distances
+from .silhouette import outer_segments, outline_distances
 
 __all__ = ["FitOptions", "ViewData", "PoseCost", "FitResult", "fit_vertebra", "pose_from_params",
            "contour_angle_start", "raster_factor"]
@@ -121,6 +123,7 @@ class PoseCost:
         self.evaluations = 0
         self.active_deg = active_deg
         self._scales = [(v.spacing_mm[1], v.spacing_mm[0]) for v in self.views]
+        self._vertices = np.ascontiguousarray(model.vertices, dtype=np.float64)
         self._active = None
         self.set_base(np.eye(4))
 
@@ -147,7 +150,7 @@ class PoseCost:
         faces = v_inv.reshape(faces.shape).astype(np.int64)
         remap = np.full(len(m.vertices), -1, np.int64)
         remap[vid] = np.arange(len(vid))
-        return (m.vertices[vid], faces, remap[edges], f_inv.reshape(ef.shape).astype(np.int64))
+        return (np.ascontiguousarray(m.vertices[vid], dtype=np.float64), faces, remap[edges], f_inv.reshape(ef.shape).astype(np.int64))
 
     def _within(self, pose) -> bool:
         dR = pose[:3, :3] @ self.base[:3, :3].T
@@ -156,18 +159,14 @@ class PoseCost:
 
     def per_view(self, pose: np.ndarray) -> list[float]:
         active = self._active is not None and self._within(pose)
-        R, t = pose[:3, :3], pose[:3, 3]
-        W = None if active else self.model.world_vertices(pose)
         out = []
         for i, (v, scale) in enumerate(zip(self.views, self._scales)):
             if active:
                 V, F, E, EF = self._active[i]
-                uv = v.camera.project(V @ R.T + t)
             else:
-                F, E, EF = self.model.faces, self.edges, self.edge_faces
-                uv = v.camera.project(W)
-            seg = outer_segments(uv, F, E, EF, up=self.up)
-            out.append(float(point_segment_distances(v.contour, seg, scale).mean()))
+                V, F, E, EF = self._vertices, self.model.faces, self.edges, self.edge_faces
+            uv = K.project_rational(V, *posed_rational(v.camera, pose))
+            out.append(float(outline_distances(uv, F, E, EF, v.contour, scale, up=self.up).mean()))
         return out
 
     def __call__(self, params) -> float:

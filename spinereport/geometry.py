@@ -30,6 +30,7 @@ __all__ = [
     "Camera",
     "EOSView",
     "PinholeView",
+    "posed_rational",
     "DLTResult",
     "dlt",
     "triangulate",
@@ -57,6 +58,11 @@ class Camera(Protocol):
 
     def ray_direction(self, points: np.ndarray) -> np.ndarray:
         """Unit direction of the ray through each point, ``(n, 3)``, source to detector."""
+
+    def rational(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(A, B)``, each ``(2, 4)``: pixel ``k`` of world point ``p`` is
+        ``(A[k] · [p, 1]) / (B[k] · [p, 1])``. Both camera models are of this form, which
+        lets the hot path fold a pose into the camera (:func:`posed_rational`)."""
 
 
 @dataclass(frozen=True)
@@ -107,6 +113,23 @@ class EOSView:
         row = (self.height - 1) - p[:, 2] / s_row
         return np.column_stack([col, row])
 
+    def rational(self):
+        h, b = self._axes()
+        s_row, s_col = self.spacing_mm
+        A = np.zeros((2, 4))
+        B = np.zeros((2, 4))
+        # column: (c0 (d + p_b) + SDD p_h / s_col) / (d + p_b)
+        A[0, h] = self.source_to_detector_mm / s_col
+        A[0, b] = self.center_column
+        A[0, 3] = self.center_column * self.source_to_isocenter_mm
+        B[0, b] = 1.0
+        B[0, 3] = self.source_to_isocenter_mm
+        # row: (height - 1) - z / s_row
+        A[1, 2] = -1.0 / s_row
+        A[1, 3] = self.height - 1
+        B[1, 3] = 1.0
+        return A, B
+
     def depth(self, points) -> np.ndarray:
         p = _points3(points)
         return self.source_to_isocenter_mm + p[:, self._axes()[1]]
@@ -142,6 +165,9 @@ class PinholeView:
         h = p @ self.P[:, :3].T + self.P[:, 3]
         return h[:, :2] / h[:, 2:3]
 
+    def rational(self):
+        return self.P[:2].copy(), np.vstack([self.P[2], self.P[2]])
+
     def depth(self, points) -> np.ndarray:
         p = _points3(points)
         return p @ self.P[2, :3] + self.P[2, 3]
@@ -155,6 +181,13 @@ class PinholeView:
     def center(self) -> np.ndarray:
         """The source (camera centre) in world mm: the null vector of ``P``."""
         return -np.linalg.solve(self.P[:, :3], self.P[:, 3])
+
+
+def posed_rational(camera, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`Camera.rational` of ``camera`` for points given in a frame at ``pose``
+    (4×4, local → world): ``[p, 1]`` of the world point is ``pose @ [x, 1]``."""
+    A, B = camera.rational()
+    return A @ pose, B @ pose
 
 
 @dataclass(frozen=True)

@@ -13,13 +13,16 @@ triangle. :func:`outer_segments` therefore
    vertebra's own region only (never the whole radiograph) holds the silhouette edges
    drawn as lines at ``up`` times the detector resolution, and the outside flood-filled
    from the region's border. Each edge is cut into pieces of at most ``PIECE_PX`` raster pixels;
-   a piece is outer when, stepping outward from it (away from its two faces), the
-   outside is reached and no other silhouette edge is crossed on the way — the crossing
-   is tested exactly, so of several lines closer together than the raster resolves
-   only the outermost counts.
+   a piece is outer when the point just beyond it (away from its two faces) is not
+   covered by the shadow — counted exactly, from the silhouette edges a ray from there
+   crosses, so of several lines closer together than any raster resolves only the
+   outermost counts — and the raster's outside is reached stepping outward from it
+   (a notch opens to the border; a hole does not).
 
 The result is a set of exact 2D segments, so distances to it are sub-pixel; the raster
 only decides, per piece of ``PIECE_PX / up`` pixel, which segments count.
+:func:`outline_distances` gives D_mean's distances without classifying the whole outline:
+only the pieces that could be nearest to a picked point are judged.
 
 The loops are compiled (:mod:`spinereport._kernels`, numba); OpenCV flood-fills.
 
@@ -33,12 +36,11 @@ import numpy as np
 
 from . import _kernels as K
 
-__all__ = ["silhouette_edges", "outer_segments", "point_segment_distances", "d_mean_view"]
+__all__ = ["silhouette_edges", "outer_segments", "outline_distances", "point_segment_distances", "d_mean_view"]
 
 #: Length of the pieces classified, raster pixels.
 PIECE_PX = 2.0
-#: Outward probe distances, raster pixels; the last is also the length of the exact
-#: "is anything in the way" ray.
+#: Outward probe distances, raster pixels.
 PROBE_STEPS = np.array([1.5, 2.5, 3.5])
 
 
@@ -78,10 +80,19 @@ def outer_segments(uv, faces, edges, edge_faces, *, up: int = 4, margin_px: int 
         Parts of silhouette edges on the outline, pixels ``[column, row]``, resolved to
         ``PIECE_PX / up`` pixel along each edge; empty when nothing projects.
     """
+    prep = _prepare(uv, faces, edges, edge_faces, up, margin_px)
+    if prep is None:
+        return np.zeros((0, 2, 2))
+    seg, q, qt, lo, img = prep
+    return K.outer_pieces(seg, q, qt, PIECE_PX, img, PROBE_STEPS)
+
+
+def _prepare(uv, faces, edges, edge_faces, up, margin_px):
+    """Silhouette segments in pixels and raster coordinates, and the flood-filled raster."""
     uv = np.ascontiguousarray(uv, dtype=np.float64)
     seg, third = K.silhouette_segments(uv, faces, edges, edge_faces)
     if len(seg) == 0:
-        return np.zeros((0, 2, 2))
+        return None
     lo, hi = K.bounds(seg)
     q = (seg - lo) * up + margin_px                          # raster coordinates
     size = np.ceil((hi - lo) * up).astype(int) + 2 * margin_px + 1
@@ -92,13 +103,40 @@ def outer_segments(uv, faces, edges, edge_faces, *, up: int = 4, margin_px: int 
     K.draw_segments(img, q)
     # Outside = what the border reaches without crossing a silhouette line.
     cv2.floodFill(img, None, (0, 0), 128, flags=4)
-    outside = img == 128
-    # A long edge can be outer over part of its length only (where another part of the
-    # shadow crosses it), so pieces of at most PIECE_PX raster pixels are classified. A piece is
-    # outer when the outside lies just beyond it on its outward side and nothing is in the
-    # way: near-coincident silhouette lines stack up along flat end plates, closer than
-    # the raster resolves, and the exact crossing test tells the outermost one.
-    return K.classify_pieces(seg, third, q, (third - lo) * up + margin_px, outside, PIECE_PX, PROBE_STEPS)
+    return seg, q, (third - lo) * up + margin_px, lo, img
+
+
+def outline_distances(uv, faces, edges, edge_faces, points, scale=(1.0, 1.0), *, up: int = 4,
+                      margin_px: int = 3) -> np.ndarray:
+    """Distance from each picked point to the nearest point of the outer outline.
+
+    The same value as ``point_segment_distances(points, outer_segments(...), scale)``
+    without classifying the whole outline: the segments near each point are walked
+    nearest first and only pieces that could beat the best found are classified. The hot
+    path of D_mean.
+
+    Parameters
+    ----------
+    uv : (n, 2) array
+        Projected vertices, pixels ``[column, row]``.
+    faces, edges, edge_faces, up, margin_px
+        As :func:`outer_segments`.
+    points : (p, 2) array
+        Picked points, pixels ``[column, row]``.
+    scale : (float, float)
+        ``(s_col, s_row)``, mm per pixel.
+
+    Returns
+    -------
+    (p,) float64, mm; ``inf`` when nothing projects.
+    """
+    P = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
+    prep = _prepare(uv, faces, edges, edge_faces, up, margin_px)
+    if prep is None:
+        return np.full(len(P), np.inf)
+    seg, q, qt, lo, img = prep
+    return K.outer_distances(q, qt, (P - lo) * up + margin_px, float(scale[0]) / up, float(scale[1]) / up,
+                             PIECE_PX, img, PROBE_STEPS)
 
 
 def point_segment_distances(points, segments, scale=(1.0, 1.0)) -> np.ndarray:

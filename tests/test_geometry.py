@@ -108,3 +108,22 @@ def test_triangulation_residual_flags_rays_that_miss():
 def test_triangulate_rejects_nan():
     with pytest.raises(ValueError, match="finite"):
         triangulate(_cams("eos"), [[np.nan, 1.0], [1.0, 1.0]])
+
+
+@pytest.mark.parametrize("kind", ["eos", "conventional"])
+def test_posed_rational_projection_is_the_cameras_own(kind):
+    """The hot path folds the pose into the camera's rational form; it must project as
+    ``camera.project`` of the posed points does."""
+    from scipy.spatial.transform import Rotation
+
+    from spinereport._kernels import project_rational
+    from spinereport.geometry import posed_rational
+
+    rng = np.random.default_rng(3)
+    V = rng.uniform(-30, 30, (200, 3))
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", [12.0, -7.0, 25.0], degrees=True).as_matrix()
+    T[:3, 3] = [15.0, -20.0, 90.0]
+    for cam in _cams(kind):
+        want = cam.project(V @ T[:3, :3].T + T[:3, 3])
+        np.testing.assert_allclose(project_rational(V, *posed_rational(cam, T)), want, atol=1e-9)

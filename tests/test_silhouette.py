@@ -117,3 +117,39 @@ def test_d_mean_does_not_depend_on_the_raster(lumbar_eos_case):
 
 def test_empty_outline_gives_infinite_distance():
     assert np.isinf(point_segment_distances([[0.0, 0.0]], np.zeros((0, 2, 2)))).all()
+
+
+def test_outline_distances_equal_the_whole_outlines(lumbar_eos_case):
+    """The lazy search (only pieces that could be nearest are judged) gives exactly the
+    distances to the whole classified outline, near the truth and far from it."""
+    from spinereport.fitting import pose_from_params
+    from spinereport.silhouette import outline_distances
+
+    case, acq = lumbar_eos_case
+    rng = np.random.default_rng(0)
+    for lv in ("L2", "L4"):
+        m = case.models[lv]
+        E, EF = m.edges
+        for sd in (0.3, 3.0):
+            T = pose_from_params(rng.normal(0, sd, 6), case.truth[lv])
+            for view in ("frontal", "lateral"):
+                uv = acq.cameras[view].project(m.world_vertices(T))
+                pts = np.r_[case.points[lv][view].contour, rng.uniform(uv.min(0) - 20, uv.max(0) + 20, (30, 2))]
+                scale = (case.spacing_mm[1], case.spacing_mm[0])
+                whole = point_segment_distances(pts, outer_segments(uv, m.faces, E, EF, up=2), scale)
+                lazy = outline_distances(uv, m.faces, E, EF, pts, scale, up=2)
+                np.testing.assert_allclose(lazy, whole, rtol=0, atol=1e-9)
+
+
+def test_stacked_lines_only_the_outermost_counts():
+    """Two boxes whose sides lie 1e-3 mm apart (closer than any raster): the inner box's
+    side is covered by the outer one, so a point beside them is measured to the outer."""
+    from spinereport.silhouette import outline_distances
+
+    Va, Fa = box((20, 10, 30))
+    Vb, Fb = box((20 - 2e-3, 10, 10), centre=(0, -20, 0))
+    V, F = np.r_[Va, Vb], np.r_[Fa, Fb + len(Va)]
+    E, EF = mesh_edges(F)
+    uv = ORTHO.project(V)
+    d = outline_distances(uv, F, E, EF, [[10.5, 0.0], [-10.5, 0.0], [0.0, 0.0]], up=2)
+    np.testing.assert_allclose(d, [0.5, 0.5, 10.0], atol=1e-9)
