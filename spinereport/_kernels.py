@@ -30,8 +30,9 @@ def project_rational(V, A, B):
 def silhouette_segments(uv, faces, edges, edge_faces):
     """Silhouette edges of a projected closed mesh.
 
-    Returns ``seg (s, 2, 2)`` end points (pixels) and ``third (s, 2)``: the projected third
-    vertex of the larger face beside each edge (both faces fold to that side).
+    Returns ``seg (s, 2, 2)`` end points (pixels), ``third (s, 2)``: the projected third
+    vertex of the larger face beside each edge (both faces fold to that side), and
+    ``eid (s,)``: the index of each segment's edge in ``edges``.
     """
     m = faces.shape[0]
     area = np.empty(m)
@@ -49,6 +50,7 @@ def silhouette_segments(uv, faces, edges, edge_faces):
             count += 1
     seg = np.empty((count, 2, 2))
     third = np.empty((count, 2))
+    eid = np.empty(count, np.int64)
     j = 0
     for e in range(k):
         f0 = edge_faces[e, 0]
@@ -65,8 +67,9 @@ def silhouette_segments(uv, faces, edges, edge_faces):
             t = faces[f, 0] + faces[f, 1] + faces[f, 2] - i0 - i1
             third[j, 0] = uv[t, 0]
             third[j, 1] = uv[t, 1]
+            eid[j] = e
             j += 1
-    return seg, third
+    return seg, third, eid
 
 
 @njit(cache=True, nogil=True)
@@ -83,6 +86,20 @@ def bounds(seg):
                 if v > hi[c]:
                     hi[c] = v
     return lo, hi
+
+
+@njit(cache=True, nogil=True)
+def to_raster(seg, third, lo, up, margin):
+    """``seg (s, 2, 2)`` and ``third (s, 2)`` pixels in raster coordinates,
+    ``(pixel - lo) * up + margin``."""
+    q = np.empty_like(seg)
+    qt = np.empty_like(third)
+    for s in range(seg.shape[0]):
+        for c in range(2):
+            q[s, 0, c] = (seg[s, 0, c] - lo[c]) * up + margin
+            q[s, 1, c] = (seg[s, 1, c] - lo[c]) * up + margin
+            qt[s, c] = (third[s, c] - lo[c]) * up + margin
+    return q, qt
 
 
 @njit(cache=True, nogil=True)
@@ -258,11 +275,15 @@ def _coverage(x, y, sign, q, nrm, start, items, nb, width):
 
 
 @njit(cache=True, nogil=True)
-def _is_outer(mx, my, s, nrm, start, items, nb, width, q, raster, steps):
+def _is_outer(mx, my, s, nrm, start, items, nb, width, q, raster, steps, ratio, margin):
+    """Is the piece of segment ``s`` with middle ``(mx, my)`` outer? The raster's pixel is
+    ``1 / ratio`` of the classification's, both with a border of ``margin``."""
     nx, ny = nrm[s, 0], nrm[s, 1]
+    rx = (mx - margin) * ratio + margin
+    ry = (my - margin) * ratio + margin
     # the raster first: it is one look-up, and most inner pieces fail it
     for st in steps:
-        if _at(raster, mx + st * nx, my + st * ny) == 128:
+        if _at(raster, rx + st * nx, ry + st * ny) == 128:
             return _coverage(mx + 1e-4 * nx, my + 1e-4 * ny, 1.0 if nx >= 0.0 else -1.0,
                              q, nrm, start, items, nb, width) <= 0
     return False
@@ -287,9 +308,10 @@ BAND = 4.0
 
 
 @njit(cache=True, nogil=True)
-def outer_pieces(seg, q, qthird, max_len, raster, steps):
+def outer_pieces(seg, q, qthird, max_len, raster, steps, ratio, margin):
     """Every outer piece of the silhouette segments (see the block comment). ``seg`` in
-    pixels, ``q`` and ``qthird`` the same in raster coordinates. Returns the kept parts,
+    pixels, ``q`` and ``qthird`` the same in raster coordinates; ``ratio`` and ``margin`` as
+    :func:`_is_outer`. Returns the kept parts,
     pixels ``(p, 2, 2)``, runs of consecutive kept pieces of a segment joined."""
     n_seg = q.shape[0]
     nrm = _normals(q, qthird)
@@ -307,7 +329,7 @@ def outer_pieces(seg, q, qthird, max_len, raster, steps):
             if k < n and (dx != 0.0 or dy != 0.0):
                 tm = (k + 0.5) / n
                 keep = _is_outer(q[s, 0, 0] + tm * dx, q[s, 0, 1] + tm * dy, s, nrm, start, items, nb, BAND,
-                                 q, raster, steps)
+                                 q, raster, steps, ratio, margin)
             if keep and run < 0:
                 run = k
             elif not keep and run >= 0:
@@ -323,18 +345,23 @@ def outer_pieces(seg, q, qthird, max_len, raster, steps):
 
 
 @njit(cache=True, nogil=True)
-def outer_distances(q, qthird, pts, sx, sy, max_len, raster, steps):
+def outer_distances(q, qthird, pts, sx, sy, max_len, raster, steps, ratio, margin):
     """Distance from each point to its nearest outer piece (see the block comment).
 
     ``q``, ``qthird``, ``pts`` in raster coordinates; ``sx``, ``sy`` mm per raster pixel
-    along columns and rows. Returns ``(p,)`` mm, ``inf`` without segments. The same values
-    as :func:`min_distances` over :func:`outer_pieces`.
+    along columns and rows; ``ratio`` and ``margin`` as :func:`_is_outer`. Returns the
+    distances ``(p,)`` mm (``inf`` without segments; the same values as
+    :func:`min_distances` over :func:`outer_pieces`), the nearest segment of each point
+    (``-1`` when none) and where on it the nearest point lies, ``t`` in [0, 1] from its
+    first end.
     """
     n_seg = q.shape[0]
     n_pts = pts.shape[0]
     out = np.full(n_pts, np.inf)
+    near = np.full(n_pts, -1, np.int64)
+    near_t = np.zeros(n_pts)
     if n_seg == 0:
-        return out
+        return out, near, near_t
     nrm = _normals(q, qthird)
     start, items, nb = _bands(q, BAND)
     counts, offset, total = _pieces(q, max_len)
@@ -415,12 +442,19 @@ def outer_distances(q, qthird, pts, sx, sy, max_len, raster, steps):
                     if st < 0:
                         tm = (kk + 0.5) / n
                         st = 1 if _is_outer(ax + tm * (bx - ax), ay + tm * (by - ay), s, nrm, start, items, nb,
-                                            BAND, q, raster, steps) else 0
+                                            BAND, q, raster, steps, ratio, margin) else 0
                         state[offset[s] + kk] = st
                     if st == 1:
                         best = dk
+                        near[i] = s
+                        # where on the segment the nearest point is
+                        t0, t1 = kk / n, (kk + 1) / n
+                        ux, uy = (bx - ax) * sx, (by - ay) * sy
+                        uu = ux * ux + uy * uy
+                        tt = 0.0 if uu == 0.0 else ((px - ax) * sx * ux + (py - ay) * sy * uy) / uu
+                        near_t[i] = min(max(tt, t0), t1)
                         break
             if best <= lb:
                 break
         out[i] = best
-    return out
+    return out, near, near_t

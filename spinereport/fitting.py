@@ -23,8 +23,15 @@ Search (:func:`fit_vertebra`):
    less than ``10 · coarse_fatol``. Axial rotation is the least observable turn, so the
    optimum is then turned by ±``axial_probe_deg`` about Z; a probe that scores within
    ``axial_margin_mm`` after a translation search is optimised too, and kept if lower.
-3. *fine* — Nelder–Mead on the full model from the coarse optimum, restarted until a
-   restart gains less than ``restart_tol_mm``. Evaluations near the
+3. *fine* — on the full model, from the coarse optimum: damped Gauss–Newton steps on
+   D_mean as iteratively reweighted least squares (:func:`_irls`; the derivatives of the
+   point-to-outline distances come from :meth:`PoseCost.linearised`, a step is kept only
+   when D_mean itself falls), then Nelder–Mead on a simplex shaped like the valley — along
+   the principal directions of the Gauss–Newton curvature, each as long as the step that
+   raises D_mean by ``whiten_mm`` (:func:`_whitening`) — restarted until a restart gains
+   less than ``restart_tol_mm``. Nelder–Mead has the last word, so the optimum is D_mean's
+   (not the least-squares proxy's). With ``fine_irls=False`` (the reference vertebrae) the
+   stage is the plain Nelder–Mead on an axis-aligned ``fine_simplex``. Evaluations near the
    current centre use the active sets of :class:`PoseCost`, which give the full model's
    value exactly. The reported D_mean is the full model's at the optimum.
 
@@ -33,9 +40,11 @@ at the detector (``coarse_raster_mm`` in the coarse stages): at that size D_mean
 changes with the raster (0.35 mm pixels: 4 raster pixels per detector pixel).
 
 Tolerances (:class:`FitOptions`): coarse simplex ``xatol`` 0.1 (deg, mm), ``fatol``
-3e-3 mm (the fine stage finishes the job); fine ``xatol`` 0.02, ``fatol`` 1e-4 mm (well below the spread of the optimum
-under 0.5 mm picking noise); restarts stop below 1e-4 mm
-improvement, or after ``max_restarts``; ``max_evaluations`` bounds the whole search.
+3e-3 mm, up to ``coarse_restarts`` (the fine stage finishes the job); fine: Gauss–Newton until
+a step gains < 1e-5 mm, then ``white_xatol`` 0.05 in the shaped coordinates (a D_mean rise of
+~1e-4 mm) or ``xatol`` 0.02 on the axis simplex, ``fatol`` 1e-4 mm (well below the spread of
+the optimum under 0.5 mm picking noise); restarts stop below 1e-4 mm improvement, or after
+``max_restarts``; ``max_evaluations`` bounds the whole search.
 """
 from __future__ import annotations
 
@@ -49,7 +58,7 @@ from scipy.spatial.transform import Rotation
 from . import _kernels as K
 from .geometry import posed_rational
 from .models import VertebraModel
-from .silhouette import outer_segments, outline_distances
+from .silhouette import outer_segments, outline_distances, outline_nearest
 
 __all__ = ["FitOptions", "ViewData", "PoseCost", "FitResult", "fit_vertebra", "pose_from_params",
            "contour_angle_start", "raster_factor"]
@@ -67,10 +76,14 @@ class FitOptions:
     fine_simplex: tuple = (0.5, 0.5, 0.5, 0.25, 0.25, 0.25)
     coarse_xatol: float = 0.1
     coarse_fatol: float = 3e-3
+    coarse_restarts: int = 2
+    fine_irls: bool = True
+    whiten_mm: float | None = 0.01
+    white_xatol: float = 0.05
     xatol: float = 0.02
     fatol: float = 1e-4
     restart_tol_mm: float = 1e-4
-    max_restarts: int = 2
+    max_restarts: int = 1
     axial_margin_mm: float = 0.15
     active_deg: float | None = 4.0
     max_evaluations: int = 3000
@@ -91,11 +104,21 @@ class ViewData:
     spacing_mm: tuple
 
 
+def _euler_xyz(deg) -> np.ndarray:
+    """``Rz(c) Ry(b) Rx(a)`` for ``deg = (a, b, c)`` degrees: turns about the fixed axes, x
+    first (scipy's ``Rotation.from_euler("xyz", ...)``, without its overhead in the hot loop)."""
+    a, b, c = np.radians(deg)
+    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
+    return np.array([[cc * cb, cc * sb * sa - sc * ca, cc * sb * ca + sc * sa],
+                     [sc * cb, sc * sb * sa + cc * ca, sc * sb * ca - cc * sa],
+                     [-sb, cb * sa, cb * ca]])
+
+
 def pose_from_params(params, base: np.ndarray) -> np.ndarray:
     """4×4 local → world pose for parameters ``(rx, ry, rz, tx, ty, tz)`` about ``base``."""
     p = np.asarray(params, dtype=np.float64)
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_euler("xyz", p[:3], degrees=True).as_matrix() @ base[:3, :3]
+    T[:3, :3] = _euler_xyz(p[:3]) @ base[:3, :3]
     T[:3, 3] = base[:3, 3] + p[3:]
     return T
 
@@ -115,10 +138,12 @@ class PoseCost:
     model's D_mean. :meth:`set_base` rebuilds the sets.
     """
 
-    def __init__(self, model: VertebraModel, views, *, up: int, active_deg: float | None = None):
+    def __init__(self, model: VertebraModel, views, *, up: int, active_deg: float | None = None,
+                 connect_up: int | None = None):
         self.model = model
         self.views = list(views)
         self.up = up
+        self.connect_up = connect_up
         self.edges, self.edge_faces = model.edges
         self.evaluations = 0
         self.active_deg = active_deg
@@ -166,12 +191,57 @@ class PoseCost:
             else:
                 V, F, E, EF = self._vertices, self.model.faces, self.edges, self.edge_faces
             uv = K.project_rational(V, *posed_rational(v.camera, pose))
-            out.append(float(outline_distances(uv, F, E, EF, v.contour, scale, up=self.up).mean()))
+            out.append(float(outline_distances(uv, F, E, EF, v.contour, scale, up=self.up,
+                                                     connect_up=self.connect_up).mean()))
         return out
 
     def __call__(self, params) -> float:
         self.evaluations += 1
         return float(sum(self.per_view(pose_from_params(params, self.base))))
+
+    def linearised(self, params, step: float = 1e-3):
+        """D_mean's terms at ``params`` and their derivatives (one evaluation).
+
+        Returns ``(d (n,), J (n, 6), w (n,))`` over the picked points of all views:
+        ``D_mean = Σ w d``; ``J[i]`` is the derivative of ``d[i]`` (mm per degree or mm),
+        the nearest outline point held on its silhouette edge — exact while the outline
+        keeps its edges, which is what a local step needs. The edge's end points are
+        differentiated by ``step`` differences of the camera's own projection.
+        """
+        self.evaluations += 1
+        pose = pose_from_params(params, self.base)
+        active = self._active is not None and self._within(pose)
+        ds, Js, ws = [], [], []
+        for i, (v, scale) in enumerate(zip(self.views, self._scales)):
+            if active:
+                V, F, E, EF = self._active[i]
+            else:
+                V, F, E, EF = self._vertices, self.model.faces, self.edges, self.edge_faces
+            uv = K.project_rational(V, *posed_rational(v.camera, pose))
+            d, vert, t = outline_nearest(uv, F, E, EF, v.contour, scale, up=self.up, connect_up=self.connect_up)
+            J = np.zeros((len(d), 6))
+            ok = vert[:, 0] >= 0
+            if ok.any():
+                ids, inv = np.unique(vert[ok], return_inverse=True)
+                inv = inv.reshape(-1, 2)
+                Vi = np.ascontiguousarray(V[ids])
+                u0 = uv[ids]
+                du = np.empty((6, len(ids), 2))
+                for k in range(6):
+                    pk = np.array(params, dtype=np.float64)
+                    pk[k] += step
+                    du[k] = (K.project_rational(Vi, *posed_rational(v.camera, pose_from_params(pk, self.base))) - u0) / step
+                tt = t[ok][:, None]
+                c = (1 - tt) * u0[inv[:, 0]] + tt * u0[inv[:, 1]]
+                dc = (1 - tt)[None] * du[:, inv[:, 0]] + tt[None] * du[:, inv[:, 1]]     # (6, m, 2)
+                sc = np.array(scale)
+                e = (v.contour[ok] - c) * sc
+                n = e / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-12)
+                J[ok] = -np.einsum("md,kmd->mk", n, dc * sc)
+            ds.append(d)
+            Js.append(J)
+            ws.append(np.full(len(d), 1.0 / max(len(d), 1)))
+        return np.concatenate(ds), np.vstack(Js), np.concatenate(ws)
 
 
 @dataclass
@@ -202,28 +272,80 @@ def _simplex(x0, steps):
     return S
 
 
-def _nelder_mead(cost, pose, steps, budget: int, *, xatol, fatol, restart_tol, max_restarts):
+def _nelder_mead(cost, pose, steps, budget: int, *, xatol, fatol, restart_tol, max_restarts, basis=None):
     """Nelder–Mead about ``pose``, restarted from its best point (the cost re-centred on
     it, which also rebuilds its active sets) until a restart improves by less than
-    ``restart_tol`` (mm), with a simplex half as large each time. Returns
-    ``(pose, D_mean)``."""
+    ``restart_tol`` (mm), with a simplex half as large each time. With ``basis`` (6×6,
+    columns), the search runs in the coordinates ``y`` of ``params = basis @ y`` (steps
+    and ``xatol`` then in ``y``). Returns ``(pose, D_mean)``."""
     cost.set_base(pose)
     f = cost(np.zeros(6))
     steps = np.asarray(steps, float)
+    M = np.eye(6) if basis is None else np.asarray(basis, float)
+
+    def fun(y):
+        return cost(M @ y)
+
     for _ in range(max_restarts):
         before = cost.evaluations
-        res = minimize(cost, np.zeros(6), method="Nelder-Mead",
+        res = minimize(fun, np.zeros(6), method="Nelder-Mead",
                        options={"initial_simplex": _simplex(np.zeros(6), steps), "xatol": xatol,
                                 "fatol": fatol, "maxfev": max(budget, 50)})
         budget -= cost.evaluations - before
         improved = f - res.fun
         if res.fun < f:
-            pose, f = pose_from_params(res.x, cost.base), float(res.fun)
+            pose, f = pose_from_params(M @ res.x, cost.base), float(res.fun)
             cost.set_base(pose)
         if improved < restart_tol or budget <= 0:
             break
         steps = steps * 0.5
     return pose, f
+
+
+def _irls(cost, pose, *, max_iter: int = 25, tol: float = 1e-5, floor_mm: float = 0.02):
+    """Damped Gauss–Newton on D_mean as iteratively reweighted least squares: each step
+    minimises ``Σ w_i / max(d_i, floor) (d_i + J_i δ)²`` (``d``, ``J`` from
+    :meth:`PoseCost.linearised`, whose gradient is D_mean's), with Levenberg–Marquardt
+    damping; a step is kept only if D_mean itself falls. Stops when a step gains less than
+    ``tol`` mm. Returns ``(pose, D_mean)``."""
+    cost.set_base(pose)
+    x = np.zeros(6)
+    f = cost(x)
+    mu = 1e-2
+    H = None
+    for _ in range(max_iter):
+        d, J, w = cost.linearised(x)
+        if not np.isfinite(d).all():
+            break
+        W = w / np.maximum(d, floor_mm)
+        H = J.T @ (W[:, None] * J)
+        g = J.T @ w
+        gained = 0.0
+        for _ in range(6):
+            try:
+                delta = -np.linalg.solve(H + mu * np.diag(np.diag(H) + 1e-9), g)
+            except np.linalg.LinAlgError:
+                break
+            fn = cost(x + delta)
+            if fn < f:
+                gained, f, x = f - fn, fn, x + delta
+                mu = max(mu / 3.0, 1e-4)
+                break
+            mu *= 8.0
+        if gained < tol:
+            break
+    pose = pose_from_params(x, cost.base)
+    cost.set_base(pose)
+    return pose, f, H
+
+
+def _whitening(H, *, rise_mm: float, cap: float = 2.0):
+    """Columns: the principal directions of the local curvature ``H`` of D_mean (from
+    :func:`_irls`), each scaled to the step that raises D_mean by about ``rise_mm``
+    (at most ``cap`` degrees or mm): a simplex on them is shaped like the valley."""
+    lam, V = np.linalg.eigh(0.5 * (H + H.T))
+    size = np.minimum(np.sqrt(2.0 * rise_mm / np.maximum(lam, 1e-12)), cap)
+    return V * size
 
 
 def _translation_search(cost, pose, maxfev=60):
@@ -335,8 +457,11 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
     f, pose, label = scored[0]
     stages = {"starts": c_cost.evaluations}
     coarse_nm = dict(xatol=opts.coarse_xatol, fatol=opts.coarse_fatol, restart_tol=10 * opts.coarse_fatol,
-                     max_restarts=opts.max_restarts)
-    pose, f = _nelder_mead(c_cost, pose, opts.coarse_simplex, budget // 3, **coarse_nm)
+                     max_restarts=opts.coarse_restarts)
+    def coarse_search(P):
+        return _nelder_mead(c_cost, P, opts.coarse_simplex, budget // 3, **coarse_nm)
+
+    pose, f = coarse_search(pose)
     # Axial rotation is the least observable turn: probe either side of the optimum and
     # keep a probe only if it ends lower.
     if opts.axial_probe_deg:
@@ -344,16 +469,27 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
             turn = pose_from_params([0.0, 0.0, sign * opts.axial_probe_deg, 0.0, 0.0, 0.0], pose)
             fq, turned = _translation_search(c_cost, turn)
             if fq < f + opts.axial_margin_mm:
-                turned, fq = _nelder_mead(c_cost, turned, opts.coarse_simplex, budget // 6, **coarse_nm)
+                turned, fq = coarse_search(turned)
                 if fq < f:
                     pose, f, label = turned, fq, f"{label}, axial {sign * opts.axial_probe_deg:+.0f}°"
     stages["coarse"] = c_cost.evaluations - stages["starts"]
 
     # Fine stage on the full model, from the coarse optimum, on exact active sets.
-    f_cost = PoseCost(model, views, up=raster_factor(views, opts.fine_raster_mm), active_deg=opts.active_deg)
-    pose, f = _nelder_mead(f_cost, pose, opts.fine_simplex, budget // 2, xatol=opts.xatol, fatol=opts.fatol,
-                           restart_tol=opts.restart_tol_mm, max_restarts=opts.max_restarts)
+    f_up = raster_factor(views, opts.fine_raster_mm)
+    f_cost = PoseCost(model, views, up=f_up, active_deg=opts.active_deg)
+    basis = None
+    if opts.fine_irls:
+        pose, f, H = _irls(f_cost, pose)
+        stages["fine_gn"] = f_cost.evaluations
+        if opts.whiten_mm and H is not None:
+            basis = _whitening(H, rise_mm=opts.whiten_mm)
+    if basis is None:
+        pose, f = _nelder_mead(f_cost, pose, opts.fine_simplex, budget // 2, xatol=opts.xatol, fatol=opts.fatol,
+                               restart_tol=opts.restart_tol_mm, max_restarts=opts.max_restarts)
+    else:
+        pose, f = _nelder_mead(f_cost, pose, np.ones(6), budget // 2, xatol=opts.white_xatol, fatol=opts.fatol,
+                               restart_tol=opts.restart_tol_mm, max_restarts=opts.max_restarts, basis=basis)
     terms = PoseCost(model, views, up=raster_factor(views, opts.report_raster_mm)).per_view(pose)
-    stages["fine"] = f_cost.evaluations
+    stages["fine"] = f_cost.evaluations - stages.get("fine_gn", 0)
     return FitResult(pose, float(sum(terms)), tuple(terms), c_cost.evaluations + f_cost.evaluations,
                      time.perf_counter() - t0, label, [(lbl, f0) for f0, _, lbl in scored], stages)

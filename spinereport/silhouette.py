@@ -36,7 +36,7 @@ import numpy as np
 
 from . import _kernels as K
 
-__all__ = ["silhouette_edges", "outer_segments", "outline_distances", "point_segment_distances", "d_mean_view"]
+__all__ = ["silhouette_edges", "outer_segments", "outline_distances", "outline_nearest", "point_segment_distances", "d_mean_view"]
 
 #: Length of the pieces classified, raster pixels.
 PIECE_PX = 2.0
@@ -59,7 +59,8 @@ def silhouette_edges(uv: np.ndarray, faces: np.ndarray, edges: np.ndarray,
     return K.silhouette_segments(np.ascontiguousarray(uv, dtype=np.float64), faces, edges, edge_faces)[0]
 
 
-def outer_segments(uv, faces, edges, edge_faces, *, up: int = 4, margin_px: int = 3) -> np.ndarray:
+def outer_segments(uv, faces, edges, edge_faces, *, up: int = 4, margin_px: int = 3,
+                   connect_up: int | None = None) -> np.ndarray:
     """Segments of the outer boundary of the union of the projected triangles.
 
     Parameters
@@ -73,6 +74,9 @@ def outer_segments(uv, faces, edges, edge_faces, *, up: int = 4, margin_px: int 
         Raster resolution of the outer/inner classification, per detector pixel.
     margin_px : int
         Border of the raster around the silhouette, raster pixels.
+    connect_up : int, optional
+        Resolution of the flood-filled raster, which only tells a notch (open to the
+        outside) from a hole; ``up`` when not given.
 
     Returns
     -------
@@ -80,34 +84,37 @@ def outer_segments(uv, faces, edges, edge_faces, *, up: int = 4, margin_px: int 
         Parts of silhouette edges on the outline, pixels ``[column, row]``, resolved to
         ``PIECE_PX / up`` pixel along each edge; empty when nothing projects.
     """
-    prep = _prepare(uv, faces, edges, edge_faces, up, margin_px)
+    prep = _prepare(uv, faces, edges, edge_faces, up, margin_px, connect_up)
     if prep is None:
         return np.zeros((0, 2, 2))
-    seg, q, qt, lo, img = prep
-    return K.outer_pieces(seg, q, qt, PIECE_PX, img, PROBE_STEPS)
+    seg, q, qt, lo, img, ratio, _ = prep
+    return K.outer_pieces(seg, q, qt, PIECE_PX, img, PROBE_STEPS, ratio, float(margin_px))
 
 
-def _prepare(uv, faces, edges, edge_faces, up, margin_px):
-    """Silhouette segments in pixels and raster coordinates, and the flood-filled raster."""
+def _prepare(uv, faces, edges, edge_faces, up, margin_px, connect_up):
+    """Silhouette segments in pixels and in raster coordinates, and the flood-filled
+    raster of the lines at ``connect_up`` per pixel."""
     uv = np.ascontiguousarray(uv, dtype=np.float64)
-    seg, third = K.silhouette_segments(uv, faces, edges, edge_faces)
+    seg, third, eid = K.silhouette_segments(uv, faces, edges, edge_faces)
     if len(seg) == 0:
         return None
     lo, hi = K.bounds(seg)
-    q = (seg - lo) * up + margin_px                          # raster coordinates
-    size = np.ceil((hi - lo) * up).astype(int) + 2 * margin_px + 1
-    w, h = int(size[0]), int(size[1])
+    q, qt = K.to_raster(seg, third, lo, float(up), float(margin_px))   # raster coordinates
+    cu = up if connect_up is None else connect_up
+    qc = q if cu == up else K.to_raster(seg, third, lo, float(cu), float(margin_px))[0]
+    w = int(np.ceil((hi[0] - lo[0]) * cu)) + 2 * margin_px + 1
+    h = int(np.ceil((hi[1] - lo[1]) * cu)) + 2 * margin_px + 1
     if w * h > 60_000_000:
-        raise ValueError(f"projected model spans {w // up}x{h // up} pixels; is the pose sensible?")
+        raise ValueError(f"projected model spans {w // cu}x{h // cu} pixels; is the pose sensible?")
     img = np.zeros((h, w), np.uint8)
-    K.draw_segments(img, q)
+    K.draw_segments(img, qc)
     # Outside = what the border reaches without crossing a silhouette line.
     cv2.floodFill(img, None, (0, 0), 128, flags=4)
-    return seg, q, (third - lo) * up + margin_px, lo, img
+    return seg, q, qt, lo, img, cu / up, eid
 
 
 def outline_distances(uv, faces, edges, edge_faces, points, scale=(1.0, 1.0), *, up: int = 4,
-                      margin_px: int = 3) -> np.ndarray:
+                      margin_px: int = 3, connect_up: int | None = None) -> np.ndarray:
     """Distance from each picked point to the nearest point of the outer outline.
 
     The same value as ``point_segment_distances(points, outer_segments(...), scale)``
@@ -119,7 +126,7 @@ def outline_distances(uv, faces, edges, edge_faces, points, scale=(1.0, 1.0), *,
     ----------
     uv : (n, 2) array
         Projected vertices, pixels ``[column, row]``.
-    faces, edges, edge_faces, up, margin_px
+    faces, edges, edge_faces, up, margin_px, connect_up
         As :func:`outer_segments`.
     points : (p, 2) array
         Picked points, pixels ``[column, row]``.
@@ -130,13 +137,25 @@ def outline_distances(uv, faces, edges, edge_faces, points, scale=(1.0, 1.0), *,
     -------
     (p,) float64, mm; ``inf`` when nothing projects.
     """
+    return outline_nearest(uv, faces, edges, edge_faces, points, scale, up=up, margin_px=margin_px,
+                           connect_up=connect_up)[0]
+
+
+def outline_nearest(uv, faces, edges, edge_faces, points, scale=(1.0, 1.0), *, up: int = 4,
+                    margin_px: int = 3, connect_up: int | None = None):
+    """:func:`outline_distances`, and where each nearest point is: ``(d (p,) mm,
+    vertices (p, 2) int, t (p,))`` — the nearest outline point of point ``i`` lies on the
+    edge between vertices ``vertices[i]``, at ``t[i]`` from the first (``-1`` and 0 when
+    nothing projects). What a derivative of D_mean with respect to the pose needs."""
     P = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
-    prep = _prepare(uv, faces, edges, edge_faces, up, margin_px)
+    prep = _prepare(uv, faces, edges, edge_faces, up, margin_px, connect_up)
     if prep is None:
-        return np.full(len(P), np.inf)
-    seg, q, qt, lo, img = prep
-    return K.outer_distances(q, qt, (P - lo) * up + margin_px, float(scale[0]) / up, float(scale[1]) / up,
-                             PIECE_PX, img, PROBE_STEPS)
+        return np.full(len(P), np.inf), np.full((len(P), 2), -1), np.zeros(len(P))
+    seg, q, qt, lo, img, ratio, eid = prep
+    d, near, t = K.outer_distances(q, qt, (P - lo) * up + margin_px, float(scale[0]) / up, float(scale[1]) / up,
+                                   PIECE_PX, img, PROBE_STEPS, ratio, float(margin_px))
+    vert = np.where(near[:, None] >= 0, edges[eid[np.maximum(near, 0)]], -1)
+    return d, vert, t
 
 
 def point_segment_distances(points, segments, scale=(1.0, 1.0)) -> np.ndarray:

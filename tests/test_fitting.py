@@ -63,9 +63,49 @@ def test_fit_reports_its_work(lumbar_eos_case):
     start, _ = _start(case, acq, "L5")
     r = fit_vertebra(case.models["L5"], _views(case, acq, "L5"), start)
     assert r.evaluations == sum(r.stage_evaluations.values())
-    assert set(r.stage_evaluations) == {"starts", "coarse", "fine"}
+    assert set(r.stage_evaluations) == {"starts", "coarse", "fine_gn", "fine"}
+    assert min(r.stage_evaluations.values()) > 0
     # the optimum is at least as good as the truth for the picked points, and near it
     full = PoseCost(case.models["L5"], _views(case, acq, "L5"), up=4)
     assert r.d_mean_mm <= sum(full.per_view(case.truth["L5"])) + 1e-9
     dR = Rotation.from_matrix(r.pose[:3, :3] @ case.truth["L5"][:3, :3].T).magnitude()
     assert np.degrees(dR) < 1.5 and np.linalg.norm(r.pose[:3, 3] - case.truth["L5"][:3, 3]) < 1.5
+
+
+def test_linearised_cost_has_the_gradient_of_d_mean(lumbar_eos_case):
+    """PoseCost.linearised differentiates D_mean: its gradient Σ w J matches central
+    differences of the cost itself in every parameter (deg and mm). D_mean is only
+    piecewise smooth (silhouette edges flip as the model turns), so the differences are
+    averaged over steps of 0.002–0.016."""
+    case, acq = lumbar_eos_case
+    views = _views(case, acq, "L3")
+    cost = PoseCost(case.models["L3"], views, up=2, active_deg=4.0)
+    cost.set_base(case.truth["L3"])
+    x = np.array([0.3, -0.2, 0.4, 0.2, -0.1, 0.15])
+    d, J, w = cost.linearised(x)
+    assert (w * d).sum() == pytest.approx(cost(x), abs=1e-12)
+    g = J.T @ w
+    fd = np.mean([[(cost(x + h * e) - cost(x - h * e)) / (2 * h) for e in np.eye(6)]
+                  for h in (0.002, 0.004, 0.008, 0.016)], axis=0)
+    np.testing.assert_allclose(g, fd, atol=0.1 * np.abs(fd).max())
+    assert np.linalg.norm(g - fd) < 0.15 * np.linalg.norm(fd)
+
+
+def test_gauss_newton_stage_lowers_d_mean_to_near_the_optimum(lumbar_eos_case):
+    """From a pose 1° and 1 mm off, the reweighted Gauss–Newton steps alone bring D_mean to
+    within a few hundredths of a millimetre of the full fit's, in a few dozen evaluations."""
+    from spinereport.fitting import _irls, pose_from_params
+    from spinereport.pipeline import _start
+
+    case, acq = lumbar_eos_case
+    views = _views(case, acq, "L4")
+    full = fit_vertebra(case.models["L4"], views, _start(case, acq, "L4")[0])
+    cost = PoseCost(case.models["L4"], views, up=2, active_deg=4.0)
+    off = pose_from_params([1.0, -1.0, 1.0, 1.0, -1.0, 0.5], full.pose)
+    cost.set_base(off)
+    f0 = cost(np.zeros(6))
+    pose, f, H = _irls(cost, off)
+    assert f < f0 - 0.05
+    assert f < full.d_mean_mm + 0.03
+    assert cost.evaluations < 80
+    assert np.all(np.linalg.eigvalsh(H) > -1e-9)
