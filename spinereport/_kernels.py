@@ -281,6 +281,10 @@ def _is_outer(mx, my, s, nrm, start, items, nb, width, q, raster, steps, ratio, 
     nx, ny = nrm[s, 0], nrm[s, 1]
     rx = (mx - margin) * ratio + margin
     ry = (my - margin) * ratio + margin
+    if raster.shape[0] == 0:
+        # no raster: every uncovered piece counts (a hole's rim would too)
+        return _coverage(mx + 1e-4 * nx, my + 1e-4 * ny, 1.0 if nx >= 0.0 else -1.0,
+                         q, nrm, start, items, nb, width) <= 0
     # the raster first: it is one look-up, and most inner pieces fail it
     for st in steps:
         if _at(raster, rx + st * nx, ry + st * ny) == 128:
@@ -458,3 +462,4 @@ def outer_distances(q, qthird, pts, sx, sy, max_len, raster, steps, ratio, margi
                 break
         out[i] = best
     return out, near, near_t
+

@@ -18,7 +18,8 @@ Search (:func:`fit_vertebra`):
    Each is scored on a decimated model after a short translation-only search; the best
    goes on.
 2. *coarse* — Nelder–Mead in 6-D on the decimated model (``coarse_faces`` triangles, the
-   outline classified on a raster of ``coarse_raster_mm``), restarted from its best point with
+   outline's pieces ``coarse_raster_mm`` long, and without the hole test —
+   ``coarse_holes``, see :func:`spinereport.silhouette.outline_distances`), restarted from its best point with
    a simplex half as large until a restart gains
    less than ``10 · coarse_fatol``. Axial rotation is the least observable turn, so the
    optimum is then turned by ±``axial_probe_deg`` about Z; a probe that scores within
@@ -26,7 +27,7 @@ Search (:func:`fit_vertebra`):
 3. *fine* — on the full model, from the coarse optimum: damped Gauss–Newton steps on
    D_mean as iteratively reweighted least squares (:func:`_irls`; the derivatives of the
    point-to-outline distances come from :meth:`PoseCost.linearised`, a step is kept only
-   when D_mean itself falls), then Nelder–Mead on a simplex shaped like the valley — along
+   when D_mean itself falls; without the hole test unless ``gn_holes``), then Nelder–Mead on a simplex shaped like the valley — along
    the principal directions of the Gauss–Newton curvature, each as long as the step that
    raises D_mean by ``whiten_mm`` (:func:`_whitening`) — restarted until a restart gains
    less than ``restart_tol_mm``. Nelder–Mead has the last word, so the optimum is D_mean's
@@ -77,6 +78,8 @@ class FitOptions:
     coarse_xatol: float = 0.1
     coarse_fatol: float = 3e-3
     coarse_restarts: int = 2
+    coarse_holes: bool = False
+    gn_holes: bool = False
     fine_irls: bool = True
     whiten_mm: float | None = 0.01
     white_xatol: float = 0.05
@@ -89,6 +92,7 @@ class FitOptions:
     max_evaluations: int = 3000
     axial_probe_deg: float = 10.0
     use_contour_angles: bool = True
+    translation_gn: bool = False
 
 
 @dataclass(frozen=True)
@@ -139,17 +143,19 @@ class PoseCost:
     """
 
     def __init__(self, model: VertebraModel, views, *, up: int, active_deg: float | None = None,
-                 connect_up: int | None = None):
+                 connect_up: int | None = None, holes: bool = True):
         self.model = model
         self.views = list(views)
         self.up = up
         self.connect_up = connect_up
+        self.holes = holes
         self.edges, self.edge_faces = model.edges
         self.evaluations = 0
         self.active_deg = active_deg
         self._scales = [(v.spacing_mm[1], v.spacing_mm[0]) for v in self.views]
         self._vertices = np.ascontiguousarray(model.vertices, dtype=np.float64)
         self._active = None
+        self._local = None
         self.set_base(np.eye(4))
 
     def set_base(self, base: np.ndarray):
@@ -160,22 +166,32 @@ class PoseCost:
 
     def _active_set(self, view):
         m = self.model
-        W = m.world_vertices(self.base)
-        tri = W[m.faces]
-        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-        c = (n * view.camera.ray_direction(tri.mean(axis=1))).sum(axis=1)
+        if self._local is None:
+            tri = m.vertices[m.faces]
+            n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+            n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+            self._local = (n, tri.mean(axis=1))
+        n_loc, c_loc = self._local
+        R, t = self.base[:3, :3], self.base[:3, 3]
+        c = ((n_loc @ R.T) * view.camera.ray_direction(c_loc @ R.T + t)).sum(axis=1)
         lim = np.sin(np.radians(self.active_deg + 1.0))
         c0, c1 = c[self.edge_faces[:, 0]], c[self.edge_faces[:, 1]]
         cand = (np.sign(c0) != np.sign(c1)) | (np.abs(c0) < lim) | (np.abs(c1) < lim)
         edges, ef = self.edges[cand], self.edge_faces[cand]
-        fid, f_inv = np.unique(ef, return_inverse=True)
+        # renumber the faces and vertices kept (masks: cheaper than np.unique)
+        keep_f = np.zeros(len(m.faces), bool)
+        keep_f[ef.ravel()] = True
+        fid = np.flatnonzero(keep_f)
+        f_new = np.full(len(m.faces), -1, np.int64)
+        f_new[fid] = np.arange(len(fid))
         faces = m.faces[fid]
-        vid, v_inv = np.unique(faces, return_inverse=True)
-        faces = v_inv.reshape(faces.shape).astype(np.int64)
+        keep_v = np.zeros(len(m.vertices), bool)
+        keep_v[faces.ravel()] = True
+        vid = np.flatnonzero(keep_v)
         remap = np.full(len(m.vertices), -1, np.int64)
         remap[vid] = np.arange(len(vid))
-        return (np.ascontiguousarray(m.vertices[vid], dtype=np.float64), faces, remap[edges], f_inv.reshape(ef.shape).astype(np.int64))
+        return (np.ascontiguousarray(m.vertices[vid], dtype=np.float64), remap[faces],
+                remap[edges], f_new[ef])
 
     def _within(self, pose) -> bool:
         dR = pose[:3, :3] @ self.base[:3, :3].T
@@ -192,7 +208,7 @@ class PoseCost:
                 V, F, E, EF = self._vertices, self.model.faces, self.edges, self.edge_faces
             uv = K.project_rational(V, *posed_rational(v.camera, pose))
             out.append(float(outline_distances(uv, F, E, EF, v.contour, scale, up=self.up,
-                                                     connect_up=self.connect_up).mean()))
+                                                     connect_up=self.connect_up, holes=self.holes).mean()))
         return out
 
     def __call__(self, params) -> float:
@@ -218,7 +234,8 @@ class PoseCost:
             else:
                 V, F, E, EF = self._vertices, self.model.faces, self.edges, self.edge_faces
             uv = K.project_rational(V, *posed_rational(v.camera, pose))
-            d, vert, t = outline_nearest(uv, F, E, EF, v.contour, scale, up=self.up, connect_up=self.connect_up)
+            d, vert, t = outline_nearest(uv, F, E, EF, v.contour, scale, up=self.up, connect_up=self.connect_up,
+                                         holes=self.holes)
             J = np.zeros((len(d), 6))
             ok = vert[:, 0] >= 0
             if ok.any():
@@ -302,28 +319,33 @@ def _nelder_mead(cost, pose, steps, budget: int, *, xatol, fatol, restart_tol, m
     return pose, f
 
 
-def _irls(cost, pose, *, max_iter: int = 25, tol: float = 1e-5, floor_mm: float = 0.02):
+def _irls(cost, pose, *, max_iter: int = 25, tol: float = 1e-5, floor_mm: float = 0.02, free=None):
     """Damped Gauss–Newton on D_mean as iteratively reweighted least squares: each step
     minimises ``Σ w_i / max(d_i, floor) (d_i + J_i δ)²`` (``d``, ``J`` from
     :meth:`PoseCost.linearised`, whose gradient is D_mean's), with Levenberg–Marquardt
     damping; a step is kept only if D_mean itself falls. Stops when a step gains less than
-    ``tol`` mm. Returns ``(pose, D_mean)``."""
+    ``tol`` mm. ``free`` (indices) restricts the steps to some parameters. Returns
+    ``(pose, D_mean, H)``, ``H`` the last curvature ``Σ w_i / max(d_i, floor) J_iᵀ J_i`` of the free
+    parameters (None if no step was linearised)."""
     cost.set_base(pose)
     x = np.zeros(6)
     f = cost(x)
     mu = 1e-2
     H = None
+    free = np.arange(6) if free is None else np.asarray(free)
     for _ in range(max_iter):
         d, J, w = cost.linearised(x)
         if not np.isfinite(d).all():
             break
+        J = J[:, free]
         W = w / np.maximum(d, floor_mm)
         H = J.T @ (W[:, None] * J)
         g = J.T @ w
         gained = 0.0
         for _ in range(6):
+            delta = np.zeros(6)
             try:
-                delta = -np.linalg.solve(H + mu * np.diag(np.diag(H) + 1e-9), g)
+                delta[free] = -np.linalg.solve(H + mu * np.diag(np.diag(H) + 1e-9), g)
             except np.linalg.LinAlgError:
                 break
             fn = cost(x + delta)
@@ -334,9 +356,7 @@ def _irls(cost, pose, *, max_iter: int = 25, tol: float = 1e-5, floor_mm: float 
             mu *= 8.0
         if gained < tol:
             break
-    pose = pose_from_params(x, cost.base)
-    cost.set_base(pose)
-    return pose, f, H
+    return pose_from_params(x, cost.base), f, H
 
 
 def _whitening(H, *, rise_mm: float, cap: float = 2.0):
@@ -348,8 +368,13 @@ def _whitening(H, *, rise_mm: float, cap: float = 2.0):
     return V * size
 
 
-def _translation_search(cost, pose, maxfev=60):
-    """Short Nelder–Mead over the translation only, the rotation held; ``(D_mean, pose)``."""
+def _translation_search(cost, pose, maxfev=60, gauss_newton=False):
+    """Short search over the translation only, the rotation held; ``(D_mean, pose)``.
+    Nelder–Mead, or with ``gauss_newton`` the steps of :func:`_irls` (a handful of
+    evaluations)."""
+    if gauss_newton:
+        P, f, _ = _irls(cost, pose, max_iter=12, tol=1e-3, free=(3, 4, 5))
+        return f, P
     cost.set_base(pose)
 
     def tcost(t):
@@ -440,7 +465,7 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
     opts = options
     coarse = coarse_model or model.decimated(opts.coarse_faces)
     c_up = raster_factor(views, opts.coarse_raster_mm)
-    c_cost = PoseCost(coarse, views, up=c_up)
+    c_cost = PoseCost(coarse, views, up=c_up, holes=opts.coarse_holes)
     base = np.array(start_pose, dtype=np.float64)
 
     starts = [("zero rotation", base)]
@@ -453,7 +478,9 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
         starts.append((label, P))
 
     budget = opts.max_evaluations
-    scored = sorted(((*_translation_search(c_cost, P), label) for label, P in starts), key=lambda s: s[0])
+    gn = opts.translation_gn
+    scored = sorted(((*_translation_search(c_cost, P, gauss_newton=gn), label) for label, P in starts),
+                    key=lambda s: s[0])
     f, pose, label = scored[0]
     stages = {"starts": c_cost.evaluations}
     coarse_nm = dict(xatol=opts.coarse_xatol, fatol=opts.coarse_fatol, restart_tol=10 * opts.coarse_fatol,
@@ -467,7 +494,7 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
     if opts.axial_probe_deg:
         for sign in (-1.0, 1.0):
             turn = pose_from_params([0.0, 0.0, sign * opts.axial_probe_deg, 0.0, 0.0, 0.0], pose)
-            fq, turned = _translation_search(c_cost, turn)
+            fq, turned = _translation_search(c_cost, turn, gauss_newton=gn)
             if fq < f + opts.axial_margin_mm:
                 turned, fq = coarse_search(turned)
                 if fq < f:
@@ -479,7 +506,12 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
     f_cost = PoseCost(model, views, up=f_up, active_deg=opts.active_deg)
     basis = None
     if opts.fine_irls:
-        pose, f, H = _irls(f_cost, pose)
+        if opts.gn_holes:
+            pose, f, H = _irls(f_cost, pose)
+        else:
+            g_cost = PoseCost(model, views, up=f_up, active_deg=opts.active_deg, holes=False)
+            pose, f, H = _irls(g_cost, pose)
+            f_cost.evaluations += g_cost.evaluations
         stages["fine_gn"] = f_cost.evaluations
         if opts.whiten_mm and H is not None:
             basis = _whitening(H, rise_mm=opts.whiten_mm)

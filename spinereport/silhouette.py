@@ -91,9 +91,9 @@ def outer_segments(uv, faces, edges, edge_faces, *, up: int = 4, margin_px: int 
     return K.outer_pieces(seg, q, qt, PIECE_PX, img, PROBE_STEPS, ratio, float(margin_px))
 
 
-def _prepare(uv, faces, edges, edge_faces, up, margin_px, connect_up):
+def _prepare(uv, faces, edges, edge_faces, up, margin_px, connect_up, holes=True):
     """Silhouette segments in pixels and in raster coordinates, and the flood-filled
-    raster of the lines at ``connect_up`` per pixel."""
+    raster of the lines at ``connect_up`` per pixel (an empty one without ``holes``)."""
     uv = np.ascontiguousarray(uv, dtype=np.float64)
     seg, third, eid = K.silhouette_segments(uv, faces, edges, edge_faces)
     if len(seg) == 0:
@@ -101,6 +101,8 @@ def _prepare(uv, faces, edges, edge_faces, up, margin_px, connect_up):
     lo, hi = K.bounds(seg)
     q, qt = K.to_raster(seg, third, lo, float(up), float(margin_px))   # raster coordinates
     cu = up if connect_up is None else connect_up
+    if not holes:
+        return seg, q, qt, lo, _NO_RASTER, 1.0, eid
     qc = q if cu == up else K.to_raster(seg, third, lo, float(cu), float(margin_px))[0]
     w = int(np.ceil((hi[0] - lo[0]) * cu)) + 2 * margin_px + 1
     h = int(np.ceil((hi[1] - lo[1]) * cu)) + 2 * margin_px + 1
@@ -113,8 +115,11 @@ def _prepare(uv, faces, edges, edge_faces, up, margin_px, connect_up):
     return seg, q, qt, lo, img, cu / up, eid
 
 
+_NO_RASTER = np.zeros((0, 0), np.uint8)
+
+
 def outline_distances(uv, faces, edges, edge_faces, points, scale=(1.0, 1.0), *, up: int = 4,
-                      margin_px: int = 3, connect_up: int | None = None) -> np.ndarray:
+                      margin_px: int = 3, connect_up: int | None = None, holes: bool = True) -> np.ndarray:
     """Distance from each picked point to the nearest point of the outer outline.
 
     The same value as ``point_segment_distances(points, outer_segments(...), scale)``
@@ -132,23 +137,32 @@ def outline_distances(uv, faces, edges, edge_faces, points, scale=(1.0, 1.0), *,
         Picked points, pixels ``[column, row]``.
     scale : (float, float)
         ``(s_col, s_row)``, mm per pixel.
+    holes : bool
+        With False, no raster is drawn and every uncovered piece counts, the rims of
+        holes in the shadow too: an approximation for searches (a vertebra's projection
+        has holes in about one view in six; the difference is up to 0.03 mm).
 
     Returns
     -------
     (p,) float64, mm; ``inf`` when nothing projects.
     """
-    return outline_nearest(uv, faces, edges, edge_faces, points, scale, up=up, margin_px=margin_px,
-                           connect_up=connect_up)[0]
+    P = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
+    prep = _prepare(uv, faces, edges, edge_faces, up, margin_px, connect_up, holes)
+    if prep is None:
+        return np.full(len(P), np.inf)
+    seg, q, qt, lo, img, ratio, _ = prep
+    return K.outer_distances(q, qt, (P - lo) * up + margin_px, float(scale[0]) / up, float(scale[1]) / up,
+                             PIECE_PX, img, PROBE_STEPS, ratio, float(margin_px))[0]
 
 
 def outline_nearest(uv, faces, edges, edge_faces, points, scale=(1.0, 1.0), *, up: int = 4,
-                    margin_px: int = 3, connect_up: int | None = None):
+                    margin_px: int = 3, connect_up: int | None = None, holes: bool = True):
     """:func:`outline_distances`, and where each nearest point is: ``(d (p,) mm,
     vertices (p, 2) int, t (p,))`` — the nearest outline point of point ``i`` lies on the
     edge between vertices ``vertices[i]``, at ``t[i]`` from the first (``-1`` and 0 when
     nothing projects). What a derivative of D_mean with respect to the pose needs."""
     P = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
-    prep = _prepare(uv, faces, edges, edge_faces, up, margin_px, connect_up)
+    prep = _prepare(uv, faces, edges, edge_faces, up, margin_px, connect_up, holes)
     if prep is None:
         return np.full(len(P), np.inf), np.full((len(P), 2), -1), np.zeros(len(P))
     seg, q, qt, lo, img, ratio, eid = prep

@@ -153,3 +153,20 @@ def test_stacked_lines_only_the_outermost_counts():
     uv = ORTHO.project(V)
     d = outline_distances(uv, F, E, EF, [[10.5, 0.0], [-10.5, 0.0], [0.0, 0.0]], up=2)
     np.testing.assert_allclose(d, [0.5, 0.5, 10.0], atol=1e-9)
+
+
+def test_a_hole_in_the_shadow_is_not_outline_unless_holes_are_ignored():
+    """A square frame (four overlapping bars) casts a shadow with a 10 mm square hole: a
+    point at its centre is 15 mm from the outer outline, and 5 mm from the hole's rim,
+    which only the raster-free approximation (``holes=False``) counts."""
+    from spinereport.silhouette import outline_distances
+
+    parts = [box((30, 10, 10), centre=(0, 0, 10)), box((30, 10, 10), centre=(0, 0, -10)),
+             box((10, 10, 12), centre=(-10, 0, 0)), box((10, 10, 12), centre=(10, 0, 0))]
+    V = np.concatenate([p[0] for p in parts])
+    F = np.concatenate([p[1] + 8 * i for i, p in enumerate(parts)])
+    E, EF = mesh_edges(F)
+    uv = ORTHO.project(V)
+    pts = [[0.0, 0.0], [16.0, 0.0]]
+    np.testing.assert_allclose(outline_distances(uv, F, E, EF, pts, up=4), [15.0, 1.0], atol=1e-9)
+    np.testing.assert_allclose(outline_distances(uv, F, E, EF, pts, up=4, holes=False), [5.0, 1.0], atol=1e-9)
