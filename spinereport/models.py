@@ -65,8 +65,13 @@ def load_mesh(path):
     return V, F
 
 
-def mesh_edges(faces: np.ndarray):
+def mesh_edges(faces: np.ndarray, *, pair_pinched: bool = False):
     """Unique edges of a closed triangle mesh with the two faces beside each.
+
+    With ``pair_pinched``, an edge shared by four faces (two sheets of the surface
+    pinched together, as decimation sometimes leaves) is listed twice, each time with one
+    face that runs along it each way; which sheet goes with which is not resolved, so
+    this is for the coarse copies of a model only.
 
     Returns
     -------
@@ -78,7 +83,8 @@ def mesh_edges(faces: np.ndarray):
     Raises
     ------
     MeshError
-        When an edge is not shared by exactly two faces.
+        When an edge is not shared by exactly two faces (or, with ``pair_pinched``, by
+        four faces, two running each way).
     """
     F = np.asarray(faces, dtype=np.int64)
     e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
@@ -89,8 +95,19 @@ def mesh_edges(faces: np.ndarray):
     same = (key[1:] == key[:-1]).all(axis=1)
     starts = np.flatnonzero(np.r_[True, ~same])
     counts = np.diff(np.r_[starts, len(key)])
-    if (counts != 2).any():
-        raise MeshError(f"{int((counts != 2).sum())} edges are not shared by exactly two triangles")
+    bad = counts != 2
+    if pair_pinched and bad.any() and (counts[bad] == 4).all():
+        fwd = (e[:, 0] < e[:, 1])[order]            # the face runs along the edge low → high
+        edges, pairs = [key[starts[~bad]]], [np.column_stack([fid[starts[~bad]], fid[starts[~bad] + 1]])]
+        for s0 in starts[bad]:
+            f, d = fid[s0:s0 + 4], fwd[s0:s0 + 4]
+            if d.sum() != 2:
+                raise MeshError("an edge is shared by four triangles that do not run two each way")
+            pairs.append(np.column_stack([f[d], f[~d]]))
+            edges.append(np.repeat(key[s0][None], 2, axis=0))
+        return np.concatenate(edges), np.concatenate(pairs)
+    if bad.any():
+        raise MeshError(f"{int(bad.sum())} edges are not shared by exactly two triangles")
     return key[starts], np.column_stack([fid[starts], fid[starts + 1]])
 
 
@@ -113,11 +130,13 @@ class VertebraModel:
     vertices: np.ndarray
     faces: np.ndarray
     frame_ct: np.ndarray = field(default_factory=lambda: np.eye(4))
+    #: Accept pinched edges (:func:`mesh_edges`); only :meth:`decimated` copies do.
+    pinched: bool = False
 
     @cached_property
     def edges(self):
         """``(edges (k, 2), edge_faces (k, 2))`` as :func:`mesh_edges` gives them."""
-        return mesh_edges(self.faces)
+        return mesh_edges(self.faces, pair_pinched=self.pinched)
 
     @cached_property
     def radius_mm(self) -> float:
@@ -136,22 +155,11 @@ class VertebraModel:
         V = np.asarray(V, dtype=np.float64)
         F = np.asarray(F, dtype=np.int64)
         try:
-            mesh_edges(F)
+            # decimation leaves the odd edge where two sheets meet; pair those
+            mesh_edges(F, pair_pinched=True)
         except MeshError:
-            # Decimation can leave the odd non-manifold edge; weld and keep the
-            # surface closed, else fall back to the full model.
-            import trimesh
-
-            m = trimesh.Trimesh(V, F, process=True)
-            m.merge_vertices()
-            m.update_faces(m.nondegenerate_faces())
-            m.remove_unreferenced_vertices()
-            V, F = np.asarray(m.vertices, float), np.asarray(m.faces, np.int64)
-            try:
-                mesh_edges(F)
-            except MeshError:
-                return self
-        return VertebraModel(self.level, V, F, self.frame_ct)
+            return self
+        return VertebraModel(self.level, V, F, self.frame_ct, pinched=True)
 
     def world_vertices(self, pose: np.ndarray) -> np.ndarray:
         """Vertices at ``pose`` (local → world), ``(n, 3)`` mm."""

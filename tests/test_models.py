@@ -88,3 +88,50 @@ def test_body_frame_on_simulated_cervical_and_thoracic(tmp_path):
         V, F = load_mesh(case / "models" / f"{lv}.stl")
         F_est = body_frame(V, F)
         assert np.linalg.norm(F_est[:3, 3] - np.asarray(frames[lv])[:3, 3]) < 1.5, lv
+
+
+def test_pinched_edges_are_paired_only_when_asked():
+    """Two tetrahedra sharing one edge (as decimation sometimes leaves two sheets): the
+    strict table refuses it; the paired one lists the edge twice, each time with one face
+    running along it each way, and every other edge once."""
+    a = trimesh.creation.box(extents=(1, 1, 1))
+    tet = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0.5], [0, -1, 0.5]], float)
+    V = np.r_[tet, [[0, 1, -0.5], [0, -1, -0.5]]]
+    # tetra 1: vertices 0 1 2 3; tetra 2: 0 1 4 5 (the edge 0-1 shared)
+    t1 = np.array([[0, 1, 2], [0, 3, 1], [0, 2, 3], [1, 3, 2]])
+    t2 = np.array([[0, 1, 4], [0, 5, 1], [0, 4, 5], [1, 5, 4]])
+    F = np.r_[t1, t2]
+    del a
+    with pytest.raises(MeshError):
+        mesh_edges(F)
+    E, EF = mesh_edges(F, pair_pinched=True)
+    assert len(E) == 12
+    shared = np.flatnonzero((np.sort(E, axis=1) == [0, 1]).all(axis=1))
+    assert len(shared) == 2
+    for k in shared:
+        f0, f1 = F[EF[k, 0]], F[EF[k, 1]]
+        runs = [any((f[i], f[(i + 1) % 3]) == (0, 1) for i in range(3)) for f in (f0, f1)]
+        assert runs[0] != runs[1]
+
+
+def test_decimated_copies_of_simulated_models_are_decimated(tmp_path):
+    """Marching-cubes models decimate with a few pinched edges; the copy must still be
+    the decimated one (the full model in the coarse stage cost 2-5x)."""
+    from spinereport.sim.simulate import simulate_case
+
+    case_dir = tmp_path / "c"
+    simulate_case(case_dir, modality="eos", levels="T7-T9", seed=1000, mode="phantom")
+    from spinereport.case import read_case
+
+    case = read_case(case_dir)
+    pinched = 0
+    for lv, m in case.models.items():
+        d = m.decimated(4000)
+        assert len(d.faces) <= 4400, lv
+        E, EF = d.edges
+        assert len(E) >= 1.5 * len(d.faces)
+        try:
+            mesh_edges(d.faces)
+        except MeshError:
+            pinched += 1
+    assert pinched, "no model pinched: the case no longer tests the pairing"
