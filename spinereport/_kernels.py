@@ -380,6 +380,11 @@ def outer_distances(q, qthird, pts, sx, sy, max_len, raster, steps, ratio, margi
         lo_b, hi_b = b0, b0 - 1                    # bands gathered so far: none
         best = np.inf
         nc = 0
+        # A point outside the shadow needs no classification: the nearest point of the
+        # shadow is on the boundary of the point's own (outside) region, and every
+        # silhouette segment lies in the shadow, so the nearest segment is outer.
+        free = _coverage(px, py, 1.0, q, nrm, start, items, nb, BAND) == 0 and (
+            raster.shape[0] == 0 or _at(raster, (px - margin) * ratio + margin, (py - margin) * ratio + margin) == 128)
         while True:
             # gather the next band on the nearer open side
             below = lo_b > 0
@@ -442,7 +447,7 @@ def outer_distances(q, qthird, pts, sx, sy, max_len, raster, steps, ratio, margi
                     if kk < 0:
                         break
                     piece_d[kk] = np.inf
-                    st = state[offset[s] + kk]
+                    st = 1 if free else state[offset[s] + kk]
                     if st < 0:
                         tm = (kk + 0.5) / n
                         st = 1 if _is_outer(ax + tm * (bx - ax), ay + tm * (by - ay), s, nrm, start, items, nb,
