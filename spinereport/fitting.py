@@ -15,8 +15,9 @@ Search (:func:`fit_vertebra`):
    contours (principal axis of the picked points against that of the model's outline,
    per view: the frontal view gives the rotation about Y, the lateral about X); any
    poses handed in (the pipeline hands in the already-fitted neighbour's orientation).
-   Each is scored on a decimated model after a short translation-only search; the best
-   goes on.
+   Each is scored on a decimated model after a short translation-only search (Gauss–Newton
+   steps, :func:`_irls` on the translation, or Nelder–Mead with ``translation_gn=False``);
+   the best goes on.
 2. *coarse* — Nelder–Mead in 6-D on the decimated model (``coarse_faces`` triangles, the
    outline's pieces ``coarse_raster_mm`` long, and without the hole test —
    ``coarse_holes``, see :func:`spinereport.silhouette.outline_distances`), restarted from its best point with
@@ -92,7 +93,7 @@ class FitOptions:
     max_evaluations: int = 3000
     axial_probe_deg: float = 10.0
     use_contour_angles: bool = True
-    translation_gn: bool = False
+    translation_gn: bool = True
 
 
 @dataclass(frozen=True)

@@ -45,11 +45,11 @@ class RunOptions:
     fit: FitOptions = field(default_factory=FitOptions)
     #: The reference vertebrae (C7, T12, L5) are searched harder: their orientation error
     #: is multiplied by the distance to every level of their region.
-    #: Their fine stage is the plain Nelder–Mead, restarted up to 6 times: on the examples and
-    #: demo cases it ends 0.0004 mm lower than the faster Gauss–Newton + shaped simplex.
+    #: Their fine stage's Nelder–Mead has a tighter tolerance and up to 3 restarts (on the
+    #: examples and demo cases it ends 0.0006 mm lower than the plain Nelder–Mead with 6
+    #: restarts that it replaced, in 0.8 of its evaluations).
     reference_fit: FitOptions = field(default_factory=lambda: FitOptions(
-        fine_irls=False, whiten_mm=None, xatol=0.005, fatol=1e-5, restart_tol_mm=1e-5, max_restarts=6,
-        coarse_restarts=6, max_evaluations=6000))
+        white_xatol=0.02, fatol=1e-5, restart_tol_mm=1e-5, max_restarts=3, max_evaluations=6000))
     report: bool = True
 
 
