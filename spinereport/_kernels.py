@@ -406,7 +406,10 @@ def outer_distances(q, qthird, pts, sx, sy, max_len, raster, steps, ratio, margi
                     if stamp[s] == i:
                         continue
                     stamp[s] = i
-                    d = _seg_dist(px, py, q[s, 0, 0], q[s, 0, 1], q[s, 1, 0], q[s, 1, 1], sx, sy)
+                    ax, bx = q[s, 0, 0], q[s, 1, 0]
+                    if (min(ax, bx) - px) * sx >= best or (px - max(ax, bx)) * sx >= best:
+                        continue                   # too far sideways
+                    d = _seg_dist(px, py, ax, q[s, 0, 1], bx, q[s, 1, 1], sx, sy)
                     if d < best:
                         cand_d[nc] = d
                         cand_s[nc] = s
