@@ -86,10 +86,12 @@ def _mutate(draw, node):
     if isinstance(node, (dict, list)):
         ops.append("add")
     op = draw(st.sampled_from(ops), label="op")
+    # drawn values are copied: sampled_from hands out the same list or dict each time,
+    # and a later perturbation changing it in place would change the strategy itself
     if op == "replace":
-        return draw(_garbage, label="garbage")
+        return copy.deepcopy(draw(_garbage, label="garbage"))
     if op == "empty":
-        return draw(st.sampled_from([[], {}, "", None]))
+        return copy.deepcopy(draw(st.sampled_from([[], {}, "", None])))
     if op == "descend":
         k = draw(st.sampled_from(kids), label="child")
         node[k] = _mutate(draw, node[k])
@@ -98,9 +100,9 @@ def _mutate(draw, node):
         del node[k]
     elif op == "add":
         if isinstance(node, dict):
-            node[draw(_extra_keys, label="key")] = draw(_garbage, label="value")
+            node[draw(_extra_keys, label="key")] = copy.deepcopy(draw(_garbage, label="value"))
         else:
-            node.insert(draw(st.integers(0, len(node))), draw(_garbage, label="element"))
+            node.insert(draw(st.integers(0, len(node))), copy.deepcopy(draw(_garbage, label="element")))
     return node
 
 
