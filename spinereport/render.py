@@ -309,7 +309,7 @@ class PixelRenderer:
 
     def close(self):
         for r in self._renderers.values():
-            r.delete()
+            _free(r)
         self._renderers.clear()
 
     def _renderer(self, size):
@@ -349,6 +349,19 @@ class PixelRenderer:
         rgb = np.ascontiguousarray(colour[..., :3], dtype=np.uint8)
         mask = np.ascontiguousarray(depth > 0)
         return rgb, mask
+
+
+def _free(renderer):
+    """Free an OffscreenRenderer's GL resources as its ``delete()`` does, without the
+    ``gc.collect()`` that ends it (60-80 ms a call with the heap of a report: a report
+    makes a context per view and image size). pyrender is pinned, so are its attributes."""
+    if renderer._platform is None:
+        return
+    renderer._platform.make_current()
+    renderer._renderer.delete()
+    renderer._platform.delete_context()
+    renderer._renderer = None
+    renderer._platform = None
 
 
 # ---------------------------------------------------------------- compositing and marks
@@ -486,5 +499,5 @@ def render_world(meshes, *, size=(640, 800), views=("anterior",), fov_deg: float
             colour, _ = r.render(scene)
             out.append(np.ascontiguousarray(colour[..., :3], dtype=np.uint8))
     finally:
-        r.delete()
+        _free(r)
     return out
