@@ -64,19 +64,28 @@ def find_cases(root, *, exclude=()) -> list[Path]:
     """Case directories (holding ``case.toml``) under ``root``, sorted by path.
 
     Hidden directories, the directories in ``exclude`` and everything inside a case
-    directory are not searched.
+    directory are not searched. Symbolic links to directories are followed (a night's
+    cases are often linked in from where they are kept), each real directory once, so a
+    link loop ends.
     """
     root = Path(root)
     skip = {Path(p).resolve() for p in exclude}
+    seen = {root.resolve()}
     found = []
-    for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
+    for dirpath, dirnames, filenames in os.walk(root, followlinks=True):
         here = Path(dirpath)
         if "case.toml" in filenames:
             found.append(here)
             dirnames[:] = []
             continue
-        dirnames[:] = sorted(d for d in dirnames if not d.startswith(".")
-                             and (here / d).resolve() not in skip)
+        keep = []
+        for d in sorted(dirnames):
+            real = (here / d).resolve()
+            if d.startswith(".") or real in skip or real in seen:
+                continue
+            seen.add(real)
+            keep.append(d)
+        dirnames[:] = keep
     return sorted(found)
 
 

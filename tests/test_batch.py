@@ -172,3 +172,17 @@ def test_dask_cluster_gives_the_same_outputs(tmp_path, monkeypatch):
         a = json.loads((tmp_path / "local" / name / "results.json").read_text())
         b = json.loads((tmp_path / "dask" / name / "results.json").read_text())
         assert _strip_times(a) == _strip_times(b)
+
+
+def test_find_cases_follows_links_once(tmp_path):
+    """Cases linked into the night's directory are found; a loop of links ends; two
+    links to one case give it once."""
+    store = tmp_path / "store"
+    write_case(store / "kept", levels=("L3",))
+    root = tmp_path / "night"
+    (root / "sub").mkdir(parents=True)
+    (root / "linked").symlink_to(store / "kept")
+    (root / "again").symlink_to(store / "kept")
+    (root / "sub" / "loop").symlink_to(root)
+    found = batch.find_cases(root)
+    assert len(found) == 1 and found[0].resolve() == (store / "kept").resolve()
