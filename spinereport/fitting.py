@@ -109,6 +109,12 @@ class ViewData:
     spacing_mm: tuple
 
 
+def _angle_deg(A: np.ndarray, B: np.ndarray) -> float:
+    """Angle of the rotation between the poses ``A`` and ``B`` (4×4), degrees."""
+    dR = A[:3, :3] @ B[:3, :3].T
+    return float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1.0) / 2.0, -1.0, 1.0))))
+
+
 def _euler_xyz(deg) -> np.ndarray:
     """``Rz(c) Ry(b) Rx(a)`` for ``deg = (a, b, c)`` degrees: turns about the fixed axes, x
     first (scipy's ``Rotation.from_euler("xyz", ...)``, without its overhead in the hot loop)."""
@@ -135,12 +141,12 @@ class PoseCost:
     gives the terms.
 
     With ``active_deg``, each view keeps an *active set*: the edges that can be on the
-    silhouette while the model turns by at most ``active_deg`` from ``base`` (an edge
-    whose two faces both face the beam, or both face away, by more than
-    ``active_deg + 1°`` at ``base`` cannot flip), with their faces and vertices. Poses
-    within that turn of ``base`` are evaluated on the active set only — the same outline,
-    far fewer vertices — and others on the whole model, so the value is always the whole
-    model's D_mean. :meth:`set_base` rebuilds the sets.
+    silhouette while the model turns by at most ``active_deg`` from the pose the sets were
+    built at (an edge whose two faces both face the beam, or both face away, by more than
+    ``active_deg + 1°`` there cannot flip), with their faces and vertices. Poses within
+    that turn are evaluated on the active set only — the same outline, far fewer
+    vertices — and others on the whole model, so the value is always the whole model's
+    D_mean. :meth:`set_base` rebuilds the sets when the base has moved away from them.
     """
 
     def __init__(self, model: VertebraModel, views, *, up: int, active_deg: float | None = None,
@@ -156,14 +162,23 @@ class PoseCost:
         self._scales = [(v.spacing_mm[1], v.spacing_mm[0]) for v in self.views]
         self._vertices = np.ascontiguousarray(model.vertices, dtype=np.float64)
         self._active = None
+        self._active_base = None
         self._local = None
-        self.set_base(np.eye(4))
+        self.base = np.eye(4)
 
     def set_base(self, base: np.ndarray):
+        """Re-centre the parameters on ``base``. The active sets are rebuilt only when the
+        base has turned by more than a quarter of ``active_deg`` (or moved 5 mm) from where
+        they were built; each evaluation checks its pose against that, so values stay exact."""
         self.base = np.array(base, dtype=np.float64)
-        self._active = None
-        if self.active_deg is not None:
-            self._active = [self._active_set(v) for v in self.views]
+        if self.active_deg is not None and (
+                self._active_base is None or _angle_deg(self.base, self._active_base) > self.active_deg / 4
+                or np.linalg.norm(self.base[:3, 3] - self._active_base[:3, 3]) > 5.0):
+            self._build_active()
+
+    def _build_active(self):
+        self._active_base = self.base.copy()
+        self._active = [self._active_set(v) for v in self.views]
 
     def _active_set(self, view):
         m = self.model
@@ -173,7 +188,7 @@ class PoseCost:
             n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
             self._local = (n, tri.mean(axis=1))
         n_loc, c_loc = self._local
-        R, t = self.base[:3, :3], self.base[:3, 3]
+        R, t = self._active_base[:3, :3], self._active_base[:3, 3]
         c = ((n_loc @ R.T) * view.camera.ray_direction(c_loc @ R.T + t)).sum(axis=1)
         lim = np.sin(np.radians(self.active_deg + 1.0))
         c0, c1 = c[self.edge_faces[:, 0]], c[self.edge_faces[:, 1]]
@@ -195,12 +210,14 @@ class PoseCost:
                 remap[edges], f_new[ef])
 
     def _within(self, pose) -> bool:
-        dR = pose[:3, :3] @ self.base[:3, :3].T
-        ang = np.degrees(np.arccos(np.clip((np.trace(dR) - 1.0) / 2.0, -1.0, 1.0)))
-        return ang <= self.active_deg
+        if self.active_deg is None:
+            return False
+        if self._active_base is None:
+            self._build_active()
+        return _angle_deg(pose, self._active_base) <= self.active_deg
 
     def per_view(self, pose: np.ndarray) -> list[float]:
-        active = self._active is not None and self._within(pose)
+        active = self._within(pose)
         out = []
         for i, (v, scale) in enumerate(zip(self.views, self._scales)):
             if active:
@@ -227,7 +244,7 @@ class PoseCost:
         """
         self.evaluations += 1
         pose = pose_from_params(params, self.base)
-        active = self._active is not None and self._within(pose)
+        active = self._within(pose)
         ds, Js, ws = [], [], []
         for i, (v, scale) in enumerate(zip(self.views, self._scales)):
             if active:
@@ -507,12 +524,9 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
     f_cost = PoseCost(model, views, up=f_up, active_deg=opts.active_deg)
     basis = None
     if opts.fine_irls:
-        if opts.gn_holes:
-            pose, f, H = _irls(f_cost, pose)
-        else:
-            g_cost = PoseCost(model, views, up=f_up, active_deg=opts.active_deg, holes=False)
-            pose, f, H = _irls(g_cost, pose)
-            f_cost.evaluations += g_cost.evaluations
+        f_cost.holes = opts.gn_holes
+        pose, f, H = _irls(f_cost, pose)
+        f_cost.holes = True
         stages["fine_gn"] = f_cost.evaluations
         if opts.whiten_mm and H is not None:
             basis = _whitening(H, rise_mm=opts.whiten_mm)
