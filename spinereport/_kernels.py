@@ -44,13 +44,9 @@ def silhouette_segments(uv, faces, edges, edge_faces):
         acy = uv[c, 1] - uv[a, 1]
         area[f] = abx * acy - aby * acx
     k = edges.shape[0]
-    count = 0
-    for e in range(k):
-        if (area[edge_faces[e, 0]] > 0.0) != (area[edge_faces[e, 1]] > 0.0):
-            count += 1
-    seg = np.empty((count, 2, 2))
-    third = np.empty((count, 2))
-    eid = np.empty(count, np.int64)
+    seg = np.empty((k, 2, 2))
+    third = np.empty((k, 2))
+    eid = np.empty(k, np.int64)
     j = 0
     for e in range(k):
         f0 = edge_faces[e, 0]
@@ -69,6 +65,7 @@ def silhouette_segments(uv, faces, edges, edge_faces):
             third[j, 1] = uv[t, 1]
             eid[j] = e
             j += 1
+    seg, third, eid = seg[:j], third[:j], eid[:j]
     return seg, third, eid
 
 
