@@ -20,20 +20,22 @@ Search (:func:`fit_vertebra`):
    the best goes on.
 2. *coarse* — Nelder–Mead in 6-D on the decimated model (``coarse_faces`` triangles, the
    outline's pieces ``coarse_raster_mm`` long, and without the hole test —
-   ``coarse_holes``, see :func:`spinereport.silhouette.outline_distances`), restarted from its best point with
-   a simplex half as large until a restart gains
-   less than ``10 · coarse_fatol``. Axial rotation is the least observable turn, so the
+   ``coarse_holes``, see :func:`spinereport.silhouette.outline_distances`), restarted
+   from its best point with a simplex half as large until a restart gains less than
+   ``10 · coarse_fatol``. Axial rotation is the least observable turn, so the
    optimum is then turned by ±``axial_probe_deg`` about Z; a probe that scores within
    ``axial_margin_mm`` after a translation search is optimised too, and kept if lower.
 3. *fine* — on the full model, from the coarse optimum: damped Gauss–Newton steps on
    D_mean as iteratively reweighted least squares (:func:`_irls`; the derivatives of the
    point-to-outline distances come from :meth:`PoseCost.linearised`, a step is kept only
-   when D_mean itself falls; without the hole test unless ``gn_holes``), then Nelder–Mead on a simplex shaped like the valley — along
+   when D_mean itself falls; without the hole test unless ``gn_holes``), then Nelder–Mead
+   on a simplex shaped like the valley — along
    the principal directions of the Gauss–Newton curvature, each as long as the step that
    raises D_mean by ``whiten_mm`` (:func:`_whitening`) — restarted until a restart gains
    less than ``restart_tol_mm``. Nelder–Mead has the last word, so the optimum is D_mean's
-   (not the least-squares proxy's). With ``fine_irls=False`` (the reference vertebrae) the
-   stage is the plain Nelder–Mead on an axis-aligned ``fine_simplex``. Evaluations near the
+   (not the least-squares proxy's). With ``fine_irls=False`` the stage is the plain
+   Nelder–Mead on an axis-aligned ``fine_simplex``. The reference vertebrae get a tighter
+   ``white_xatol`` and more restarts (:class:`spinereport.pipeline.RunOptions`). Evaluations near the
    current centre use the active sets of :class:`PoseCost`, which give the full model's
    value exactly. The reported D_mean is the full model's at the optimum.
 
