@@ -32,6 +32,15 @@ class MeshError(ValueError):
     """A model file that cannot serve as a closed vertebral surface."""
 
 
+def _closed_with_pinches(F) -> bool:
+    """Closed but for edges where two sheets meet (four faces, two running each way)."""
+    try:
+        mesh_edges(F, pair_pinched=True)
+    except MeshError:
+        return False
+    return True
+
+
 def load_mesh(path):
     """Read an STL/PLY/OBJ surface with trimesh and check it.
 
@@ -40,7 +49,8 @@ def load_mesh(path):
     Raises
     ------
     MeshError
-        Unreadable, empty, non-finite or open (not watertight) meshes, with the reason.
+        Unreadable, empty, non-finite or open meshes, with the reason. A surface closed
+        but for edges where two sheets are pinched together is accepted.
     """
     import trimesh
 
@@ -54,7 +64,7 @@ def load_mesh(path):
     F = np.asarray(mesh.faces, dtype=np.int64)
     if not np.isfinite(V).all():
         raise MeshError("the mesh has non-finite vertex coordinates")
-    if not mesh.is_watertight:
+    if not mesh.is_watertight and not _closed_with_pinches(F):
         raise MeshError(
             f"the surface is not closed ({len(mesh.faces)} triangles, "
             f"{int(len(trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1)))} open edges); "
@@ -65,13 +75,14 @@ def load_mesh(path):
     return V, F
 
 
-def mesh_edges(faces: np.ndarray, *, pair_pinched: bool = False):
+def mesh_edges(faces: np.ndarray, *, pair_pinched: bool = False, vertices: np.ndarray | None = None):
     """Unique edges of a closed triangle mesh with the two faces beside each.
 
-    With ``pair_pinched``, an edge shared by four faces (two sheets of the surface
-    pinched together, as decimation sometimes leaves) is listed twice, each time with one
-    face that runs along it each way; which sheet goes with which is not resolved, so
-    this is for the coarse copies of a model only.
+    With ``pair_pinched``, an edge shared by four faces (two sheets of the surface pinched
+    together, as marching cubes and decimation sometimes leave) is listed twice, once per
+    sheet. With ``vertices`` the sheets are told apart geometrically (:func:`_pair_sheets`:
+    each pair of faces encloses solid between them, so the silhouette is exact there);
+    without, a face running along the edge each way is paired as it comes.
 
     Returns
     -------
@@ -103,12 +114,51 @@ def mesh_edges(faces: np.ndarray, *, pair_pinched: bool = False):
             f, d = fid[s0:s0 + 4], fwd[s0:s0 + 4]
             if d.sum() != 2:
                 raise MeshError("an edge is shared by four triangles that do not run two each way")
-            pairs.append(np.column_stack([f[d], f[~d]]))
+            pair = _pair_sheets(vertices, F, key[s0], f, d) if vertices is not None else None
+            pairs.append(pair if pair is not None else np.column_stack([f[d], f[~d]]))
             edges.append(np.repeat(key[s0][None], 2, axis=0))
         return np.concatenate(edges), np.concatenate(pairs)
     if bad.any():
         raise MeshError(f"{int(bad.sum())} edges are not shared by exactly two triangles")
     return key[starts], np.column_stack([fid[starts], fid[starts + 1]])
+
+
+def _pair_sheets(V, F, edge, f, fwd):
+    """The two sheets at a pinched edge: ``(2, 2)`` face pairs, or None if the geometry
+    does not say. Around the edge the four faces alternate between the sheets' walls; a
+    sheet is two faces next to each other, running along the edge opposite ways, with
+    solid between them (behind both outward normals)."""
+    a, b = V[edge[0]], V[edge[1]]
+    u = b - a
+    if not np.linalg.norm(u) > 0:
+        return None
+    u = u / np.linalg.norm(u)
+    e1 = np.cross(u, [1.0, 0.0, 0.0])
+    if np.linalg.norm(e1) < 0.1:
+        e1 = np.cross(u, [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(u, e1)
+    tri = V[F[f]]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    third = tri.sum(axis=1) - a - b
+    w = third - a
+    theta = np.arctan2(w @ e2, w @ e1)
+    o = np.argsort(theta)
+    for shift in (0, 1):
+        pairs = []
+        for k in (0, 2):
+            i, j = o[(shift + k) % 4], o[(shift + k + 1) % 4]
+            if fwd[i] == fwd[j]:
+                break
+            span = (theta[j] - theta[i]) % (2 * np.pi)
+            mid = theta[i] + span / 2
+            m = np.cos(mid) * e1 + np.sin(mid) * e2
+            if not (m @ n[i] < 0 and m @ n[j] < 0):
+                break
+            pairs.append((f[i], f[j]) if fwd[i] else (f[j], f[i]))
+        if len(pairs) == 2:
+            return np.array(pairs, dtype=np.int64)
+    return None
 
 
 @dataclass
@@ -130,13 +180,11 @@ class VertebraModel:
     vertices: np.ndarray
     faces: np.ndarray
     frame_ct: np.ndarray = field(default_factory=lambda: np.eye(4))
-    #: Accept pinched edges (:func:`mesh_edges`); only :meth:`decimated` copies do.
-    pinched: bool = False
-
     @cached_property
     def edges(self):
-        """``(edges (k, 2), edge_faces (k, 2))`` as :func:`mesh_edges` gives them."""
-        return mesh_edges(self.faces, pair_pinched=self.pinched)
+        """``(edges (k, 2), edge_faces (k, 2))`` as :func:`mesh_edges` gives them, pinched
+        edges split into their sheets."""
+        return mesh_edges(self.faces, pair_pinched=True, vertices=self.vertices)
 
     @cached_property
     def radius_mm(self) -> float:
@@ -155,11 +203,11 @@ class VertebraModel:
         V = np.asarray(V, dtype=np.float64)
         F = np.asarray(F, dtype=np.int64)
         try:
-            # decimation leaves the odd edge where two sheets meet; pair those
+            # decimation leaves the odd edge where two sheets meet; those are split
             mesh_edges(F, pair_pinched=True)
         except MeshError:
             return self
-        return VertebraModel(self.level, V, F, self.frame_ct, pinched=True)
+        return VertebraModel(self.level, V, F, self.frame_ct)
 
     def world_vertices(self, pose: np.ndarray) -> np.ndarray:
         """Vertices at ``pose`` (local → world), ``(n, 3)`` mm."""

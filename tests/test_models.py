@@ -98,20 +98,48 @@ def test_pinched_edges_are_paired_only_when_asked():
     tet = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0.5], [0, -1, 0.5]], float)
     V = np.r_[tet, [[0, 1, -0.5], [0, -1, -0.5]]]
     # tetra 1: vertices 0 1 2 3; tetra 2: 0 1 4 5 (the edge 0-1 shared)
-    t1 = np.array([[0, 1, 2], [0, 3, 1], [0, 2, 3], [1, 3, 2]])
+    t1 = np.array([[0, 1, 2], [0, 3, 1], [0, 2, 3], [1, 3, 2]])[:, ::-1]
     t2 = np.array([[0, 1, 4], [0, 5, 1], [0, 4, 5], [1, 5, 4]])
     F = np.r_[t1, t2]
     del a
     with pytest.raises(MeshError):
         mesh_edges(F)
-    E, EF = mesh_edges(F, pair_pinched=True)
-    assert len(E) == 12
-    shared = np.flatnonzero((np.sort(E, axis=1) == [0, 1]).all(axis=1))
-    assert len(shared) == 2
-    for k in shared:
-        f0, f1 = F[EF[k, 0]], F[EF[k, 1]]
-        runs = [any((f[i], f[(i + 1) % 3]) == (0, 1) for i in range(3)) for f in (f0, f1)]
-        assert runs[0] != runs[1]
+    assert trimesh.Trimesh(V, t1).volume > 0 and trimesh.Trimesh(V, t2).volume > 0   # outward
+    for vertices in (None, V):
+        E, EF = mesh_edges(F, pair_pinched=True, vertices=vertices)
+        assert len(E) == 12
+        shared = np.flatnonzero((np.sort(E, axis=1) == [0, 1]).all(axis=1))
+        assert len(shared) == 2
+        for k in shared:
+            f0, f1 = F[EF[k, 0]], F[EF[k, 1]]
+            runs = [any((f[i], f[(i + 1) % 3]) == (0, 1) for i in range(3)) for f in (f0, f1)]
+            assert runs[0] != runs[1]
+    # with the vertices, each pair is one tetrahedron's two faces (its sheet)
+    assert sorted(sorted((EF[k] >= 4).tolist()) for k in shared) == [[False, False], [True, True]]
+
+
+def test_a_model_pinched_at_an_edge_is_read_and_its_silhouette_is_exact(tmp_path):
+    """Two tetrahedra sharing an edge, from a file: accepted as closed, and seen along the
+    shared edge's normal plane its outline is the union of the two triangles' outlines."""
+    from spinereport.geometry import PinholeView
+    from spinereport.silhouette import outline_distances
+
+    V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0.5], [0, -1, 0.5], [0, 1, -0.5], [0, -1, -0.5]], float) * 10
+    F = np.r_[np.array([[0, 1, 2], [0, 3, 1], [0, 2, 3], [1, 3, 2]])[:, ::-1],
+              [[0, 1, 4], [0, 5, 1], [0, 4, 5], [1, 5, 4]]]
+    path = tmp_path / "pinched.stl"
+    trimesh.Trimesh(V, F, process=False).export(path)
+    V2, F2 = load_mesh(path)
+    assert len(F2) == 8
+    m = VertebraModel("L1", V2, F2)
+    E, EF = m.edges
+    # orthographic along +X (column = Y, row = -Z): each tetrahedron is a triangle
+    cam = PinholeView(np.array([[0, 1.0, 0, 0], [0, 0, -1.0, 0], [0, 0, 0, 1.0]]))
+    uv = cam.project(m.vertices)
+    # (0, -2) is inside the upper triangle, 1 px below its top edge z = 5 (row -5)... its
+    # nearest outline is the top edge; (0, 0) is the shared apex region
+    d = outline_distances(uv, m.faces, E, EF, [[0.0, -4.0], [0.0, 6.0], [12.0, -5.0]], up=4)
+    np.testing.assert_allclose(d, [1.0, 1.0, 2.0], atol=1e-6)
 
 
 def test_decimated_copies_of_simulated_models_are_decimated(tmp_path):
