@@ -149,14 +149,16 @@ class PoseCost:
     that turn are evaluated on the active set only — the same outline, far fewer
     vertices — and others on the whole model, so the value is always the whole model's
     D_mean. :meth:`set_base` rebuilds the sets when the base has moved away from them.
+
+    ``holes=False`` evaluates without the hole test (see
+    :func:`spinereport.silhouette.outline_distances`): for the search stages only.
     """
 
     def __init__(self, model: VertebraModel, views, *, up: int, active_deg: float | None = None,
-                 connect_up: int | None = None, holes: bool = True):
+                 holes: bool = True):
         self.model = model
         self.views = list(views)
         self.up = up
-        self.connect_up = connect_up
         self.holes = holes
         self.edges, self.edge_faces = model.edges
         self.evaluations = 0
@@ -228,7 +230,7 @@ class PoseCost:
                 V, F, E, EF = self._vertices, self.model.faces, self.edges, self.edge_faces
             uv = K.project_rational(V, *posed_rational(v.camera, pose))
             out.append(float(outline_distances(uv, F, E, EF, v.contour, scale, up=self.up,
-                                                     connect_up=self.connect_up, holes=self.holes).mean()))
+                                                     holes=self.holes).mean()))
         return out
 
     def __call__(self, params) -> float:
@@ -254,8 +256,7 @@ class PoseCost:
             else:
                 V, F, E, EF = self._vertices, self.model.faces, self.edges, self.edge_faces
             uv = K.project_rational(V, *posed_rational(v.camera, pose))
-            d, vert, t = outline_nearest(uv, F, E, EF, v.contour, scale, up=self.up, connect_up=self.connect_up,
-                                         holes=self.holes)
+            d, vert, t = outline_nearest(uv, F, E, EF, v.contour, scale, up=self.up, holes=self.holes)
             J = np.zeros((len(d), 6))
             ok = vert[:, 0] >= 0
             if ok.any():

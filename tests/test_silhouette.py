@@ -174,3 +174,25 @@ def test_a_hole_in_the_shadow_is_not_outline_unless_holes_are_ignored():
     pts = [[0.0, 0.0], [16.0, 0.0]]
     np.testing.assert_allclose(outline_distances(uv, F, E, EF, pts, up=4), [15.0, 1.0], atol=1e-9)
     np.testing.assert_allclose(outline_distances(uv, F, E, EF, pts, up=4, holes=False), [5.0, 1.0], atol=1e-9)
+
+
+def test_a_coarser_connectivity_raster_changes_little(lumbar_eos_case):
+    """``connect_up`` only sets the raster that tells a notch from a hole: on a box nothing
+    changes, on a real vertebra at its true pose D_mean moves by well under 0.01 mm."""
+    from spinereport.silhouette import outline_distances
+
+    V, F = box((20, 10, 30))
+    E, EF = mesh_edges(F)
+    pts = [[0.0, 0.0], [13.0, 0.0], [13.0, -19.0]]
+    np.testing.assert_allclose(outline_distances(ORTHO.project(V), F, E, EF, pts, up=4, connect_up=1),
+                               [10.0, 3.0, 5.0], atol=1e-9)
+    case, acq = lumbar_eos_case
+    m = case.models["L3"]
+    E, EF = m.edges
+    for view in ("frontal", "lateral"):
+        uv = acq.cameras[view].project(m.world_vertices(case.truth["L3"]))
+        pts = case.points["L3"][view].contour
+        scale = (case.spacing_mm[1], case.spacing_mm[0])
+        fine = outline_distances(uv, m.faces, E, EF, pts, scale, up=4).mean()
+        coarse = outline_distances(uv, m.faces, E, EF, pts, scale, up=4, connect_up=2).mean()
+        assert abs(fine - coarse) < 0.01, (view, fine, coarse)
