@@ -32,8 +32,10 @@ Search (:func:`fit_vertebra`):
    on a simplex shaped like the valley — along
    the principal directions of the Gauss–Newton curvature, each as long as the step that
    raises D_mean by ``whiten_mm`` (:func:`_whitening`) — restarted until a restart gains
-   less than ``restart_tol_mm``. Nelder–Mead has the last word, so the optimum is D_mean's
-   (not the least-squares proxy's). With ``fine_irls=False`` the stage is the plain
+   less than ``restart_tol_mm``, also without the hole test (``nm_holes``); where that
+   optimum's value is not D_mean's (a picked point nearest to a hole's rim, ~1 level in 4)
+   Nelder–Mead goes on with the test. Nelder–Mead has the last word, so the optimum is
+   D_mean's (not the least-squares proxy's, nor the hole-free outline's). With ``fine_irls=False`` the stage is the plain
    Nelder–Mead on an axis-aligned ``fine_simplex``. The reference vertebrae get a tighter
    ``white_xatol`` and more restarts (:class:`spinereport.pipeline.RunOptions`). Evaluations near the
    current centre use the active sets of :class:`PoseCost`, which give the full model's
@@ -83,6 +85,7 @@ class FitOptions:
     coarse_restarts: int = 2
     coarse_holes: bool = False
     gn_holes: bool = False
+    nm_holes: bool = False
     fine_irls: bool = True
     whiten_mm: float | None = 0.01
     white_xatol: float = 0.05
@@ -533,13 +536,28 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
         stages["fine_gn"] = f_cost.evaluations
         if opts.whiten_mm and H is not None:
             basis = _whitening(H, rise_mm=opts.whiten_mm)
-    if basis is None:
-        pose, f = _nelder_mead(f_cost, pose, opts.fine_simplex, budget // 2, xatol=opts.xatol, fatol=opts.fatol,
-                               restart_tol=opts.restart_tol_mm, max_restarts=opts.max_restarts)
-    else:
-        pose, f = _nelder_mead(f_cost, pose, np.ones(6), budget // 2, xatol=opts.white_xatol, fatol=opts.fatol,
-                               restart_tol=opts.restart_tol_mm, max_restarts=opts.max_restarts, basis=basis)
+
+    def polish(P):
+        if basis is None:
+            return _nelder_mead(f_cost, P, opts.fine_simplex, budget // 2, xatol=opts.xatol, fatol=opts.fatol,
+                                restart_tol=opts.restart_tol_mm, max_restarts=opts.max_restarts)
+        return _nelder_mead(f_cost, P, np.ones(6), budget // 2, xatol=opts.white_xatol, fatol=opts.fatol,
+                            restart_tol=opts.restart_tol_mm, max_restarts=opts.max_restarts, basis=basis)
+
+    f_cost.holes = opts.nm_holes
+    pose, f = polish(pose)
+    if not opts.nm_holes:
+        # Without the hole test every distance is at most D_mean's; where the two agree at
+        # the optimum, no picked point is nearest to a hole's rim there, nor near it, so
+        # the optimum is D_mean's too. Otherwise Nelder–Mead goes on with the test.
+        f_cost.holes = True
+        exact = sum(f_cost.per_view(pose))
+        f_cost.evaluations += 1
+        if exact > f + 1e-12:
+            pose, f = polish(pose)
+            stages["fine_holes"] = 1
     terms = PoseCost(model, views, up=raster_factor(views, opts.report_raster_mm)).per_view(pose)
     stages["fine"] = f_cost.evaluations - stages.get("fine_gn", 0)
+    stages.pop("fine_holes", None)
     return FitResult(pose, float(sum(terms)), tuple(terms), c_cost.evaluations + f_cost.evaluations,
                      time.perf_counter() - t0, label, [(lbl, f0) for f0, _, lbl in scored], stages)
