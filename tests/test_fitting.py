@@ -109,3 +109,12 @@ def test_gauss_newton_stage_lowers_d_mean_to_near_the_optimum(lumbar_eos_case):
     assert f < full.d_mean_mm + 0.03
     assert cost.evaluations < 80
     assert np.all(np.linalg.eigvalsh(H) > -1e-9)
+
+
+def test_the_setup_warm_up_fits_its_ellipsoid_in_both_geometries():
+    """``make setup`` compiles the kernels by fitting an ellipsoid (spinereport.warm); the
+    fits find it again from 1.7 mm off, in both camera models."""
+    from spinereport.warm import warm_up
+
+    errors = warm_up()
+    assert len(errors) == 2 and max(errors) < 0.2
