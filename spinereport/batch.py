@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from . import __version__
+from .interrupt import reraise_if_stopping
 from .results import public_mode
 
 __all__ = ["CaseTask", "BatchSummary", "find_cases", "case_name", "input_hash", "run_one",
@@ -229,6 +230,7 @@ def run_one(task: CaseTask) -> dict:
                 code, error = 2, str(exc)
                 log(f"unreadable case: {exc}")
             except Exception as exc:  # one case's crash spares the others
+                reraise_if_stopping(exc)
                 code, error = 3, f"{type(exc).__name__}: {exc}"
                 log("crashed:\n" + traceback.format_exc())
             log(f"exit status {code} after {time.perf_counter() - t0:.1f} s")
@@ -381,6 +383,7 @@ def _execute(executor, tasks, out_root, bar) -> list:
             broken.append(t)
             continue
         except Exception as exc:  # e.g. a Dask worker lost, or the result unpicklable
+            reraise_if_stopping(exc)
             rows.append(_record_failure(out_root, t, f"{type(exc).__name__}: {exc}"))
         bar.update(1)
     return rows, broken

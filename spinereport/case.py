@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .interrupt import reraise_if_stopping
 from .levels import DEFAULT_REFERENCES, LEVELS, REGIONS, level_index, sort_levels
 from .models import LPS_TO_RAS, MeshError, VertebraModel, body_frame, load_mesh
 
@@ -213,6 +214,7 @@ def read_image(path: Path):
     except CaseError:
         raise
     except Exception as exc:
+        reraise_if_stopping(exc)
         raise CaseError(f"{path.name}: cannot read the radiograph ({exc})") from None
     img = np.asarray(img)
     if img.ndim == 3 and img.shape[2] in (3, 4) and np.ptp(img[..., :3].astype(float), axis=2).max() == 0:

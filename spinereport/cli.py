@@ -11,7 +11,6 @@ import argparse
 import os
 import signal
 import sys
-import threading
 
 from . import __version__
 
@@ -105,35 +104,28 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-class _Terminated(KeyboardInterrupt):
-    """SIGTERM, raised in the main thread so that temporary outputs are removed on the way out."""
-
-
-def _on_sigterm(signum, frame):
-    raise _Terminated()
-
-
 def main(argv=None) -> int:
     os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
     # One core per case: the fit is serial, and a batch spreads cases over the cores, so
     # BLAS thread pools would only oversubscribe them. Set before numpy is imported.
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
         os.environ.setdefault(var, "1")
+    from .interrupt import Terminated, handling_signals, reraise_if_stopping
+
     args = build_parser().parse_args(argv)
-    previous = None
-    if threading.current_thread() is threading.main_thread():
-        previous = signal.signal(signal.SIGTERM, _on_sigterm)
-    try:
-        return int(args.func(args))
-    except _Terminated:
-        print("spinereport: terminated", file=sys.stderr)
-        return 128 + signal.SIGTERM
-    except KeyboardInterrupt:
-        print("spinereport: interrupted", file=sys.stderr)
-        return 130
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+    with handling_signals():
+        try:
+            try:
+                return int(args.func(args))
+            except Exception as exc:  # a stop that surfaced wrapped (see spinereport.interrupt)
+                reraise_if_stopping(exc)
+                raise
+        except Terminated:
+            print("spinereport: terminated", file=sys.stderr)
+            return 128 + signal.SIGTERM
+        except KeyboardInterrupt:
+            print("spinereport: interrupted", file=sys.stderr)
+            return 130
 
 
 if __name__ == "__main__":

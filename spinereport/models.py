@@ -22,6 +22,8 @@ from functools import cached_property
 
 import numpy as np
 
+from .interrupt import reraise_if_stopping
+
 __all__ = ["LPS_TO_RAS", "VertebraModel", "body_frame", "mesh_edges", "load_mesh"]
 
 #: diag(-1, -1, 1, 1): LPS <-> RAS, its own inverse (a rotation of 180° about Z).
@@ -57,6 +59,7 @@ def load_mesh(path):
     try:
         mesh = trimesh.load(str(path), force="mesh", process=True)
     except Exception as exc:  # trimesh raises many kinds for garbage files
+        reraise_if_stopping(exc)
         raise MeshError(f"cannot read the mesh: {exc}") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise MeshError("the file holds no triangles")

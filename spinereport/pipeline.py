@@ -25,6 +25,7 @@ from .calibration import Acquisition, build_cameras
 from .case import VIEWS, Case, read_case
 from .fitting import FitOptions, ViewData, fit_vertebra
 from .geometry import triangulate
+from .interrupt import reraise_if_stopping
 from .levels import level_index
 from .results import CaseResult, LevelResult, public_mode, write_json_atomic
 
@@ -127,6 +128,7 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
         try:
             results[lv] = _fit_level(case, acq, lv, options_for(lv), extra_starts=extra)
         except Exception as exc:  # one level's failure spares the others
+            reraise_if_stopping(exc)
             results[lv] = LevelResult(lv, "failed", reason=f"fit failed: {type(exc).__name__}: {exc}")
             say(traceback.format_exc())
         r = results[lv]
@@ -139,7 +141,8 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
                  for nb in _neighbours(lv, [k for k, r in results.items() if r.status == "ok"], span=1)]
         try:
             again = _fit_level(case, acq, lv, options_for(lv), extra_starts=extra)
-        except Exception:
+        except Exception as exc:
+            reraise_if_stopping(exc)
             continue
         if again.status == "ok" and again.d_mean_mm < results[lv].d_mean_mm:
             again.evaluations += results[lv].evaluations

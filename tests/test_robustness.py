@@ -604,3 +604,36 @@ def test_run_interrupted_leaves_no_partial(batch_root, tmp_path, sig):
     with contextlib.redirect_stdout(io.StringIO()):
         assert main(["run", str(batch_root / "beta"), "--out", str(out), "--no-report"]) == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_a_stop_wrapped_by_compiled_code_stops_the_run(batch_root, tmp_path, monkeypatch, capsys, sig):
+    """A signal whose handler runs inside a callback from compiled code comes out as a
+    ``SystemError`` chained to the handler's exception (CI saw it once, from numba's
+    dispatcher, while the report was drawn). It must stop ``spinereport run`` as the
+    signal does (exit 128 + signal, no output, no partial directory, no traceback), not
+    count as the failure of the level being fitted while the case goes on."""
+    import spinereport.pipeline as pipeline
+
+    real, seen = pipeline._fit_level, []
+
+    def fit(case, acq, level, *args, **kw):
+        seen.append(level)
+        if len(seen) == 2:  # the signal arrives while the second level is fitted
+            try:
+                signal.raise_signal(sig)  # runs the installed handler before returning
+            except KeyboardInterrupt as exc:
+                raise SystemError("<function _numba_unpickle> returned a result with an "
+                                  "exception set") from exc
+            pytest.fail("the signal handler did not raise")
+        return real(case, acq, level, *args, **kw)
+
+    monkeypatch.setattr(pipeline, "_fit_level", fit)
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    out = tmp_path / "out"
+    assert main(["run", str(batch_root / "beta"), "--out", str(out)]) == 128 + sig
+    err = capsys.readouterr().err
+    assert seen == list(LEVELS2), "the case went on after the stop"
+    assert "Traceback" not in err and ("terminated" if sig == signal.SIGTERM else "interrupted") in err
+    assert list(tmp_path.iterdir()) == []
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
