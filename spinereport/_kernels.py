@@ -9,7 +9,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["project_rational", "silhouette_segments", "bounds", "draw_segments", "outer_pieces", "outer_distances", "min_distances"]
+__all__ = ["project_rational", "silhouette_segments", "bounds", "draw_segments", "outer_pieces", "outer_distances", "projected_distances",
+           "min_distances"]
 
 
 @njit(cache=True, nogil=True)
@@ -220,8 +221,10 @@ def _pieces(q, max_len):
 
 
 @njit(cache=True, nogil=True)
-def _bands(q, width):
-    """Bucket the segments by horizontal bands of ``width`` rows: CSR ``(start, items, n)``."""
+def _bands(q, nrm, width):
+    """Bucket the segments by horizontal bands of ``width`` rows: CSR ``(start, items, n)``,
+    and beside ``items`` the ``pk (len(items), 5)`` rows ``(ax, ay, bx, by, nx)`` of each
+    segment (end points, column of its normal), so that a ray walks contiguous memory."""
     n_seg = q.shape[0]
     top = 1.0
     for s in range(n_seg):
@@ -236,17 +239,24 @@ def _bands(q, width):
     start = np.cumsum(counts)
     fill = start[:-1].copy()
     items = np.empty(start[-1], np.int64)
+    pk = np.empty((start[-1], 5))
     for s in range(n_seg):
         b0 = max(int(min(q[s, 0, 1], q[s, 1, 1]) / width), 0)
         b1 = min(int(max(q[s, 0, 1], q[s, 1, 1]) / width), nb - 1)
         for b in range(b0, b1 + 1):
-            items[fill[b]] = s
+            k = fill[b]
+            items[k] = s
+            pk[k, 0] = q[s, 0, 0]
+            pk[k, 1] = q[s, 0, 1]
+            pk[k, 2] = q[s, 1, 0]
+            pk[k, 3] = q[s, 1, 1]
+            pk[k, 4] = nrm[s, 0]
             fill[b] += 1
-    return start, items, nb
+    return start, items, nb, pk
 
 
 @njit(cache=True, nogil=True)
-def _coverage(x, y, sign, q, nrm, start, items, nb, width):
+def _coverage(x, y, sign, pk, start, nb, width):
     """Shadow layers at ``(x, y)``, in pairs, counted along the horizontal ray towards
     ``sign`` · columns: +1 for each segment it leaves from its faces' side, −1 for each
     it enters. End points are sided half-open, so a ray through a shared vertex counts
@@ -256,15 +266,14 @@ def _coverage(x, y, sign, q, nrm, start, items, nb, width):
         return 0
     cov = 0
     for k in range(start[b], start[b + 1]):
-        s = items[k]
-        ay = q[s, 0, 1]
-        by = q[s, 1, 1]
+        ay = pk[k, 1]
+        by = pk[k, 3]
         if (ay > y) == (by > y):
             continue
-        w = q[s, 0, 0] + (y - ay) / (by - ay) * (q[s, 1, 0] - q[s, 0, 0])
+        w = pk[k, 0] + (y - ay) / (by - ay) * (pk[k, 2] - pk[k, 0])
         if (w - x) * sign <= 0.0:
             continue
-        if nrm[s, 0] * sign > 0.0:
+        if pk[k, 4] * sign > 0.0:
             cov += 1
         else:
             cov -= 1
@@ -272,7 +281,7 @@ def _coverage(x, y, sign, q, nrm, start, items, nb, width):
 
 
 @njit(cache=True, nogil=True)
-def _is_outer(mx, my, s, nrm, start, items, nb, width, q, raster, steps, ratio, margin):
+def _is_outer(mx, my, s, nrm, start, pk, nb, width, raster, steps, ratio, margin):
     """Is the piece of segment ``s`` with middle ``(mx, my)`` outer? The raster's pixel is
     ``1 / ratio`` of the classification's, both with a border of ``margin``."""
     nx, ny = nrm[s, 0], nrm[s, 1]
@@ -281,12 +290,12 @@ def _is_outer(mx, my, s, nrm, start, items, nb, width, q, raster, steps, ratio, 
     if raster.shape[0] == 0:
         # no raster: every uncovered piece counts (a hole's rim would too)
         return _coverage(mx + 1e-4 * nx, my + 1e-4 * ny, 1.0 if nx >= 0.0 else -1.0,
-                         q, nrm, start, items, nb, width) <= 0
+                         pk, start, nb, width) <= 0
     # the raster first: it is one look-up, and most inner pieces fail it
     for st in steps:
         if _at(raster, rx + st * nx, ry + st * ny) == 128:
             return _coverage(mx + 1e-4 * nx, my + 1e-4 * ny, 1.0 if nx >= 0.0 else -1.0,
-                             q, nrm, start, items, nb, width) <= 0
+                             pk, start, nb, width) <= 0
     return False
 
 
@@ -316,7 +325,7 @@ def outer_pieces(seg, q, qthird, max_len, raster, steps, ratio, margin):
     pixels ``(p, 2, 2)``, runs of consecutive kept pieces of a segment joined."""
     n_seg = q.shape[0]
     nrm = _normals(q, qthird)
-    start, items, nb = _bands(q, BAND)
+    start, items, nb, pk = _bands(q, nrm, BAND)
     counts, offset, total = _pieces(q, max_len)
     out = np.empty((total, 2, 2))
     j = 0
@@ -329,8 +338,8 @@ def outer_pieces(seg, q, qthird, max_len, raster, steps, ratio, margin):
             keep = False
             if k < n and (dx != 0.0 or dy != 0.0):
                 tm = (k + 0.5) / n
-                keep = _is_outer(q[s, 0, 0] + tm * dx, q[s, 0, 1] + tm * dy, s, nrm, start, items, nb, BAND,
-                                 q, raster, steps, ratio, margin)
+                keep = _is_outer(q[s, 0, 0] + tm * dx, q[s, 0, 1] + tm * dy, s, nrm, start, pk, nb, BAND,
+                                 raster, steps, ratio, margin)
             if keep and run < 0:
                 run = k
             elif not keep and run >= 0:
@@ -364,7 +373,7 @@ def outer_distances(q, qthird, pts, sx, sy, max_len, raster, steps, ratio, margi
     if n_seg == 0:
         return out, near, near_t
     nrm = _normals(q, qthird)
-    start, items, nb = _bands(q, BAND)
+    start, items, nb, pk = _bands(q, nrm, BAND)
     counts, offset, total = _pieces(q, max_len)
     state = np.full(total, -1, np.int8)          # -1 not yet judged, 0 inner, 1 outer
     stamp = np.full(n_seg, -1, np.int64)
@@ -380,7 +389,7 @@ def outer_distances(q, qthird, pts, sx, sy, max_len, raster, steps, ratio, margi
         # A point outside the shadow needs no classification: the nearest point of the
         # shadow is on the boundary of the point's own (outside) region, and every
         # silhouette segment lies in the shadow, so the nearest segment is outer.
-        free = _coverage(px, py, 1.0, q, nrm, start, items, nb, BAND) == 0 and (
+        free = _coverage(px, py, 1.0, pk, start, nb, BAND) == 0 and (
             raster.shape[0] == 0 or _at(raster, (px - margin) * ratio + margin, (py - margin) * ratio + margin) == 128)
         while True:
             # gather the next band on the nearer open side
@@ -403,10 +412,10 @@ def outer_distances(q, qthird, pts, sx, sy, max_len, raster, steps, ratio, margi
                     if stamp[s] == i:
                         continue
                     stamp[s] = i
-                    ax, bx = q[s, 0, 0], q[s, 1, 0]
+                    ax, bx = pk[k, 0], pk[k, 2]
                     if (min(ax, bx) - px) * sx >= best or (px - max(ax, bx)) * sx >= best:
                         continue                   # too far sideways
-                    d = _seg_dist(px, py, ax, q[s, 0, 1], bx, q[s, 1, 1], sx, sy)
+                    d = _seg_dist(px, py, ax, pk[k, 1], bx, pk[k, 3], sx, sy)
                     if d < best:
                         cand_d[nc] = d
                         cand_s[nc] = s
@@ -450,8 +459,8 @@ def outer_distances(q, qthird, pts, sx, sy, max_len, raster, steps, ratio, margi
                     st = 1 if free else state[offset[s] + kk]
                     if st < 0:
                         tm = (kk + 0.5) / n
-                        st = 1 if _is_outer(ax + tm * (bx - ax), ay + tm * (by - ay), s, nrm, start, items, nb,
-                                            BAND, q, raster, steps, ratio, margin) else 0
+                        st = 1 if _is_outer(ax + tm * (bx - ax), ay + tm * (by - ay), s, nrm, start, pk, nb,
+                                            BAND, raster, steps, ratio, margin) else 0
                         state[offset[s] + kk] = st
                     if st == 1:
                         best = dk
@@ -468,3 +477,26 @@ def outer_distances(q, qthird, pts, sx, sy, max_len, raster, steps, ratio, margi
         out[i] = best
     return out, near, near_t
 
+
+
+_EMPTY_RASTER = np.zeros((0, 0), np.uint8)
+
+
+@njit(cache=True, nogil=True)
+def projected_distances(V, A, B, faces, edges, edge_faces, pts, sx, sy, up, margin, max_len, steps):
+    """:func:`project_rational`, :func:`silhouette_segments` and :func:`outer_distances`
+    without the hole test, in one call: the distances ``(p,)`` mm from the picked points
+    ``pts (p, 2)`` (pixels) to the outline of the mesh ``V`` posed into the camera
+    ``(A, B)``; ``sx``, ``sy`` mm per pixel; ``inf`` when nothing projects. The search
+    stages' evaluation, without the Python between the steps."""
+    uv = project_rational(V, A, B)
+    seg, third, _ = silhouette_segments(uv, faces, edges, edge_faces)
+    if seg.shape[0] == 0:
+        return np.full(pts.shape[0], np.inf)
+    lo, _ = bounds(seg)
+    q, qt = to_raster(seg, third, lo, up, margin)
+    P = np.empty_like(pts)
+    for i in range(pts.shape[0]):
+        P[i, 0] = (pts[i, 0] - lo[0]) * up + margin
+        P[i, 1] = (pts[i, 1] - lo[1]) * up + margin
+    return outer_distances(q, qt, P, sx / up, sy / up, max_len, _EMPTY_RASTER, steps, 1.0, margin)[0]

@@ -64,7 +64,7 @@ from scipy.spatial.transform import Rotation
 from . import _kernels as K
 from .geometry import posed_rational
 from .models import VertebraModel
-from .silhouette import outer_segments, outline_distances, outline_nearest
+from .silhouette import outer_segments, outline_distances, outline_nearest, projected_outline_distances
 
 __all__ = ["FitOptions", "ViewData", "PoseCost", "FitResult", "fit_vertebra", "pose_from_params",
            "contour_angle_start", "raster_factor"]
@@ -231,9 +231,12 @@ class PoseCost:
                 V, F, E, EF = self._active[i]
             else:
                 V, F, E, EF = self._vertices, self.model.faces, self.edges, self.edge_faces
-            uv = K.project_rational(V, *posed_rational(v.camera, pose))
-            out.append(float(outline_distances(uv, F, E, EF, v.contour, scale, up=self.up,
-                                                     holes=self.holes).mean()))
+            A, B = posed_rational(v.camera, pose)
+            if self.holes:
+                d = outline_distances(K.project_rational(V, A, B), F, E, EF, v.contour, scale, up=self.up)
+            else:
+                d = projected_outline_distances(V, A, B, F, E, EF, v.contour, scale, up=self.up)
+            out.append(float(d.mean()))
         return out
 
     def __call__(self, params) -> float:

@@ -36,7 +36,8 @@ import numpy as np
 
 from . import _kernels as K
 
-__all__ = ["silhouette_edges", "outer_segments", "outline_distances", "outline_nearest", "point_segment_distances", "d_mean_view"]
+__all__ = ["silhouette_edges", "outer_segments", "outline_distances", "outline_nearest", "projected_outline_distances",
+           "point_segment_distances", "d_mean_view"]
 
 #: Length of the pieces classified, raster pixels.
 PIECE_PX = 2.0
@@ -153,6 +154,17 @@ def outline_distances(uv, faces, edges, edge_faces, points, scale=(1.0, 1.0), *,
     seg, q, qt, lo, img, ratio, _ = prep
     return K.outer_distances(q, qt, (P - lo) * up + margin_px, float(scale[0]) / up, float(scale[1]) / up,
                              PIECE_PX, img, PROBE_STEPS, ratio, float(margin_px))[0]
+
+
+def projected_outline_distances(V, A, B, faces, edges, edge_faces, points, scale=(1.0, 1.0), *,
+                                up: int = 4, margin_px: int = 3) -> np.ndarray:
+    """``outline_distances(uv, ..., holes=False)`` for ``uv`` the projection of the
+    vertices ``V (n, 3)`` by the rational camera ``(A, B)`` (each ``(2, 4)``: pixel ``k`` is
+    ``A[k]·[v, 1] / B[k]·[v, 1]``, see :meth:`spinereport.geometry.Camera.rational`), in
+    one compiled call. The search stages' evaluation; mm, ``inf`` when nothing projects."""
+    P = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
+    return K.projected_distances(V, A, B, faces, edges, edge_faces, P, float(scale[0]), float(scale[1]),
+                                 float(up), float(margin_px), PIECE_PX, PROBE_STEPS)
 
 
 def outline_nearest(uv, faces, edges, edge_faces, points, scale=(1.0, 1.0), *, up: int = 4,

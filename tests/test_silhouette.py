@@ -196,3 +196,31 @@ def test_a_coarser_connectivity_raster_changes_little(lumbar_eos_case):
         fine = outline_distances(uv, m.faces, E, EF, pts, scale, up=4).mean()
         coarse = outline_distances(uv, m.faces, E, EF, pts, scale, up=4, connect_up=2).mean()
         assert abs(fine - coarse) < 0.01, (view, fine, coarse)
+
+
+def test_projected_outline_distances_are_the_hole_free_ones(lumbar_eos_case):
+    """The one-call evaluation of the search stages (projection, silhouette, distances)
+    gives exactly ``outline_distances(..., holes=False)`` of the projected vertices, in
+    both camera models, and ``inf`` when nothing projects."""
+    from spinereport.fitting import pose_from_params
+    from spinereport.geometry import posed_rational
+    from spinereport.silhouette import outline_distances, projected_outline_distances
+
+    case, acq = lumbar_eos_case
+    rng = np.random.default_rng(1)
+    m = case.models["L3"]
+    E, EF = m.edges
+    V = np.ascontiguousarray(m.vertices, dtype=np.float64)
+    pinhole = PinholeView(np.array([[1200.0, 0, 400, 1e5], [0, -1200.0, 900, 2e5], [0, 0.3, 1.0, 1500.0]]))
+    for cam in (acq.cameras["frontal"], acq.cameras["lateral"], pinhole):
+        T = pose_from_params(rng.normal(0, 2.0, 6), case.truth["L3"])
+        uv = cam.project(m.world_vertices(T))
+        pts = np.r_[case.points["L3"]["frontal"].contour, rng.uniform(uv.min(0) - 5, uv.max(0) + 5, (20, 2))]
+        scale = (0.2, 0.3)
+        A, B = posed_rational(cam, T)
+        got = projected_outline_distances(V, A, B, m.faces, E, EF, pts, scale, up=3)
+        want = outline_distances(uv, m.faces, E, EF, pts, scale, up=3, holes=False)
+        assert np.isfinite(want).all()
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+    none = projected_outline_distances(V[:0], A, B, m.faces[:0], E[:0], EF[:0], pts, scale)
+    assert np.isinf(none).all()
