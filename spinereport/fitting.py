@@ -45,8 +45,9 @@ The outline is classified on a raster whose pixel is about ``fine_raster_mm`` (0
 at the detector (``coarse_raster_mm`` in the coarse stages): at that size D_mean no longer
 changes with the raster (0.35 mm pixels: 4 raster pixels per detector pixel).
 
-Tolerances (:class:`FitOptions`): coarse simplex ``xatol`` 0.1 (deg, mm), ``fatol``
-3e-3 mm, up to ``coarse_restarts`` (the fine stage finishes the job); fine: Gauss–Newton until
+Tolerances (:class:`FitOptions`): coarse simplex ``xatol`` 0.3 (deg, mm), ``fatol``
+1e-2 mm, up to ``coarse_restarts`` 1 (the fine stage finishes the job; the reference
+vertebrae keep 0.1, 3e-3 mm and 2); fine: Gauss–Newton until
 a step gains < 1e-5 mm, then ``white_xatol`` 0.05 in the shaped coordinates (a D_mean rise of
 ~1e-4 mm) or ``xatol`` 0.02 on the axis simplex, ``fatol`` 1e-4 mm (well below the spread of
 the optimum under 0.5 mm picking noise); restarts stop below 1e-4 mm improvement, or after
@@ -80,9 +81,9 @@ class FitOptions:
     report_raster_mm: float = 0.09
     coarse_simplex: tuple = (4.0, 4.0, 4.0, 2.0, 2.0, 2.0)
     fine_simplex: tuple = (0.5, 0.5, 0.5, 0.25, 0.25, 0.25)
-    coarse_xatol: float = 0.1
-    coarse_fatol: float = 3e-3
-    coarse_restarts: int = 2
+    coarse_xatol: float = 0.3
+    coarse_fatol: float = 1e-2
+    coarse_restarts: int = 1
     coarse_holes: bool = False
     gn_holes: bool = False
     nm_holes: bool = False
@@ -255,6 +256,11 @@ class PoseCost:
         self.evaluations += 1
         pose = pose_from_params(params, self.base)
         active = self._within(pose)
+        stepped = []
+        for k in range(6):
+            pk = np.array(params, dtype=np.float64)
+            pk[k] += step
+            stepped.append(pose_from_params(pk, self.base))
         ds, Js, ws = [], [], []
         for i, (v, scale) in enumerate(zip(self.views, self._scales)):
             if active:
@@ -272,9 +278,7 @@ class PoseCost:
                 u0 = uv[ids]
                 du = np.empty((6, len(ids), 2))
                 for k in range(6):
-                    pk = np.array(params, dtype=np.float64)
-                    pk[k] += step
-                    du[k] = (K.project_rational(Vi, *posed_rational(v.camera, pose_from_params(pk, self.base))) - u0) / step
+                    du[k] = (K.project_rational(Vi, *posed_rational(v.camera, stepped[k])) - u0) / step
                 tt = t[ok][:, None]
                 c = (1 - tt) * u0[inv[:, 0]] + tt * u0[inv[:, 1]]
                 dc = (1 - tt)[None] * du[:, inv[:, 0]] + tt[None] * du[:, inv[:, 1]]     # (6, m, 2)

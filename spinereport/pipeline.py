@@ -48,8 +48,10 @@ class RunOptions:
     #: is multiplied by the distance to every level of their region.
     #: Their fine stage's Nelder–Mead has a tighter tolerance and up to 3 restarts (on the
     #: examples and demo cases it ends 0.0006 mm lower than the plain Nelder–Mead with 6
-    #: restarts that it replaced, in 0.8 of its evaluations).
+    #: restarts that it replaced, in 0.8 of its evaluations), and their coarse stage the
+    #: tighter tolerances and the second restart that the other levels go without.
     reference_fit: FitOptions = field(default_factory=lambda: FitOptions(
+        coarse_xatol=0.1, coarse_fatol=3e-3, coarse_restarts=2,
         white_xatol=0.02, fatol=1e-5, restart_tol_mm=1e-5, max_restarts=3, max_evaluations=6000))
     report: bool = True
 
