@@ -300,6 +300,43 @@ def _is_outer(mx, my, s, nrm, start, pk, nb, width, raster, steps, ratio, margin
 
 
 @njit(cache=True, nogil=True)
+def _uncrossed(s, n, q, nrm, start, pk, nb, width):
+    """Does no other segment cross, or touch, the path of the probes of segment ``s``'s
+    ``n`` pieces (their middles, moved off ``s`` as :func:`_is_outer` does)? Then the
+    layer count, which changes only across a segment, is the same at every probe: one
+    count classifies all the pieces."""
+    ax, ay, bx, by = q[s, 0, 0], q[s, 0, 1], q[s, 1, 0], q[s, 1, 1]
+    ex, ey = 1e-4 * nrm[s, 0], 1e-4 * nrm[s, 1]
+    t0, t1 = 0.5 / n, (n - 0.5) / n
+    p0x, p0y = ax + t0 * (bx - ax) + ex, ay + t0 * (by - ay) + ey
+    p1x, p1y = ax + t1 * (bx - ax) + ex, ay + t1 * (by - ay) + ey
+    dx, dy = p1x - p0x, p1y - p0y
+    ylo, yhi = min(p0y, p1y), max(p0y, p1y)
+    xlo, xhi = min(p0x, p1x), max(p0x, p1x)
+    b0 = max(int(np.floor(ylo / width)), 0)
+    b1 = min(int(np.floor(yhi / width)), nb - 1)
+    for b in range(b0, b1 + 1):
+        for k in range(start[b], start[b + 1]):
+            cx, cy, gx, gy = pk[k, 0], pk[k, 1], pk[k, 2], pk[k, 3]
+            if max(cx, gx) < xlo or min(cx, gx) > xhi or max(cy, gy) < ylo or min(cy, gy) > yhi:
+                continue
+            if cx == ax and cy == ay and gx == bx and gy == by:
+                continue                       # s itself
+            # orientation tests; touching or collinear counts as crossing (the safe side)
+            o1 = dx * (cy - p0y) - dy * (cx - p0x)
+            o2 = dx * (gy - p0y) - dy * (gx - p0x)
+            if (o1 > 0.0 and o2 > 0.0) or (o1 < 0.0 and o2 < 0.0):
+                continue
+            fx, fy = gx - cx, gy - cy
+            o3 = fx * (p0y - cy) - fy * (p0x - cx)
+            o4 = fx * (p1y - cy) - fy * (p1x - cx)
+            if (o3 > 0.0 and o4 > 0.0) or (o3 < 0.0 and o4 < 0.0):
+                continue
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
 def _seg_dist(px, py, ax, ay, bx, by, sx, sy):
     """Distance from ``p`` to segment ``ab`` after scaling columns by ``sx``, rows by ``sy``."""
     ax, ay, bx, by = ax * sx, ay * sy, bx * sx, by * sy
@@ -377,6 +414,7 @@ def outer_distances(q, qthird, pts, sx, sy, max_len, raster, steps, ratio, margi
     counts, offset, total = _pieces(q, max_len)
     state = np.full(total, -1, np.int8)          # -1 not yet judged, 0 inner, 1 outer
     stamp = np.full(n_seg, -1, np.int64)
+    uncrossed = np.full(n_seg, -1, np.int8)     # -1 not yet tested, 0 crossed, 1 not
     cand_d = np.empty(n_seg)
     cand_s = np.empty(n_seg, np.int64)
     piece_d = np.empty(int(counts.max()))
@@ -459,8 +497,22 @@ def outer_distances(q, qthird, pts, sx, sy, max_len, raster, steps, ratio, margi
                     st = 1 if free else state[offset[s] + kk]
                     if st < 0:
                         tm = (kk + 0.5) / n
-                        st = 1 if _is_outer(ax + tm * (bx - ax), ay + tm * (by - ay), s, nrm, start, pk, nb,
-                                            BAND, raster, steps, ratio, margin) else 0
+                        mx, my = ax + tm * (bx - ax), ay + tm * (by - ay)
+                        if n > 1 and uncrossed[s] < 0:
+                            uncrossed[s] = 1 if _uncrossed(s, n, q, nrm, start, pk, nb, BAND) else 0
+                        if n > 1 and uncrossed[s] == 1:
+                            # one count for every piece: covered, all inner; uncovered, all
+                            # outer without a raster, else each piece's raster look-up decides
+                            nx = nrm[s, 0]
+                            cov = _coverage(mx + 1e-4 * nx, my + 1e-4 * nrm[s, 1], 1.0 if nx >= 0.0 else -1.0,
+                                            pk, start, nb, BAND)
+                            if cov > 0 or raster.shape[0] == 0:
+                                st = 0 if cov > 0 else 1
+                                for k3 in range(n):
+                                    state[offset[s] + k3] = st
+                        if st < 0:
+                            st = 1 if _is_outer(mx, my, s, nrm, start, pk, nb,
+                                                BAND, raster, steps, ratio, margin) else 0
                         state[offset[s] + kk] = st
                     if st == 1:
                         best = dk

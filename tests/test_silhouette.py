@@ -224,3 +224,23 @@ def test_projected_outline_distances_are_the_hole_free_ones(lumbar_eos_case):
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
     none = projected_outline_distances(V[:0], A, B, m.faces[:0], E[:0], EF[:0], pts, scale)
     assert np.isinf(none).all()
+
+
+def test_a_side_crossed_midway_is_outline_only_where_uncovered():
+    """A box's side crossed by a second box is outline only where the second does not
+    cover it: the pieces of one long silhouette edge differ, so they cannot share one
+    verdict, while the uncrossed sides' pieces can (one count for all)."""
+    from spinereport.silhouette import outline_distances
+
+    Va, Fa = box((20, 10, 30))                      # x in [-10, 10], rows (-z) in [-15, 15]
+    Vb, Fb = box((20, 10, 10), centre=(15, 0, 0))   # x in [5, 25], rows in [-5, 5]
+    V, F = np.r_[Va, Vb], np.r_[Fa, Fb + len(Va)]
+    E, EF = mesh_edges(F)
+    uv = ORTHO.project(V)
+    pts = [[10.5, 0.0], [10.5, 10.0], [-10.5, 0.0], [9.5, 10.0], [9.5, 0.0], [0.0, 14.0]]
+    # from (9.5, 0) the second box's top is covered by the first up to x = 10: the corner
+    want = [5.0, 0.5, 0.5, 0.5, np.hypot(0.5, 5.0), 1.0]
+    whole = point_segment_distances(pts, outer_segments(uv, F, E, EF, up=4))
+    np.testing.assert_allclose(whole, want, atol=1e-9)
+    for holes in (True, False):
+        np.testing.assert_allclose(outline_distances(uv, F, E, EF, pts, up=4, holes=holes), want, atol=1e-9)
