@@ -10,7 +10,7 @@ import numpy as np
 from numba import njit
 
 __all__ = ["project_rational", "silhouette_segments", "bounds", "draw_segments", "outer_pieces", "outer_distances", "projected_distances",
-           "min_distances"]
+           "nearest_jacobian", "min_distances"]
 
 
 @njit(cache=True, nogil=True)
@@ -552,3 +552,33 @@ def projected_distances(V, A, B, faces, edges, edge_faces, pts, sx, sy, up, marg
         P[i, 0] = (pts[i, 0] - lo[0]) * up + margin
         P[i, 1] = (pts[i, 1] - lo[1]) * up + margin
     return outer_distances(q, qt, P, sx / up, sy / up, max_len, _EMPTY_RASTER, steps, 1.0, margin)[0]
+
+
+@njit(cache=True, nogil=True)
+def nearest_jacobian(V, uv, vert, t, As, Bs, pts, sx, sy, step):
+    """Derivatives ``(p, 6)`` of each point's distance to its nearest outline point, that
+    point held at ``t[i]`` on the edge between vertices ``vert[i]`` (``-1``: none, a zero
+    row). ``uv`` are the vertices' pixels at the pose, ``As[k], Bs[k]`` the camera at the
+    pose with parameter ``k`` moved by ``step``; ``sx``, ``sy`` mm per pixel."""
+    p = pts.shape[0]
+    J = np.zeros((p, 6))
+    for i in range(p):
+        a, b = vert[i, 0], vert[i, 1]
+        if a < 0:
+            continue
+        tt = t[i]
+        ex = (pts[i, 0] - ((1.0 - tt) * uv[a, 0] + tt * uv[b, 0])) * sx
+        ey = (pts[i, 1] - ((1.0 - tt) * uv[a, 1] + tt * uv[b, 1])) * sy
+        L = max(np.sqrt(ex * ex + ey * ey), 1e-12)
+        nx, ny = ex / L, ey / L
+        for k in range(6):
+            A, B = As[k], Bs[k]
+            dc = np.zeros(2)
+            for j, w in ((a, 1.0 - tt), (b, tt)):
+                x, y, z = V[j, 0], V[j, 1], V[j, 2]
+                for c in range(2):
+                    u = ((A[c, 0] * x + A[c, 1] * y + A[c, 2] * z + A[c, 3])
+                         / (B[c, 0] * x + B[c, 1] * y + B[c, 2] * z + B[c, 3]))
+                    dc[c] += w * (u - uv[j, c]) / step
+            J[i, k] = -(nx * dc[0] * sx + ny * dc[1] * sy)
+    return J

@@ -269,23 +269,12 @@ class PoseCost:
                 V, F, E, EF = self._vertices, self.model.faces, self.edges, self.edge_faces
             uv = K.project_rational(V, *posed_rational(v.camera, pose))
             d, vert, t = outline_nearest(uv, F, E, EF, v.contour, scale, up=self.up, holes=self.holes)
-            J = np.zeros((len(d), 6))
-            ok = vert[:, 0] >= 0
-            if ok.any():
-                ids, inv = np.unique(vert[ok], return_inverse=True)
-                inv = inv.reshape(-1, 2)
-                Vi = np.ascontiguousarray(V[ids])
-                u0 = uv[ids]
-                du = np.empty((6, len(ids), 2))
-                for k in range(6):
-                    du[k] = (K.project_rational(Vi, *posed_rational(v.camera, stepped[k])) - u0) / step
-                tt = t[ok][:, None]
-                c = (1 - tt) * u0[inv[:, 0]] + tt * u0[inv[:, 1]]
-                dc = (1 - tt)[None] * du[:, inv[:, 0]] + tt[None] * du[:, inv[:, 1]]     # (6, m, 2)
-                sc = np.array(scale)
-                e = (v.contour[ok] - c) * sc
-                n = e / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-12)
-                J[ok] = -np.einsum("md,kmd->mk", n, dc * sc)
+            cams = [posed_rational(v.camera, P) for P in stepped]
+            As = np.ascontiguousarray([c[0] for c in cams], dtype=np.float64)
+            Bs = np.ascontiguousarray([c[1] for c in cams], dtype=np.float64)
+            J = K.nearest_jacobian(V, uv, np.ascontiguousarray(vert, dtype=np.int64), t, As, Bs,
+                                   np.ascontiguousarray(v.contour, dtype=np.float64), float(scale[0]),
+                                   float(scale[1]), float(step))
             ds.append(d)
             Js.append(J)
             ws.append(np.full(len(d), 1.0 / max(len(d), 1)))
