@@ -46,10 +46,10 @@ at the detector (``coarse_raster_mm`` in the coarse stages): at that size D_mean
 changes with the raster (0.35 mm pixels: 4 raster pixels per detector pixel).
 
 Tolerances (:class:`FitOptions`): coarse simplex ``xatol`` 0.3 (deg, mm), ``fatol``
-1e-2 mm, up to ``coarse_restarts`` 1 (the fine stage finishes the job; the reference
-vertebrae keep 0.1, 3e-3 mm and 2); fine: Gauss–Newton until
-a step gains < 1e-5 mm, then ``white_xatol`` 0.05 in the shaped coordinates (a D_mean rise of
-~1e-4 mm) or ``xatol`` 0.02 on the axis simplex, ``fatol`` 1e-4 mm (well below the spread of
+1e-2 mm, up to ``coarse_restarts`` 1, on 2,500 triangles (the fine stage finishes the job;
+the reference vertebrae keep 0.1, 3e-3 mm, 2 and 4,000); fine: Gauss–Newton until
+a step gains < 1e-5 mm, then ``white_xatol`` 0.08 in the shaped coordinates (a D_mean rise of
+~1e-4 mm; the reference vertebrae 0.02) or ``xatol`` 0.02 on the axis simplex, ``fatol`` 1e-4 mm (well below the spread of
 the optimum under 0.5 mm picking noise); restarts stop below 1e-4 mm improvement, or after
 ``max_restarts``; ``max_evaluations`` bounds the whole search.
 """
@@ -75,7 +75,7 @@ __all__ = ["FitOptions", "ViewData", "PoseCost", "FitResult", "fit_vertebra", "p
 class FitOptions:
     """Knobs of the search; defaults are the product's settings."""
 
-    coarse_faces: int = 4000
+    coarse_faces: int = 2500
     coarse_raster_mm: float = 0.35
     fine_raster_mm: float = 0.09
     report_raster_mm: float = 0.09
@@ -89,7 +89,7 @@ class FitOptions:
     nm_holes: bool = False
     fine_irls: bool = True
     whiten_mm: float | None = 0.01
-    white_xatol: float = 0.05
+    white_xatol: float = 0.08
     xatol: float = 0.02
     fatol: float = 1e-4
     restart_tol_mm: float = 1e-4
