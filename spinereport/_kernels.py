@@ -300,11 +300,15 @@ def _is_outer(mx, my, s, nrm, start, pk, nb, width, raster, steps, ratio, margin
 
 
 @njit(cache=True, nogil=True)
-def _uncrossed(s, n, q, nrm, start, pk, nb, width):
-    """Does no other segment cross, or touch, the path of the probes of segment ``s``'s
-    ``n`` pieces (their middles, moved off ``s`` as :func:`_is_outer` does)? Then the
-    layer count, which changes only across a segment, is the same at every probe: one
-    count classifies all the pieces."""
+def _probe_crossings(s, n, q, nrm, start, items, pk, nb, width, seen, stamp, crt, crs):
+    """The segments that cross the path of the probes of segment ``s``'s ``n`` pieces
+    (their middles, moved off ``s`` as :func:`_is_outer` does), from the first probe to
+    the last: writes where (``crt``, 0 … 1 along the path) and how the layer count
+    changes there (``crs``: +1 into a segment's faces side, −1 out of it) and returns how
+    many; −1 when one touches the path, runs along it or crosses it at a probe (the count
+    is then taken at each probe). ``seen`` (one slot per segment) must not hold ``stamp``
+    beforehand. The layer count changes only across a segment, so one count and these
+    changes give the count at every probe."""
     ax, ay, bx, by = q[s, 0, 0], q[s, 0, 1], q[s, 1, 0], q[s, 1, 1]
     ex, ey = 1e-4 * nrm[s, 0], 1e-4 * nrm[s, 1]
     t0, t1 = 0.5 / n, (n - 0.5) / n
@@ -315,14 +319,17 @@ def _uncrossed(s, n, q, nrm, start, pk, nb, width):
     xlo, xhi = min(p0x, p1x), max(p0x, p1x)
     b0 = max(int(np.floor(ylo / width)), 0)
     b1 = min(int(np.floor(yhi / width)), nb - 1)
+    m = 0
+    seen[s] = stamp
     for b in range(b0, b1 + 1):
         for k in range(start[b], start[b + 1]):
+            r = items[k]
+            if seen[r] == stamp:
+                continue                       # s itself, or met in another band
+            seen[r] = stamp
             cx, cy, gx, gy = pk[k, 0], pk[k, 1], pk[k, 2], pk[k, 3]
             if max(cx, gx) < xlo or min(cx, gx) > xhi or max(cy, gy) < ylo or min(cy, gy) > yhi:
                 continue
-            if cx == ax and cy == ay and gx == bx and gy == by:
-                continue                       # s itself
-            # orientation tests; touching or collinear counts as crossing (the safe side)
             o1 = dx * (cy - p0y) - dy * (cx - p0x)
             o2 = dx * (gy - p0y) - dy * (gx - p0x)
             if (o1 > 0.0 and o2 > 0.0) or (o1 < 0.0 and o2 < 0.0):
@@ -332,8 +339,16 @@ def _uncrossed(s, n, q, nrm, start, pk, nb, width):
             o4 = fx * (p1y - cy) - fy * (p1x - cx)
             if (o3 > 0.0 and o4 > 0.0) or (o3 < 0.0 and o4 < 0.0):
                 continue
-            return False
-    return True
+            if o1 == 0.0 or o2 == 0.0 or o3 == 0.0 or o4 == 0.0:
+                return -1                      # touching or collinear
+            tc = o3 / (o3 - o4)                # where along the path
+            tp = tc * (n - 1)
+            if abs(tp - np.floor(tp + 0.5)) < 1e-9:
+                return -1                      # through a probe
+            crt[m] = tc
+            crs[m] = 1 if dx * nrm[r, 0] + dy * nrm[r, 1] < 0.0 else -1
+            m += 1
+    return m
 
 
 @njit(cache=True, nogil=True)
@@ -414,7 +429,12 @@ def outer_distances(q, qthird, pts, sx, sy, max_len, raster, steps, ratio, margi
     counts, offset, total = _pieces(q, max_len)
     state = np.full(total, -1, np.int8)          # -1 not yet judged, 0 inner, 1 outer
     stamp = np.full(n_seg, -1, np.int64)
-    uncrossed = np.full(n_seg, -1, np.int8)     # -1 not yet tested, 0 crossed, 1 not
+    seen = np.full(n_seg, -1, np.int64)
+    scanned = np.zeros(n_seg, np.bool_)
+    n_scans = 0
+    crt = np.empty(n_seg)
+    crs = np.empty(n_seg, np.int64)
+    covs = np.empty(int(counts.max()), np.int64)
     cand_d = np.empty(n_seg)
     cand_s = np.empty(n_seg, np.int64)
     piece_d = np.empty(int(counts.max()))
@@ -498,18 +518,33 @@ def outer_distances(q, qthird, pts, sx, sy, max_len, raster, steps, ratio, margi
                     if st < 0:
                         tm = (kk + 0.5) / n
                         mx, my = ax + tm * (bx - ax), ay + tm * (by - ay)
-                        if n > 1 and uncrossed[s] < 0:
-                            uncrossed[s] = 1 if _uncrossed(s, n, q, nrm, start, pk, nb, BAND) else 0
-                        if n > 1 and uncrossed[s] == 1:
-                            # one count for every piece: covered, all inner; uncovered, all
-                            # outer without a raster, else each piece's raster look-up decides
-                            nx = nrm[s, 0]
-                            cov = _coverage(mx + 1e-4 * nx, my + 1e-4 * nrm[s, 1], 1.0 if nx >= 0.0 else -1.0,
-                                            pk, start, nb, BAND)
-                            if cov > 0 or raster.shape[0] == 0:
-                                st = 0 if cov > 0 else 1
+                        if n > 1 and not scanned[s]:
+                            scanned[s] = True
+                            n_scans += 1
+                            # one ray count and the changes along the probes' path give
+                            # every piece's count: covered, inner; uncovered, outer without
+                            # a raster, else that piece's raster look-up decides
+                            m = _probe_crossings(s, n, q, nrm, start, items, pk, nb, BAND, seen, n_scans, crt, crs)
+                            if m >= 0:
+                                nx = nrm[s, 0]
+                                cov = _coverage(mx + 1e-4 * nx, my + 1e-4 * nrm[s, 1], 1.0 if nx >= 0.0 else -1.0,
+                                                pk, start, nb, BAND)
+                                tk = kk / (n - 1)
                                 for k3 in range(n):
-                                    state[offset[s] + k3] = st
+                                    t3 = k3 / (n - 1)
+                                    c3 = cov
+                                    for c in range(m):
+                                        if tk < crt[c] < t3:
+                                            c3 += crs[c]
+                                        elif t3 < crt[c] < tk:
+                                            c3 -= crs[c]
+                                    covs[k3] = c3
+                                for k3 in range(n):
+                                    if covs[k3] > 0:
+                                        state[offset[s] + k3] = 0
+                                    elif raster.shape[0] == 0:
+                                        state[offset[s] + k3] = 1
+                                st = state[offset[s] + kk]
                         if st < 0:
                             st = 1 if _is_outer(mx, my, s, nrm, start, pk, nb,
                                                 BAND, raster, steps, ratio, margin) else 0
