@@ -10,7 +10,8 @@ import numpy as np
 from numba import njit
 
 __all__ = ["project_rational", "silhouette_segments", "bounds", "draw_segments", "outer_pieces", "outer_distances", "projected_distances",
-           "nearest_jacobian", "min_distances"]
+           "nearest_jacobian", "active_subset",
+           "min_distances"]
 
 
 @njit(cache=True, nogil=True)
@@ -617,3 +618,57 @@ def nearest_jacobian(V, uv, vert, t, As, Bs, pts, sx, sy, step):
                     dc[c] += w * (u - uv[j, c]) / step
             J[i, k] = -(nx * dc[0] * sx + ny * dc[1] * sy)
     return J
+
+
+@njit(cache=True, nogil=True)
+def active_subset(c, lim, faces, edges, edge_faces, n_vertices):
+    """The edges that may be on the silhouette while the faces' cosines to the beam
+    ``c (m,)`` move by less than ``lim`` (the two faces' signs differ, or either is within
+    ``lim`` of grazing), with their faces and vertices renumbered: ``(vertex ids (v,),
+    faces (f, 3), edges (k, 2), edge_faces (k, 2))``, indices into the subset."""
+    k_all = edges.shape[0]
+    keep_e = np.zeros(k_all, np.bool_)
+    keep_f = np.zeros(faces.shape[0], np.bool_)
+    ne = 0
+    for e in range(k_all):
+        c0, c1 = c[edge_faces[e, 0]], c[edge_faces[e, 1]]
+        if (c0 > 0.0) != (c1 > 0.0) or abs(c0) < lim or abs(c1) < lim:
+            keep_e[e] = True
+            keep_f[edge_faces[e, 0]] = True
+            keep_f[edge_faces[e, 1]] = True
+            ne += 1
+    f_new = np.full(faces.shape[0], -1, np.int64)
+    keep_v = np.zeros(n_vertices, np.bool_)
+    nf = 0
+    for f in range(faces.shape[0]):
+        if keep_f[f]:
+            f_new[f] = nf
+            nf += 1
+            for j in range(3):
+                keep_v[faces[f, j]] = True
+    v_new = np.full(n_vertices, -1, np.int64)
+    nv = 0
+    for v in range(n_vertices):
+        if keep_v[v]:
+            v_new[v] = nv
+            nv += 1
+    vid = np.empty(nv, np.int64)
+    for v in range(n_vertices):
+        if keep_v[v]:
+            vid[v_new[v]] = v
+    F = np.empty((nf, 3), np.int64)
+    for f in range(faces.shape[0]):
+        if keep_f[f]:
+            for j in range(3):
+                F[f_new[f], j] = v_new[faces[f, j]]
+    E = np.empty((ne, 2), np.int64)
+    EF = np.empty((ne, 2), np.int64)
+    j = 0
+    for e in range(k_all):
+        if keep_e[e]:
+            E[j, 0] = v_new[edges[e, 0]]
+            E[j, 1] = v_new[edges[e, 1]]
+            EF[j, 0] = f_new[edge_faces[e, 0]]
+            EF[j, 1] = f_new[edge_faces[e, 1]]
+            j += 1
+    return vid, F, E, EF

@@ -199,23 +199,9 @@ class PoseCost:
         R, t = self._active_base[:3, :3], self._active_base[:3, 3]
         c = ((n_loc @ R.T) * view.camera.ray_direction(c_loc @ R.T + t)).sum(axis=1)
         lim = np.sin(np.radians(self.active_deg + 1.0))
-        c0, c1 = c[self.edge_faces[:, 0]], c[self.edge_faces[:, 1]]
-        cand = (np.sign(c0) != np.sign(c1)) | (np.abs(c0) < lim) | (np.abs(c1) < lim)
-        edges, ef = self.edges[cand], self.edge_faces[cand]
-        # renumber the faces and vertices kept (masks: cheaper than np.unique)
-        keep_f = np.zeros(len(m.faces), bool)
-        keep_f[ef.ravel()] = True
-        fid = np.flatnonzero(keep_f)
-        f_new = np.full(len(m.faces), -1, np.int64)
-        f_new[fid] = np.arange(len(fid))
-        faces = m.faces[fid]
-        keep_v = np.zeros(len(m.vertices), bool)
-        keep_v[faces.ravel()] = True
-        vid = np.flatnonzero(keep_v)
-        remap = np.full(len(m.vertices), -1, np.int64)
-        remap[vid] = np.arange(len(vid))
-        return (np.ascontiguousarray(m.vertices[vid], dtype=np.float64), remap[faces],
-                remap[edges], f_new[ef])
+        vid, faces, edges, ef = K.active_subset(np.ascontiguousarray(c), lim, m.faces, self.edges,
+                                                self.edge_faces, len(m.vertices))
+        return np.ascontiguousarray(m.vertices[vid], dtype=np.float64), faces, edges, ef
 
     def _within(self, pose) -> bool:
         if self.active_deg is None:
