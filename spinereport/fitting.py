@@ -538,7 +538,11 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
         if exact > f + 1e-12:
             pose, f = polish(pose)
             stages["fine_holes"] = 1
-    terms = PoseCost(model, views, up=raster_factor(views, opts.report_raster_mm)).per_view(pose)
+    if raster_factor(views, opts.report_raster_mm) == f_up:
+        f_cost.holes = True
+        terms = f_cost.per_view(pose)      # its active sets give the whole model's value
+    else:
+        terms = PoseCost(model, views, up=raster_factor(views, opts.report_raster_mm)).per_view(pose)
     stages["fine"] = f_cost.evaluations - stages.get("fine_gn", 0)
     stages.pop("fine_holes", None)
     return FitResult(pose, float(sum(terms)), tuple(terms), c_cost.evaluations + f_cost.evaluations,

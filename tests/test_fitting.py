@@ -68,6 +68,8 @@ def test_fit_reports_its_work(lumbar_eos_case):
     # the optimum is at least as good as the truth for the picked points, and near it
     full = PoseCost(case.models["L5"], _views(case, acq, "L5"), up=4)
     assert r.d_mean_mm <= sum(full.per_view(case.truth["L5"])) + 1e-9
+    # the reported terms are the whole model's D_mean at the optimum, with the hole test
+    assert r.d_mean_views_mm == tuple(full.per_view(r.pose))
     dR = Rotation.from_matrix(r.pose[:3, :3] @ case.truth["L5"][:3, :3].T).magnitude()
     assert np.degrees(dR) < 1.5 and np.linalg.norm(r.pose[:3, 3] - case.truth["L5"][:3, 3]) < 1.5
 
