@@ -46,14 +46,12 @@ at the detector (``coarse_raster_mm`` in the coarse stages): at that size D_mean
 changes with the raster (0.35 mm pixels: 4 raster pixels per detector pixel).
 
 Tolerances (:class:`FitOptions`): coarse simplex ``xatol`` 0.3 (deg, mm), ``fatol``
-1e-2 mm, up to ``coarse_restarts`` 1, on 2,500 triangles (the fine stage finishes the
-job); fine: Gauss–Newton until a step gains < ``gn_tol_mm`` 1e-4 mm, then ``white_xatol``
-0.08 in the shaped coordinates (a D_mean rise of ~1e-4 mm) or ``xatol`` 0.02 on the axis
-simplex, ``fatol`` 1e-4 mm (well below the spread of the optimum under 0.5 mm picking
-noise); restarts stop below 1e-4 mm improvement, or after ``max_restarts``;
-``max_evaluations`` bounds the whole search. The reference vertebrae are searched harder
-(:class:`spinereport.pipeline.RunOptions`): coarse 0.1, 3e-3 mm, 2 restarts on 4,000
-triangles; fine 1e-5 mm, ``white_xatol`` 0.02, 3 restarts.
+1e-2 mm, up to ``coarse_restarts`` 1, on 2,500 triangles (the fine stage finishes the job;
+the reference vertebrae keep 0.1, 3e-3 mm, 2 and 4,000); fine: Gauss–Newton until
+a step gains < 1e-5 mm, then ``white_xatol`` 0.08 in the shaped coordinates (a D_mean rise of
+~1e-4 mm; the reference vertebrae 0.02) or ``xatol`` 0.02 on the axis simplex, ``fatol`` 1e-4 mm (well below the spread of
+the optimum under 0.5 mm picking noise); restarts stop below 1e-4 mm improvement, or after
+``max_restarts``; ``max_evaluations`` bounds the whole search.
 """
 from __future__ import annotations
 
@@ -90,7 +88,6 @@ class FitOptions:
     gn_holes: bool = False
     nm_holes: bool = False
     fine_irls: bool = True
-    gn_tol_mm: float = 1e-4
     whiten_mm: float | None = 0.01
     white_xatol: float = 0.08
     xatol: float = 0.02
@@ -516,7 +513,7 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
     basis = None
     if opts.fine_irls:
         f_cost.holes = opts.gn_holes
-        pose, f, H = _irls(f_cost, pose, tol=opts.gn_tol_mm)
+        pose, f, H = _irls(f_cost, pose)
         f_cost.holes = True
         stages["fine_gn"] = f_cost.evaluations
         if opts.whiten_mm and H is not None:

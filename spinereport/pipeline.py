@@ -51,7 +51,7 @@ class RunOptions:
     #: restarts that it replaced, in 0.8 of its evaluations), and their coarse stage the
     #: tighter tolerances and the second restart that the other levels go without.
     reference_fit: FitOptions = field(default_factory=lambda: FitOptions(
-        coarse_faces=4000, coarse_xatol=0.1, coarse_fatol=3e-3, coarse_restarts=2, gn_tol_mm=1e-5,
+        coarse_faces=4000, coarse_xatol=0.1, coarse_fatol=3e-3, coarse_restarts=2,
         white_xatol=0.02, fatol=1e-5, restart_tol_mm=1e-5, max_restarts=3, max_evaluations=6000))
     report: bool = True
 
