@@ -11,7 +11,7 @@ from numba import njit
 
 __all__ = ["project_rational", "silhouette_segments", "bounds", "draw_segments", "outer_pieces", "outer_distances", "projected_distances",
            "nearest_jacobian", "active_subset",
-           "min_distances"]
+           "min_distances", "thickness"]
 
 
 @njit(cache=True, nogil=True)
@@ -672,3 +672,41 @@ def active_subset(c, lim, faces, edges, edge_faces, n_vertices):
             EF[j, 1] = f_new[edge_faces[e, 1]]
             j += 1
     return vid, F, E, EF
+
+
+@njit(cache=True, nogil=True)
+def thickness(uv, depth, faces, H, W):
+    """Signed sum of the depths of the projected triangles covering each pixel centre.
+
+    ``uv`` (n, 2) raster coordinates (pixel ``(x, y)`` has its centre at ``(x + 0.5, y +
+    0.5)``), ``depth`` (n,) a coordinate along each vertex's ray that is affine along the
+    ray. For a closed, consistently oriented mesh, triangles facing one way add their
+    depth and the others subtract it, so each pixel holds the length (in ``depth`` units)
+    of its ray inside the mesh, up to one global sign (the caller fixes it).
+    """
+    img = np.zeros((H, W))
+    for f in range(faces.shape[0]):
+        i0 = faces[f, 0]
+        i1 = faces[f, 1]
+        i2 = faces[f, 2]
+        ax, ay = uv[i0, 0], uv[i0, 1]
+        bx, by = uv[i1, 0], uv[i1, 1]
+        cx, cy = uv[i2, 0], uv[i2, 1]
+        s = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+        if abs(s) < 1e-12:
+            continue
+        x0 = max(int(np.ceil(min(ax, bx, cx) - 0.5)), 0)
+        x1 = min(int(np.floor(max(ax, bx, cx) - 0.5)), W - 1)
+        y0 = max(int(np.ceil(min(ay, by, cy) - 0.5)), 0)
+        y1 = min(int(np.floor(max(ay, by, cy) - 0.5)), H - 1)
+        sign = 1.0 if s > 0 else -1.0
+        for y in range(y0, y1 + 1):
+            py = y + 0.5
+            for x in range(x0, x1 + 1):
+                px = x + 0.5
+                w0 = ((bx - px) * (cy - py) - (by - py) * (cx - px)) / s
+                w1 = ((cx - px) * (ay - py) - (cy - py) * (ax - px)) / s
+                w2 = 1.0 - w0 - w1
+                if w0 >= 0 and w1 >= 0 and w2 >= 0:
+                    img[y, x] += sign * (w0 * depth[i0] + w1 * depth[i1] + w2 * depth[i2])
+    return img

@@ -68,7 +68,7 @@ from .models import VertebraModel
 from .silhouette import outer_segments, outline_distances, outline_nearest, projected_outline_distances
 
 __all__ = ["FitOptions", "ViewData", "PoseCost", "FitResult", "fit_vertebra", "pose_from_params",
-           "contour_angle_start", "raster_factor"]
+           "contour_angle_start", "raster_factor", "refine_vertebra"]
 
 
 @dataclass(frozen=True)
@@ -100,6 +100,9 @@ class FitOptions:
     axial_probe_deg: float = 10.0
     use_contour_angles: bool = True
     translation_gn: bool = True
+    #: Polish the fine stage's Gauss–Newton optimum with Nelder–Mead (else Gauss–Newton's
+    #: optimum is the result).
+    fine_nm: bool = True
 
 
 @dataclass(frozen=True)
@@ -508,6 +511,16 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
     stages["coarse"] = c_cost.evaluations - stages["starts"]
 
     # Fine stage on the full model, from the coarse optimum, on exact active sets.
+    pose, terms, f_evals, f_stages = _fine_stage(model, views, pose, opts, budget)
+    stages.update(f_stages)
+    return FitResult(pose, float(sum(terms)), tuple(terms), c_cost.evaluations + f_evals,
+                     time.perf_counter() - t0, label, [(lbl, f0) for f0, _, lbl in scored], stages)
+
+
+def _fine_stage(model, views, pose, opts: FitOptions, budget: int):
+    """Gauss–Newton, then whitened Nelder–Mead on the full model from ``pose``, then the
+    hole test: ``(pose, D_mean terms per view, evaluations, stage evaluations)``."""
+    stages = {}
     f_up = raster_factor(views, opts.fine_raster_mm)
     f_cost = PoseCost(model, views, up=f_up, active_deg=opts.active_deg)
     basis = None
@@ -527,8 +540,9 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
                             restart_tol=opts.restart_tol_mm, max_restarts=opts.max_restarts, basis=basis)
 
     f_cost.holes = opts.nm_holes
-    pose, f = polish(pose)
-    if not opts.nm_holes:
+    if opts.fine_nm:
+        pose, f = polish(pose)
+    if opts.fine_nm and not opts.nm_holes:
         # Without the hole test every distance is at most D_mean's; where the two agree at
         # the optimum, no picked point is nearest to a hole's rim there, nor near it, so
         # the optimum is D_mean's too. Otherwise Nelder–Mead goes on with the test.
@@ -545,5 +559,13 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
         terms = PoseCost(model, views, up=raster_factor(views, opts.report_raster_mm)).per_view(pose)
     stages["fine"] = f_cost.evaluations - stages.get("fine_gn", 0)
     stages.pop("fine_holes", None)
-    return FitResult(pose, float(sum(terms)), tuple(terms), c_cost.evaluations + f_cost.evaluations,
-                     time.perf_counter() - t0, label, [(lbl, f0) for f0, _, lbl in scored], stages)
+    return pose, terms, f_cost.evaluations, stages
+
+
+def refine_vertebra(model: VertebraModel, views, pose: np.ndarray, *, options: FitOptions = FitOptions()) -> FitResult:
+    """The fine stage of :func:`fit_vertebra` alone, from ``pose`` (a fitted one): for a
+    fit to more points (:mod:`spinereport.edges`) that starts beside its optimum."""
+    t0 = time.perf_counter()
+    pose, terms, evals, stages = _fine_stage(model, views, np.array(pose, dtype=np.float64), options,
+                                             options.max_evaluations)
+    return FitResult(pose, float(sum(terms)), tuple(terms), evals, time.perf_counter() - t0, "refined", [], stages)

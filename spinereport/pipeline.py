@@ -14,7 +14,7 @@ import shutil
 import tempfile
 import time
 import traceback
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +23,8 @@ from . import __version__
 from .alignment import pose_errors, region_stats, relative_poses
 from .calibration import Acquisition, build_cameras
 from .case import VIEWS, Case, read_case
-from .fitting import FitOptions, ViewData, fit_vertebra
+from .edges import EdgeOptions, contour_points, detect_view, spread_mm
+from .fitting import FitOptions, PoseCost, ViewData, fit_vertebra, raster_factor, refine_vertebra
 from .geometry import triangulate
 from .interrupt import reraise_if_stopping
 from .levels import level_index
@@ -53,6 +54,32 @@ class RunOptions:
     reference_fit: FitOptions = field(default_factory=lambda: FitOptions(
         coarse_faces=4000, coarse_xatol=0.1, coarse_fatol=3e-3, coarse_restarts=2,
         white_xatol=0.02, fatol=1e-5, restart_tol_mm=1e-5, max_restarts=3, max_evaluations=6000))
+    #: Refine every fit with the radiographs' own edges along its outline
+    #: (:mod:`spinereport.edges`; an extension of the paper), this many rounds.
+    image_contours: bool = True
+    image_rounds: int = 2
+    #: Rounds for the reference vertebrae, refitted with their own (thorough) options.
+    image_reference_rounds: int = 3
+    #: Most image contour points per view for a reference vertebra (the others take
+    #: ``edges.max_points``).
+    image_reference_points: int = 400
+    #: Options of the other levels' refits with image contours: Gauss–Newton from their
+    #: fit, whose optimum the hundreds of image points make smooth enough.
+    image_fit: FitOptions = field(default_factory=lambda: FitOptions(fine_nm=False))
+    #: Options of the reference vertebrae's refits (None: ``reference_fit``); with some
+    #: 400 image points per view Gauss–Newton does as well as the thorough search.
+    image_reference_fit: FitOptions | None = field(default_factory=lambda: FitOptions(fine_nm=False))
+    edges: EdgeOptions = field(default_factory=EdgeOptions)
+    #: A level needs this many image contour points in each view to be refined.
+    image_min_points: int = 20
+    #: A refined pose is kept only if the picked points' D_mean there is at most this
+    #: much above their own optimum's: max(mm, fraction of it). Otherwise the image and
+    #: the operator disagree, and the operator wins.
+    image_max_rise_mm: float = 0.3
+    #: Ordinary levels' fits to their picked points stop after Gauss–Newton when image
+    #: contours follow (those not refined are finished afterwards).
+    image_quick_start: bool = True
+    image_max_rise_fraction: float = 0.6
     report: bool = True
 
 
@@ -117,6 +144,15 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
     def options_for(level):
         return options.reference_fit if level in case.references.values() else options.fit
 
+    # With image contours to follow, an ordinary level's fit to its picked points stops
+    # after Gauss–Newton: it only has to be beside its optimum. Levels that are then not
+    # refined are polished to it (_polish_unrefined).
+    quick = options.image_contours and options.image_quick_start
+
+    def search_options(level):
+        o = options_for(level)
+        return replace(o, fine_nm=False) if quick and level not in case.references.values() else o
+
     results = {}
     for lv in case.levels:
         if lv in case.level_problems:
@@ -128,7 +164,7 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
         extra = [(f"orientation of {nb}", results[nb].pose) for nb in _neighbours(lv, results, span=1)
                  if results[nb].status == "ok"]
         try:
-            results[lv] = _fit_level(case, acq, lv, options_for(lv), extra_starts=extra)
+            results[lv] = _fit_level(case, acq, lv, search_options(lv), extra_starts=extra)
         except Exception as exc:  # one level's failure spares the others
             reraise_if_stopping(exc)
             results[lv] = LevelResult(lv, "failed", reason=f"fit failed: {type(exc).__name__}: {exc}")
@@ -142,7 +178,7 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
         extra = [(f"orientation of {nb}", results[nb].pose)
                  for nb in _neighbours(lv, [k for k, r in results.items() if r.status == "ok"], span=1)]
         try:
-            again = _fit_level(case, acq, lv, options_for(lv), extra_starts=extra)
+            again = _fit_level(case, acq, lv, search_options(lv), extra_starts=extra)
         except Exception as exc:
             reraise_if_stopping(exc)
             continue
@@ -151,6 +187,10 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
             again.seconds += results[lv].seconds
             results[lv] = again
             say(f"{lv}: refitted from its neighbours: D_mean {again.d_mean_mm:.3f} mm")
+    if options.image_contours:
+        _image_refine(case, acq, results, options, options_for, say)
+        if quick:
+            _polish_unrefined(case, acq, results, options_for, say)
     for lv, r in results.items():
         if r.status == "ok":
             reason = _doubt(lv, results)
@@ -177,6 +217,123 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
         out.regions = region_stats(out.errors, case.references, relative)
     out.seconds = time.perf_counter() - t0
     return out
+
+
+def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptions, options_for, say) -> None:
+    """Refine the fitted levels with image contour points (:mod:`spinereport.edges`), in
+    place. Each round detects the edges along every fitted outline at the current poses
+    and refits each level (fine stage) to its picked and image points together; the
+    views' offsets come from the first round, against the fits to the picked points
+    alone. A level whose picked points end well above their own optimum keeps that
+    optimum (see :class:`RunOptions`)."""
+    eo = options.edges
+    ok = {lv: r for lv, r in results.items() if r.status == "ok"}
+    if not ok:
+        return
+    poses = {lv: r.pose for lv, r in ok.items()}
+    order = {lv: level_index(lv) for lv in poses}
+    offsets, counts, notes, spreads = {}, {lv: {} for lv in ok}, {}, {}
+    extra = {lv: [0, 0.0] for lv in ok}
+    refs = set(case.references.values())
+
+    def rounds(lv):
+        return options.image_reference_rounds if lv in refs else options.image_rounds
+
+    for rnd in range(max(rounds(lv) for lv in poses)):
+        todo = [lv for lv in poses if rounds(lv) > rnd]
+        points = {lv: {} for lv in todo}
+        for v in VIEWS:
+            det = detect_view(case.images[v], acq.cameras[v], case.models, poses, case.spacing_mm,
+                              levels=list(poses) if rnd == 0 else todo, order=order, options=eo)
+            if rnd == 0:
+                shifts = np.concatenate([e.delta for e in det.values()])
+                if len(shifts) < options.image_min_points:
+                    for r in ok.values():
+                        r.image_note = f"the {v} radiograph shows too few edges along the fitted outlines"
+                    say(f"image contours: not used: too few edges in the {v} radiograph")
+                    return
+                offsets[v] = float(np.median(shifts))
+                spread = spread_mm(shifts, offsets[v])
+                fit_r2 = float(np.median(np.concatenate([e.r2 for e in det.values()])))
+                if spread > eo.max_spread_mm or fit_r2 < eo.min_median_r2:
+                    note = (f"image contours not used: the {v} radiograph's edges do not follow the fitted "
+                            f"outlines (their shifts spread {spread:.2f} mm, limit {eo.max_spread_mm:.2f}; "
+                            f"median R² {fit_r2:.2f}, least {eo.min_median_r2:.2f})")
+                    for r in ok.values():
+                        r.image_note = note
+                    say(note)
+                    return
+            for lv in todo:
+                spreads.setdefault(lv, {})[v] = det[lv].delta
+                cap = options.image_reference_points if lv in refs else eo.max_points
+                points[lv][v] = contour_points(det[lv], offsets[v], trim_mm=eo.trim_mm, max_points=cap)
+        for lv in todo:
+            n = {v: len(points[lv][v]) for v in VIEWS}
+            counts[lv] = n
+            wide = {v: spread_mm(spreads[lv][v], offsets[v]) for v in VIEWS}
+            if max(wide.values()) > eo.max_level_spread_mm:
+                v = max(wide, key=wide.get)
+                notes[lv] = (f"image contours not used: the {v} radiograph's edges do not follow this level's "
+                             f"outline (their shifts spread {wide[v]:.2f} mm, limit {eo.max_level_spread_mm:.2f})")
+                continue
+            if min(n.values()) < options.image_min_points:
+                notes[lv] = (f"too few image contour points ({n['frontal']} frontal, {n['lateral']} lateral; "
+                             f"{options.image_min_points} needed in each view)")
+                continue
+            notes.pop(lv, None)
+            views = [ViewData(v, acq.cameras[v], np.vstack([case.points[lv][v].contour, points[lv][v]]),
+                              case.spacing_mm) for v in VIEWS]
+            try:
+                fit = refine_vertebra(case.models[lv], views, poses[lv],
+                                      options=(options.image_reference_fit or options_for(lv)) if lv in refs
+                                      else options.image_fit)
+            except Exception as exc:
+                reraise_if_stopping(exc)
+                notes[lv] = f"refinement failed: {type(exc).__name__}: {exc}"
+                continue
+            poses[lv] = fit.pose
+            extra[lv][0] += fit.evaluations
+            extra[lv][1] += fit.seconds
+    for lv, r in ok.items():
+        r.image_offsets_mm = dict(offsets)
+        r.image_points = counts.get(lv, {})
+        r.d_mean_picked_fit_mm = r.d_mean_mm
+        r.evaluations += extra[lv][0]
+        r.seconds += extra[lv][1]
+        if lv in notes:
+            r.image_note = notes[lv]
+            continue
+        views = _views(case, acq, lv)
+        up = raster_factor(views, options_for(lv).report_raster_mm)
+        terms = PoseCost(case.models[lv], views, up=up).per_view(poses[lv])
+        d = float(sum(terms))
+        limit = r.d_mean_mm + max(options.image_max_rise_mm, options.image_max_rise_fraction * r.d_mean_mm)
+        if d > limit:
+            r.image_note = (f"image contours not used: the picked points' D_mean would rise from "
+                            f"{r.d_mean_mm:.3f} to {d:.3f} mm (limit {limit:.3f}); the radiograph's edges "
+                            f"disagree with the picked contours")
+            say(f"{lv}: {r.image_note}")
+            continue
+        r.pose, r.d_mean_mm, r.d_mean_views_mm, r.image_refined = poses[lv], d, tuple(terms), True
+        say(f"{lv}: refined with {r.image_points['frontal']} + {r.image_points['lateral']} image contour points: "
+            f"D_mean of the picked points {r.d_mean_picked_fit_mm:.3f} -> {d:.3f} mm")
+
+
+def _polish_unrefined(case: Case, acq: Acquisition, results: dict, options_for, say) -> None:
+    """Finish, on their picked points alone, the fits that image contours did not refine."""
+    for lv, r in results.items():
+        if r.status != "ok" or r.image_refined:
+            continue
+        try:
+            fit = refine_vertebra(case.models[lv], _views(case, acq, lv), r.pose, options=options_for(lv))
+        except Exception as exc:
+            reraise_if_stopping(exc)
+            say(f"{lv}: polishing failed: {type(exc).__name__}: {exc}")
+            continue
+        if fit.d_mean_mm <= r.d_mean_mm:
+            r.pose, r.d_mean_mm, r.d_mean_views_mm = fit.pose, fit.d_mean_mm, fit.d_mean_views_mm
+        r.evaluations += fit.evaluations
+        r.seconds += fit.seconds
 
 
 def _geometry(case: Case) -> dict:

@@ -57,6 +57,14 @@ class LevelResult:
     start_residual_mm: float = NAN    # triangulation residual of the body centres
     doubtful: bool = False
     doubt_reason: str = ""
+    #: Image contours (:mod:`spinereport.edges`): whether the pose was refined with them,
+    #: how many points each view gave, the views' offsets (mm), the picked points' D_mean
+    #: at their own optimum, and why not when not.
+    image_refined: bool = False
+    image_points: dict = field(default_factory=dict)
+    image_offsets_mm: dict = field(default_factory=dict)
+    d_mean_picked_fit_mm: float = NAN
+    image_note: str = ""
 
     def to_json(self) -> dict:
         d = {"status": self.status}
@@ -74,6 +82,14 @@ class LevelResult:
             })
             if self.doubtful:
                 d["doubt_reason"] = self.doubt_reason
+            if self.image_points or self.image_note:
+                ic = {"refined": bool(self.image_refined),
+                      "points": {k: int(n) for k, n in self.image_points.items()},
+                      "offsets_mm": {k: _num(x) for k, x in self.image_offsets_mm.items()},
+                      "d_mean_picked_only_fit_mm": _num(self.d_mean_picked_fit_mm)}
+                if self.image_note:
+                    ic["note"] = self.image_note
+                d["image_contours"] = ic
         else:
             d["reason"] = self.reason
         return d
