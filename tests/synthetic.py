@@ -83,9 +83,31 @@ def panel_markers():
     return out
 
 
+def projection_image(cam, meshes, shape, rng, *, mu_per_mm=40.0, background=200.0, blur_px=0.6,
+                     noise=3.0) -> np.ndarray:
+    """A radiograph of posed closed meshes ``[(V_world, F), ...]``: background plus
+    ``mu_per_mm`` times each pixel ray's length inside the meshes (bone brighter), blurred
+    and noisy, 16-bit. The line integrals are the exact ray lengths of uniform solids."""
+    from spinereport import _kernels as K
+
+    H, W = shape
+    img = np.zeros((H, W))
+    for V, F in meshes:
+        uv = cam.project(V)
+        t = K.thickness(np.ascontiguousarray(uv + 0.5), np.ascontiguousarray(cam.depth(V), dtype=np.float64),
+                        np.ascontiguousarray(F, dtype=np.int64), H, W)
+        img += np.abs(t)
+    img = background + mu_per_mm * img
+    img = cv2.GaussianBlur(img, (0, 0), blur_px) + rng.normal(0.0, noise, img.shape)
+    return np.clip(img, 0, 65535).astype(np.uint16)
+
+
 def write_case(root: Path, *, modality="eos", levels=("L3", "L4"), seed=0, contour_noise_px=0.0,
-               n_points=24, truth_poses=None, space="RAS", with_detections=True):
-    """Write a small synthetic case; returns (root, truth poses by level)."""
+               n_points=24, truth_poses=None, space="RAS", with_detections=True, radiographs="noise"):
+    """Write a small synthetic case; returns (root, truth poses by level).
+
+    ``radiographs``: ``"noise"`` (uniform noise: no outline to see) or ``"projections"``
+    (:func:`projection_image` of the blobs at their true poses)."""
     rng = np.random.default_rng(seed)
     root = Path(root)
     (root / "models").mkdir(parents=True)
@@ -98,7 +120,7 @@ def write_case(root: Path, *, modality="eos", levels=("L3", "L4"), seed=0, conto
         H, W = 800, 640
         cams = conventional_cameras()
         base_z = 150.0
-    truth, frames, points = {}, {}, {}
+    truth, frames, points, posed = {}, {}, {}, []
     for i, lv in enumerate(levels):
         V, F = blob_mesh(scale=1.0 + 0.05 * i)
         # frame in CT space: an arbitrary offset; the model file holds CT coordinates
@@ -115,15 +137,22 @@ def write_case(root: Path, *, modality="eos", levels=("L3", "L4"), seed=0, conto
         truth[lv] = T
         E, EF = mesh_edges(F)
         Vw = V @ T[:3, :3].T + T[:3, 3]
+        posed.append((Vw, F))
         points[lv] = {}
         for view, cam in cams.items():
             seg = outer_segments(cam.project(Vw), F, E, EF, up=8)
             c = cam.project(T[:3, 3][None])[0] + rng.normal(0, 2.0, 2)
             points[lv][view] = {"center": c.tolist(),
                                 "contour": sample_outline(seg, n_points, rng, contour_noise_px).tolist()}
-    img = (rng.uniform(0, 40, (H, W))).astype(np.uint8)
-    cv2.imwrite(str(root / "frontal.png"), img)
-    cv2.imwrite(str(root / "lateral.png"), img)
+    if radiographs == "projections":
+        for view, cam in cams.items():
+            cv2.imwrite(str(root / f"{view}.png"), projection_image(cam, posed, (H, W), rng))
+    elif radiographs == "noise":
+        img = (rng.uniform(0, 40, (H, W))).astype(np.uint8)
+        cv2.imwrite(str(root / "frontal.png"), img)
+        cv2.imwrite(str(root / "lateral.png"), img)
+    else:
+        raise ValueError(f"radiographs must be 'noise' or 'projections', got {radiographs!r}")
     toml = [f'name = "{root.name}"', f'modality = "{modality}"', "", "[images]",
             'frontal = "frontal.png"', 'lateral = "lateral.png"',
             f"pixel_spacing_mm = [{spacing[0]}, {spacing[1]}]", "", "[models]", f'space = "{space}"', ""]
