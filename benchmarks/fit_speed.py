@@ -4,7 +4,9 @@
 usage: python benchmarks/fit_speed.py CASE [CASE ...]
 
 Fits every level of each case on one core (as ``spinereport run`` does) and prints the
-median and maximum seconds and evaluations per level, with the model sizes.
+median and maximum seconds and evaluations per level, with the model sizes. A level's
+seconds include its share of the image contour detection, which runs over all levels
+at once; ``wall/level`` is the whole fit's time divided by its levels.
 """
 from __future__ import annotations
 
@@ -27,7 +29,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("cases", nargs="+")
     a = ap.parse_args(argv)
-    secs, evals = [], []
+    secs, evals, walls, nlev = [], [], 0.0, 0
     for c in a.cases:
         case = read_case(c)
         acq = build_cameras(case)
@@ -40,12 +42,15 @@ def main(argv=None):
         e = [r.evaluations for r in ok]
         secs += s
         evals += e
+        walls += wall
+        nlev += len(res.levels)
         print(f"{c}: {len(ok)} levels, {int(np.median(faces))} triangles (median), fit {wall:.1f} s; "
               f"per level median {np.median(s):.2f} s, max {np.max(s):.2f} s, "
-              f"median {int(np.median(e))} evaluations")
+              f"median {int(np.median(e))} evaluations; wall/level {wall / len(res.levels):.2f} s")
     print(f"\nall: {len(secs)} levels; median {np.median(secs):.3f} s per vertebra "
           f"(max {np.max(secs):.3f} s), median {int(np.median(evals))} evaluations, "
-          f"{np.median(np.array(secs) / np.array(evals)) * 1e3:.2f} ms per evaluation")
+          f"{np.median(np.array(secs) / np.array(evals)) * 1e3:.2f} ms per evaluation; "
+          f"wall {walls:.1f} s = {walls / nlev:.3f} s per level")
     return 0
 
 

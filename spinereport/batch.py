@@ -536,6 +536,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--mail-config", metavar="FILE",
                         help="TOML file with [smtp] host, port, user, password, starttls, from")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--no-image-contours", action="store_true",
+                        help="fit to the picked points only, as the paper does (no refinement with the radiographs' edges)")
 
 
 def run(args) -> int:
@@ -566,8 +568,13 @@ def run(args) -> int:
                 return 2
             executor = client.get_executor()
         try:
+            options = None
+            if args.no_image_contours:
+                from .pipeline import RunOptions
+
+                options = RunOptions(image_contours=False)
             summary = run_batch(args.root, args.out, jobs=args.jobs, force=args.force,
-                                executor=executor, progress=not args.no_progress)
+                                executor=executor, progress=not args.no_progress, options=options)
         except ValueError as exc:
             print(f"spinereport batch: {exc}", file=sys.stderr)
             return 2

@@ -32,7 +32,8 @@ def _run(args) -> int:
             print(msg, file=sys.stderr)
 
     try:
-        status = run_to_dir(args.case, args.out, options=RunOptions(report=not args.no_report), log=log)
+        status = run_to_dir(args.case, args.out, log=log, options=RunOptions(
+            report=not args.no_report, image_contours=not args.no_image_contours))
     except CaseError as exc:
         print(f"spinereport: {args.case}: {exc}", file=sys.stderr)
         return 2
@@ -78,6 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("case", help="case directory (holding case.toml)")
     r.add_argument("--out", required=True, help="output directory")
     r.add_argument("--no-report", action="store_true", help="write results.json only")
+    r.add_argument("--no-image-contours", action="store_true",
+                   help="fit to the picked points only, as the paper does (no refinement with the radiographs' edges)")
     r.add_argument("-v", "--verbose", action="store_true", help="log each level to stderr")
     r.set_defaults(func=_run)
 

@@ -89,8 +89,10 @@ class EdgeOptions:
     raster_up: float = 2.0
     #: Most image contour points used per level and view (evenly thinned).
     max_points: int = 150
-    #: Most outline samples matched per level and view (evenly thinned first).
-    max_samples: int = 400
+    #: Most outline samples matched per level and view (evenly thinned first), and for
+    #: the levels ``detect_view`` is asked to sample densely (the reference vertebrae).
+    max_samples: int = 250
+    max_samples_dense: int = 500
 
 
 @dataclass(frozen=True)
@@ -268,13 +270,14 @@ def profile_shifts(image: np.ndarray, P, N, mm_per_px, own: Raster, others=(), *
 
 
 def detect_view(image: np.ndarray, camera, models: dict, poses: dict, spacing_mm, *,
-                levels=None, order=None, options: EdgeOptions = EdgeOptions()) -> dict:
+                levels=None, order=None, dense=(), options: EdgeOptions = EdgeOptions()) -> dict:
     """Matched samples (:class:`ViewEdges`) of ``levels`` (default every posed level) in
     one view.
 
     ``models`` level -> :class:`~spinereport.models.VertebraModel`, ``poses`` level -> 4×4
     local → world (the fitted ones), ``order`` level -> position along the spine (for the
     neighbours whose shadows join the model profile; default: the order of ``poses``).
+    Levels in ``dense`` keep up to ``options.max_samples_dense`` samples.
     """
     img = np.ascontiguousarray(image, dtype=np.float64)
     order = order or {lv: i for i, lv in enumerate(poses)}
@@ -295,8 +298,9 @@ def detect_view(image: np.ndarray, camera, models: dict, poses: dict, spacing_mm
         own = rasters[lv]
         seg = outer_segments(uv[lv], m.faces, *m.edges, up=4)
         P, N, mmpp = outline_samples(seg, own, spacing_mm, options.step_mm)
-        if len(P) > options.max_samples:
-            keep = np.round(np.linspace(0, len(P) - 1, options.max_samples)).astype(np.int64)
+        cap = options.max_samples_dense if lv in dense else options.max_samples
+        if len(P) > cap:
+            keep = np.round(np.linspace(0, len(P) - 1, cap)).astype(np.int64)
             P, N, mmpp = P[keep], N[keep], mmpp[keep]
         if len(P) == 0:
             out[lv] = ViewEdges.empty()

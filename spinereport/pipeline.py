@@ -59,7 +59,10 @@ class RunOptions:
     image_contours: bool = True
     image_rounds: int = 2
     #: Rounds for the reference vertebrae, refitted with their own (thorough) options.
-    image_reference_rounds: int = 3
+    image_reference_rounds: int = 2
+    #: The first round's search range and outlier limit (the later ones take ``edges``').
+    image_first_shift_mm: float = 2.0
+    image_first_trim_mm: float = 1.5
     #: Most image contour points per view for a reference vertebra (the others take
     #: ``edges.max_points``).
     image_reference_points: int = 400
@@ -76,8 +79,8 @@ class RunOptions:
     #: much above their own optimum's: max(mm, fraction of it). Otherwise the image and
     #: the operator disagree, and the operator wins.
     image_max_rise_mm: float = 0.3
-    #: Ordinary levels' fits to their picked points stop after Gauss–Newton when image
-    #: contours follow (those not refined are finished afterwards).
+    #: Fits to the picked points stop after Gauss–Newton when image contours follow
+    #: (those not refined are finished afterwards).
     image_quick_start: bool = True
     image_max_rise_fraction: float = 0.6
     report: bool = True
@@ -144,14 +147,14 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
     def options_for(level):
         return options.reference_fit if level in case.references.values() else options.fit
 
-    # With image contours to follow, an ordinary level's fit to its picked points stops
-    # after Gauss–Newton: it only has to be beside its optimum. Levels that are then not
-    # refined are polished to it (_polish_unrefined).
+    # With image contours to follow, the fit to the picked points stops after Gauss–Newton
+    # (the references' after their thorough coarse search): it only has to be beside its
+    # optimum. Levels that are then not refined are polished to it (_polish_unrefined).
     quick = options.image_contours and options.image_quick_start
 
     def search_options(level):
         o = options_for(level)
-        return replace(o, fine_nm=False) if quick and level not in case.references.values() else o
+        return replace(o, fine_nm=False) if quick else o
 
     results = {}
     for lv in case.levels:
@@ -227,6 +230,9 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
     alone. A level whose picked points end well above their own optimum keeps that
     optimum (see :class:`RunOptions`)."""
     eo = options.edges
+    # The first round searches further: an axial rotation a few degrees off (the least
+    # observable turn) moves parts of the outline by more than the later rounds' range.
+    first = replace(eo, max_shift_mm=options.image_first_shift_mm, trim_mm=options.image_first_trim_mm)
     ok = {lv: r for lv, r in results.items() if r.status == "ok"}
     if not ok:
         return
@@ -243,8 +249,13 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
         todo = [lv for lv in poses if rounds(lv) > rnd]
         points = {lv: {} for lv in todo}
         for v in VIEWS:
+            t_det = time.perf_counter()
+            eo = first if rnd == 0 else options.edges
             det = detect_view(case.images[v], acq.cameras[v], case.models, poses, case.spacing_mm,
-                              levels=list(poses) if rnd == 0 else todo, order=order, options=eo)
+                              levels=list(poses) if rnd == 0 else todo, order=order, options=eo, dense=refs)
+            share = (time.perf_counter() - t_det) / len(det)      # each level's part of the time
+            for lv in det:
+                extra[lv][1] += share
             if rnd == 0:
                 shifts = np.concatenate([e.delta for e in det.values()])
                 if len(shifts) < options.image_min_points:

@@ -254,6 +254,15 @@ def _euler(pose) -> list[float]:
     return list(Rotation.from_matrix(np.asarray(pose)[:3, :3]).as_euler("XYZ", degrees=True))
 
 
+def _image_note(r) -> str:
+    """What the image contour stage did for a level, in a few words."""
+    if r.image_refined:
+        n = r.image_points
+        return (f"refined with {n.get('frontal', 0)} + {n.get('lateral', 0)} image contour points "
+                f"(picked points' D_mean {r.d_mean_picked_fit_mm:.3f} mm at their own optimum)")
+    return r.image_note
+
+
 def _context(case, acquisition, result, figs: FigureSet) -> dict:
     """Everything the template shows, as plain values."""
     g = result.geometry or {}
@@ -267,7 +276,8 @@ def _context(case, acquisition, result, figs: FigureSet) -> dict:
             "d_mean": r.d_mean_mm, "d_views": list(r.d_mean_views_mm),
             "evaluations": r.evaluations, "seconds": r.seconds,
             "doubtful": bool(r.doubtful),
-            "note": r.reason if not ok else (r.doubt_reason if r.doubtful else ""),
+            "note": r.reason if not ok else "; ".join(x for x in (r.doubt_reason if r.doubtful else "",
+                                                                _image_note(r)) if x),
         })
     regions = []
     for region in REGIONS:

@@ -102,3 +102,17 @@ def test_noise_radiographs_keep_the_picked_point_fit(tmp_path):
         assert ic["refined"] is False and "not used" in ic["note"] and "frontal radiograph" in ic["note"]
         P = np.array(levels[lv]["pose"])
         assert _angle_deg(P, T) < 0.3 and np.linalg.norm(P[:3, 3] - T[:3, 3]) < 0.3
+
+
+def test_command_line_can_leave_the_radiographs_out(tmp_path):
+    from spinereport.cli import main
+
+    root, truth, _ = write_case(tmp_path / "c", modality="eos", levels=("L4", "L5"), seed=2,
+                                contour_noise_px=1.0, radiographs="projections")
+    assert main(["run", str(root), "--out", str(tmp_path / "with"), "--no-report"]) == 0
+    assert main(["run", str(root), "--out", str(tmp_path / "without"), "--no-report", "--no-image-contours"]) == 0
+    a = json.loads((tmp_path / "with" / "results.json").read_text())
+    b = json.loads((tmp_path / "without" / "results.json").read_text())
+    assert all(a["levels"][lv]["image_contours"]["refined"] for lv in truth)
+    assert all("image_contours" not in b["levels"][lv] for lv in truth)
+    assert a["options"]["image_contours"] is True and b["options"]["image_contours"] is False
