@@ -251,17 +251,26 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
         for v in VIEWS:
             t_det = time.perf_counter()
             eo = first if rnd == 0 else options.edges
-            det = detect_view(case.images[v], acq.cameras[v], case.models, poses, case.spacing_mm,
-                              levels=list(poses) if rnd == 0 else todo, order=order, options=eo, dense=refs)
+            try:
+                det = detect_view(case.images[v], acq.cameras[v], case.models, poses, case.spacing_mm,
+                                  levels=list(poses) if rnd == 0 else todo, order=order, options=eo, dense=refs)
+            except Exception as exc:  # the picked-point fits stand
+                reraise_if_stopping(exc)
+                note = f"image contours not used: edge detection failed in the {v} view: {type(exc).__name__}: {exc}"
+                for r in ok.values():
+                    r.image_note = note
+                say(note)
+                return
             share = (time.perf_counter() - t_det) / len(det)      # each level's part of the time
             for lv in det:
                 extra[lv][1] += share
             if rnd == 0:
                 shifts = np.concatenate([e.delta for e in det.values()])
                 if len(shifts) < options.image_min_points:
+                    note = f"image contours not used: the {v} radiograph shows too few edges along the fitted outlines"
                     for r in ok.values():
-                        r.image_note = f"the {v} radiograph shows too few edges along the fitted outlines"
-                    say(f"image contours: not used: too few edges in the {v} radiograph")
+                        r.image_note = note
+                    say(note)
                     return
                 offsets[v] = float(np.median(shifts))
                 spread = spread_mm(shifts, offsets[v])

@@ -116,3 +116,26 @@ def test_command_line_can_leave_the_radiographs_out(tmp_path):
     assert all(a["levels"][lv]["image_contours"]["refined"] for lv in truth)
     assert all("image_contours" not in b["levels"][lv] for lv in truth)
     assert a["options"]["image_contours"] is True and b["options"]["image_contours"] is False
+
+
+def test_a_failing_edge_stage_leaves_the_picked_point_fits(tmp_path, monkeypatch):
+    import spinereport.pipeline as pipeline
+
+    root, truth, _ = write_case(tmp_path / "c", modality="eos", levels=("L4", "L5"), seed=2,
+                                contour_noise_px=0.5, radiographs="projections")
+    calls = []
+
+    def broken(*args, **kwargs):
+        calls.append(1)
+        raise MemoryError("no room for the thickness images")
+
+    plain = run_case(root, options=RunOptions(image_contours=False)).result
+    monkeypatch.setattr(pipeline, "detect_view", broken)
+    res = run_case(root).result
+    assert calls
+    for lv in truth:
+        r = res.levels[lv]
+        assert r.status == "ok" and not r.image_refined
+        assert "edge detection failed" in r.image_note and "MemoryError" in r.image_note
+        # the quick picked-point fit was finished: as good as the paper's method alone
+        assert r.d_mean_mm <= plain.levels[lv].d_mean_mm + 0.005
