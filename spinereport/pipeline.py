@@ -1,4 +1,4 @@
-"""The case runner: read → cameras → fit every level → relative poses → results (→ report).
+"""The case runner: read → cameras → fit every level → image contours → relative poses → results (→ report).
 
 :func:`fit_case` is the numerical pipeline on a read case (no I/O); :func:`run_case`
 reads a case directory and fits it; :func:`run_to_dir` also writes ``results.json`` and
