@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Seconds and D_mean evaluations per vertebra.
 
-usage: python benchmarks/fit_speed.py CASE [CASE ...]
+usage: python benchmarks/fit_speed.py [--no-image-contours] CASE [CASE ...]
 
 Fits every level of each case on one core (as ``spinereport run`` does) and prints the
 median and maximum seconds and evaluations per level, with the model sizes. A level's
@@ -22,19 +22,21 @@ import numpy as np  # noqa: E402
 
 from spinereport.calibration import build_cameras  # noqa: E402
 from spinereport.case import read_case  # noqa: E402
-from spinereport.pipeline import fit_case  # noqa: E402
+from spinereport.pipeline import RunOptions, fit_case  # noqa: E402
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("cases", nargs="+")
+    ap.add_argument("--no-image-contours", action="store_true", help="the paper's method alone")
     a = ap.parse_args(argv)
+    options = RunOptions(image_contours=not a.no_image_contours, report=False)
     secs, evals, walls, nlev = [], [], 0.0, 0
     for c in a.cases:
         case = read_case(c)
         acq = build_cameras(case)
         t0 = time.perf_counter()
-        res = fit_case(case, acq)
+        res = fit_case(case, acq, options=options)
         wall = time.perf_counter() - t0
         ok = [r for r in res.levels.values() if r.status == "ok"]
         faces = [len(case.models[r.level].faces) for r in ok]

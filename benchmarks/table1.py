@@ -12,6 +12,7 @@ followed by the paper's value in brackets.
 
 usage: benchmarks/table1.py [--seeds 3] [--first-seed 1000] [--levels C3-L5]
                             [--work out/table1] [--pixel-mm MM] [--json OUT.json]
+                            [--no-image-contours]
 """
 from __future__ import annotations
 
@@ -72,9 +73,9 @@ def region_levels(result, region: str) -> list:
     return [lv for lv in LV[region] if lv != DEFAULT_REFERENCES[region] and lv in result.errors]
 
 
-def run_benchmark(work: Path, *, seeds, levels: str, pixel_mm=None, log=print) -> dict:
+def run_benchmark(work: Path, *, seeds, levels: str, pixel_mm=None, log=print, image_contours=True) -> dict:
     """Simulate and fit every case; return pooled stats region -> modality -> stats."""
-    from spinereport.pipeline import run_case
+    from spinereport.pipeline import RunOptions, run_case
 
     pooled = {r: {m: [] for m in LABEL} for r in REGIONS}
     timing = []
@@ -87,7 +88,7 @@ def run_benchmark(work: Path, *, seeds, levels: str, pixel_mm=None, log=print) -
                               pixel_mm=pixel_mm, overwrite=True)
                 log(f"simulated {case_dir.name} in {time.perf_counter() - t:.0f} s")
             t = time.perf_counter()
-            out = run_case(case_dir)
+            out = run_case(case_dir, options=RunOptions(image_contours=image_contours, report=False))
             result = getattr(out, "result", out)
             dt = time.perf_counter() - t
             timing.append((case_dir.name, dt))
@@ -134,13 +135,15 @@ def main(argv=None) -> int:
                     help="where the simulated cases are kept (reused when present)")
     ap.add_argument("--pixel-mm", type=float, default=None, help="detector pixel (default the paper's)")
     ap.add_argument("--json", type=Path, default=None, help="also write the pooled statistics here")
+    ap.add_argument("--no-image-contours", action="store_true", help="the paper's method alone")
     a = ap.parse_args(argv)
     if a.seeds < 1:
         ap.error("--seeds must be at least 1")
     a.work.mkdir(parents=True, exist_ok=True)
     seeds = list(range(a.first_seed, a.first_seed + a.seeds))
     stats = run_benchmark(a.work, seeds=seeds, levels=a.levels, pixel_mm=a.pixel_mm,
-                          log=lambda m: print(m, file=sys.stderr, flush=True))
+                          log=lambda m: print(m, file=sys.stderr, flush=True),
+                          image_contours=not a.no_image_contours)
     print(format_table(stats))
     if a.json:
         a.json.write_text(json.dumps(

@@ -11,7 +11,7 @@ against the model's own projection:
    pose (:func:`spinereport.silhouette.outer_segments`), every ``step_mm``, with their
    outward unit normals ``N`` (towards the side the model's shadow does not cover).
 2. **Model profiles.** The model's *thickness image*: per detector position, the length
-   of the ray inside the mesh (:func:`spinereport._kernels.thickness`, at twice the
+   of the ray inside the mesh (:func:`spinereport._kernels.thickness`, at 1.5 times the
    detector resolution, the vertices projected by the case's own camera model), summed
    with the neighbouring levels' at their fitted poses, since their shadows overlap.
 3. **Matching.** Along each normal, the image profile ``I(s)`` (averaged over three
@@ -86,7 +86,7 @@ class EdgeOptions:
     #: Levels either side whose shadows are added to the model's profile.
     neighbours: int = 2
     #: Thickness raster resolution, per detector pixel.
-    raster_up: float = 2.0
+    raster_up: float = 1.5
     #: Most image contour points used per level and view (evenly thinned).
     max_points: int = 150
     #: Most outline samples matched per level and view (evenly thinned first), and for

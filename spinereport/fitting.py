@@ -103,6 +103,8 @@ class FitOptions:
     #: Polish the fine stage's Gauss–Newton optimum with Nelder–Mead (else Gauss–Newton's
     #: optimum is the result).
     fine_nm: bool = True
+    #: The fine stage's Gauss–Newton stops when a step gains less than this (mm).
+    gn_tol_mm: float = 1e-5
 
 
 @dataclass(frozen=True)
@@ -526,7 +528,7 @@ def _fine_stage(model, views, pose, opts: FitOptions, budget: int):
     basis = None
     if opts.fine_irls:
         f_cost.holes = opts.gn_holes
-        pose, f, H = _irls(f_cost, pose)
+        pose, f, H = _irls(f_cost, pose, tol=opts.gn_tol_mm)
         f_cost.holes = True
         stages["fine_gn"] = f_cost.evaluations
         if opts.whiten_mm and H is not None:

@@ -68,10 +68,10 @@ class RunOptions:
     image_reference_points: int = 400
     #: Options of the other levels' refits with image contours: Gauss–Newton from their
     #: fit, whose optimum the hundreds of image points make smooth enough.
-    image_fit: FitOptions = field(default_factory=lambda: FitOptions(fine_nm=False))
+    image_fit: FitOptions = field(default_factory=lambda: FitOptions(fine_nm=False, gn_tol_mm=1e-4))
     #: Options of the reference vertebrae's refits (None: ``reference_fit``); with some
     #: 400 image points per view Gauss–Newton does as well as the thorough search.
-    image_reference_fit: FitOptions | None = field(default_factory=lambda: FitOptions(fine_nm=False))
+    image_reference_fit: FitOptions | None = field(default_factory=lambda: FitOptions(fine_nm=False, gn_tol_mm=1e-4))
     edges: EdgeOptions = field(default_factory=EdgeOptions)
     #: A level needs this many image contour points in each view to be refined.
     image_min_points: int = 20
