@@ -76,8 +76,10 @@ class EdgeOptions:
     trim_mm: float = 0.8
     #: A view's edges are used only if the robust SD (1.4826 × median absolute
     #: deviation) of all its shifts about the offset is at most ``max_spread_mm`` and
-    #: their median R² at least ``min_median_r2``; a level's in it only if its own shifts'
-    #: robust SD is at most ``max_level_spread_mm``. Measured about the fits to the picked
+    #: their median R² at least ``min_median_r2``; a level's in it are not used when its own
+    #: shifts' robust SD exceeds ``max_level_spread_mm`` *and* their median R² is below
+    #: ``min_median_r2`` (a real outline crossed by other bones or markers spreads its
+    #: shifts but still fits well). Measured about the fits to the picked
     #: points: radiographs of the vertebrae give 0.3-0.5 mm and R² 0.9-0.95; shifts found
     #: in noise spread 0.75-0.9 mm with R² about 0.78.
     max_spread_mm: float = 0.6

@@ -284,17 +284,20 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
                     say(note)
                     return
             for lv in todo:
-                spreads.setdefault(lv, {})[v] = det[lv].delta
+                spreads.setdefault(lv, {})[v] = det[lv]
                 cap = options.image_reference_points if lv in refs else eo.max_points
                 points[lv][v] = contour_points(det[lv], offsets[v], trim_mm=eo.trim_mm, max_points=cap)
         for lv in todo:
             n = {v: len(points[lv][v]) for v in VIEWS}
             counts[lv] = n
-            wide = {v: spread_mm(spreads[lv][v], offsets[v]) for v in VIEWS}
-            if max(wide.values()) > eo.max_level_spread_mm:
-                v = max(wide, key=wide.get)
+            wide = {v: spread_mm(spreads[lv][v].delta, offsets[v]) for v in VIEWS}
+            fit_r2 = {v: float(np.median(spreads[lv][v].r2)) if len(spreads[lv][v].r2) else 0.0 for v in VIEWS}
+            bad = [v for v in VIEWS if wide[v] > eo.max_level_spread_mm and fit_r2[v] < eo.min_median_r2]
+            if bad:
+                v = bad[0]
                 notes[lv] = (f"image contours not used: the {v} radiograph's edges do not follow this level's "
-                             f"outline (their shifts spread {wide[v]:.2f} mm, limit {eo.max_level_spread_mm:.2f})")
+                             f"outline (their shifts spread {wide[v]:.2f} mm, limit {eo.max_level_spread_mm:.2f}; "
+                             f"median R² {fit_r2[v]:.2f}, least {eo.min_median_r2:.2f})")
                 continue
             if min(n.values()) < options.image_min_points:
                 notes[lv] = (f"too few image contour points ({n['frontal']} frontal, {n['lateral']} lateral; "
