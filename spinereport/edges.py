@@ -14,7 +14,7 @@ against the model's own projection:
    of the ray inside the mesh (:func:`spinereport._kernels.thickness`, at 1.5 times the
    detector resolution, the vertices projected by the case's own camera model), summed
    with the neighbouring levels' at their fitted poses, since their shadows overlap.
-3. **Matching.** Along each normal, the image profile ``I(s)`` (averaged over three
+3. **Matching.** Along each normal, the image profile ``I(s)`` (averaged over five
    parallel lines 0.25 mm apart, smoothed by a Gaussian of ``sigma_mm``) is regressed on
    ``a + c s + b M(s - δ)`` where ``M`` is the model profile with this level's part
    shifted by ``δ`` (smoothed by ``sigma_mm`` and a detector blur of ``blur_mm``); the
@@ -40,7 +40,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 from scipy import ndimage
 
@@ -48,7 +47,7 @@ from . import _kernels as K
 from .geometry import posed_rational
 from .silhouette import outer_segments
 
-__all__ = ["EdgeOptions", "Shadow", "Raster", "ViewEdges", "shadow", "outline_samples", "thickness_raster",
+__all__ = ["EdgeOptions", "Raster", "ViewEdges", "outline_samples", "thickness_raster",
            "profile_shifts", "detect_view", "spread_mm", "contour_points"]
 
 
@@ -98,22 +97,6 @@ class EdgeOptions:
 
 
 @dataclass(frozen=True)
-class Shadow:
-    """The pixels a projected model covers: ``mask[row - lo[1], column - lo[0]]``."""
-
-    lo: np.ndarray
-    mask: np.ndarray
-
-    def covers(self, p: np.ndarray) -> np.ndarray:
-        c = np.round(np.asarray(p, dtype=np.float64) - self.lo).astype(np.int64)
-        h, w = self.mask.shape
-        ok = (c[:, 0] >= 0) & (c[:, 1] >= 0) & (c[:, 0] < w) & (c[:, 1] < h)
-        out = np.zeros(len(c), bool)
-        out[ok] = self.mask[c[ok, 1], c[ok, 0]] > 0
-        return out
-
-
-@dataclass(frozen=True)
 class Raster:
     """A thickness image: raster coordinate = ``(pixel - lo) * up``, pixel centres at
     ``+ 0.5``; values in mm (along the ray, up to the camera's depth scale)."""
@@ -158,24 +141,11 @@ class ViewEdges:
         return ViewEdges(z, z, np.zeros(0), np.zeros(0), np.zeros(0))
 
 
-def shadow(uv: np.ndarray, faces: np.ndarray, shape, pad: int = 8) -> Shadow:
-    """The detector pixels covered by the projected triangles (``uv`` px), within the
-    image ``shape (rows, columns)``."""
-    lo = np.floor(uv.min(0)).astype(np.int64) - pad
-    hi = np.ceil(uv.max(0)).astype(np.int64) + pad
-    lo = np.maximum(lo, 0)
-    hi = np.maximum(np.minimum(hi, [shape[1] - 1, shape[0] - 1]), lo)
-    m = np.zeros((hi[1] - lo[1] + 1, hi[0] - lo[0] + 1), np.uint8)
-    tri = np.round((uv[faces] - lo) * 16).astype(np.int32)
-    cv2.fillPoly(m, list(tri), 1, lineType=cv2.LINE_8, shift=4)
-    return Shadow(lo, m)
-
-
 def outline_samples(segments: np.ndarray, own, spacing_mm, step_mm: float = 0.5):
     """Points every ``step_mm`` along outline ``segments (s, 2, 2)`` px, with outward unit
     normals: ``(P (k, 2), N (k, 2), mm_per_px (k,))``. Samples where both sides or neither
-    side 1.5 px away is covered by ``own`` (a :class:`Shadow` or :class:`Raster`: thin
-    parts, corners) are left out."""
+    side 1.5 px away is covered by ``own`` (the model's :class:`Raster`: thin parts,
+    corners) are left out."""
     s_row, s_col = spacing_mm
     seg = np.asarray(segments, dtype=np.float64).reshape(-1, 2, 2)
     if len(seg) == 0:

@@ -238,7 +238,7 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
         return
     poses = {lv: r.pose for lv, r in ok.items()}
     order = {lv: level_index(lv) for lv in poses}
-    offsets, counts, notes, spreads = {}, {lv: {} for lv in ok}, {}, {}
+    offsets, counts, notes, found = {}, {lv: {} for lv in ok}, {}, {}
     extra = {lv: [0, 0.0] for lv in ok}
     refs = set(case.references.values())
 
@@ -250,10 +250,11 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
         points = {lv: {} for lv in todo}
         for v in VIEWS:
             t_det = time.perf_counter()
-            eo = first if rnd == 0 else options.edges
+            eo_round = first if rnd == 0 else eo
             try:
                 det = detect_view(case.images[v], acq.cameras[v], case.models, poses, case.spacing_mm,
-                                  levels=list(poses) if rnd == 0 else todo, order=order, options=eo, dense=refs)
+                                  levels=list(poses) if rnd == 0 else todo, order=order, options=eo_round,
+                                  dense=refs)
             except Exception as exc:  # the picked-point fits stand
                 reraise_if_stopping(exc)
                 note = f"image contours not used: edge detection failed in the {v} view: {type(exc).__name__}: {exc}"
@@ -284,14 +285,14 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
                     say(note)
                     return
             for lv in todo:
-                spreads.setdefault(lv, {})[v] = det[lv]
+                found.setdefault(lv, {})[v] = det[lv]
                 cap = options.image_reference_points if lv in refs else eo.max_points
-                points[lv][v] = contour_points(det[lv], offsets[v], trim_mm=eo.trim_mm, max_points=cap)
+                points[lv][v] = contour_points(det[lv], offsets[v], trim_mm=eo_round.trim_mm, max_points=cap)
         for lv in todo:
             n = {v: len(points[lv][v]) for v in VIEWS}
             counts[lv] = n
-            wide = {v: spread_mm(spreads[lv][v].delta, offsets[v]) for v in VIEWS}
-            fit_r2 = {v: float(np.median(spreads[lv][v].r2)) if len(spreads[lv][v].r2) else 0.0 for v in VIEWS}
+            wide = {v: spread_mm(found[lv][v].delta, offsets[v]) for v in VIEWS}
+            fit_r2 = {v: float(np.median(found[lv][v].r2)) if len(found[lv][v].r2) else 0.0 for v in VIEWS}
             bad = [v for v in VIEWS if wide[v] > eo.max_level_spread_mm and fit_r2[v] < eo.min_median_r2]
             if bad:
                 v = bad[0]
