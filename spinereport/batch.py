@@ -443,7 +443,9 @@ def run_batch(root, out, *, jobs: int | None = None, force: bool = False, execut
             rows[key] = _blank_row(name, cdir, status="failed", ran=True, exit_code=1, message=problem)
             continue
         seen[name] = str(cdir)
-        digest = input_hash(cdir, version=version)
+        # the options are part of what a result depends on: a run with others is a change
+        digest = input_hash(cdir, version=version if options is None else
+                            f"{version} options {hashlib.sha256(repr(options).encode()).hexdigest()[:16]}")
         if not force and _unchanged(out, name, digest, version):
             rows[key] = _row(out, name, cdir, ran=False)
             continue

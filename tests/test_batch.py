@@ -81,6 +81,15 @@ def test_batch_statuses_outputs_and_skipping(tmp_path):
     r4 = _rows(batch.run_batch(root, out, jobs=2, runner=fake_run_to_dir, force=True, progress=False))
     assert r4["a"]["ran"] and r4["group/b"]["ran"]
     assert batch.run_batch(root, out, runner=fake_run_to_dir, progress=False, version="9.9").changed
+    # other options are a change too (e.g. --no-image-contours), and so is going back to the defaults
+    paper = {"report": False, "image_contours": False}      # the fake runner's options are a dict
+    batch.run_batch(root, out, runner=fake_run_to_dir, progress=False)
+    assert not _rows(batch.run_batch(root, out, runner=fake_run_to_dir, progress=False))["a"]["ran"]
+    r5 = _rows(batch.run_batch(root, out, runner=fake_run_to_dir, progress=False, options=paper))
+    r6 = _rows(batch.run_batch(root, out, runner=fake_run_to_dir, progress=False, options=paper))
+    r7 = _rows(batch.run_batch(root, out, runner=fake_run_to_dir, progress=False))
+    assert r5["a"]["ran"] and not r6["a"]["ran"] and r7["a"]["ran"]
+    assert r5["a"]["status"] == r6["a"]["status"] == "ok"
 
 
 def test_a_dying_worker_spares_the_others(tmp_path):
