@@ -11,7 +11,7 @@ from numba import njit
 
 __all__ = ["project_rational", "silhouette_segments", "bounds", "draw_segments", "outer_pieces", "outer_distances", "projected_distances",
            "nearest_jacobian", "active_subset",
-           "min_distances", "thickness"]
+           "min_distances", "thickness", "line_profiles", "raster_sample", "profile_match"]
 
 
 @njit(cache=True, nogil=True)
@@ -710,3 +710,159 @@ def thickness(uv, depth, faces, H, W):
                 if w0 >= 0 and w1 >= 0 and w2 >= 0:
                     img[y, x] += sign * (w0 * depth[i0] + w1 * depth[i1] + w2 * depth[i2])
     return img
+
+
+@njit(cache=True, nogil=True)
+def _bilinear_clamped(img, x, y):
+    """Bilinear value of ``img`` at column ``x``, row ``y`` (pixel centres at integers),
+    positions beyond the edge clamped to it (scipy's ``mode="nearest"``)."""
+    H, W = img.shape
+    x = min(max(x, 0.0), W - 1.0)
+    y = min(max(y, 0.0), H - 1.0)
+    x0 = int(np.floor(x))
+    y0 = int(np.floor(y))
+    x1 = min(x0 + 1, W - 1)
+    y1 = min(y0 + 1, H - 1)
+    fx = x - x0
+    fy = y - y0
+    return ((1.0 - fy) * ((1.0 - fx) * img[y0, x0] + fx * img[y0, x1])
+            + fy * ((1.0 - fx) * img[y1, x0] + fx * img[y1, x1]))
+
+
+@njit(cache=True, nogil=True)
+def line_profiles(img, P, N, scale, s, tangential):
+    """Image profiles across an outline: ``I[i, j]`` is the mean, over the tangential
+    offsets ``t``, of ``img`` (bilinear, edges clamped) at ``P[i] + scale[i] (s[j] N[i] +
+    t T[i])``, ``T`` the normal turned by +90°. ``P``, ``N`` ``(k, 2)`` pixels
+    ``[column, row]``, ``scale`` ``(k,)`` pixels per mm along ``N``, ``s`` and
+    ``tangential`` mm."""
+    k = P.shape[0]
+    ns = s.shape[0]
+    nt = tangential.shape[0]
+    out = np.zeros((k, ns))
+    for i in range(k):
+        nx, ny = N[i, 0], N[i, 1]
+        for j in range(ns):
+            acc = 0.0
+            for m in range(nt):
+                x = P[i, 0] + (s[j] * nx - tangential[m] * ny) * scale[i]
+                y = P[i, 1] + (s[j] * ny + tangential[m] * nx) * scale[i]
+                acc += _bilinear_clamped(img, x, y)
+            out[i, j] = acc / nt
+    return out
+
+
+@njit(cache=True, nogil=True)
+def raster_sample(img, lo0, lo1, up, X, out):
+    """Add to ``out`` the bilinear values of a raster (pixel ``p`` at raster ``(p - lo) *
+    up``, pixel centres at ``+ 0.5``) at the pixels ``X (k, n, 2)``; 0 beyond it."""
+    H, W = img.shape
+    for i in range(X.shape[0]):
+        for j in range(X.shape[1]):
+            x = (X[i, j, 0] - lo0) * up - 0.5
+            y = (X[i, j, 1] - lo1) * up - 0.5
+            x0 = int(np.floor(x))
+            y0 = int(np.floor(y))
+            fx = x - x0
+            fy = y - y0
+            v = 0.0
+            for dy in range(2):
+                yy = y0 + dy
+                if yy < 0 or yy >= H:
+                    continue
+                wy = fy if dy == 1 else 1.0 - fy
+                for dx in range(2):
+                    xx = x0 + dx
+                    if xx < 0 or xx >= W:
+                        continue
+                    v += wy * (fx if dx == 1 else 1.0 - fx) * img[yy, xx]
+            out[i, j] += v
+
+
+@njit(cache=True, nogil=True)
+def _gauss_rows(X, sigma):
+    """Each row of ``X`` smoothed by a Gaussian of ``sigma`` samples (scipy's
+    ``gaussian_filter1d``: truncated at 4 SD, edges reflected)."""
+    r = int(4.0 * sigma + 0.5)
+    w = np.empty(2 * r + 1)
+    for m in range(-r, r + 1):
+        w[m + r] = np.exp(-0.5 * m * m / (sigma * sigma))
+    w /= w.sum()
+    k, n = X.shape
+    out = np.zeros((k, n))
+    pad = np.empty(n + 2 * r)
+    for i in range(k):
+        for q in range(-r, n + r):
+            j = q
+            while j < 0 or j >= n:
+                j = -j - 1 if j < 0 else 2 * n - j - 1
+            pad[q + r] = X[i, j]
+        for j in range(n):
+            acc = 0.0
+            for m in range(2 * r + 1):
+                acc += w[m] * pad[j + m]
+            out[i, j] = acc
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _detrend(x, sc):
+    """``x`` minus its mean and its component along ``sc`` (unit, zero-mean)."""
+    x = x - x.mean()
+    return x - (x @ sc) * sc
+
+
+@njit(cache=True, nogil=True)
+def profile_match(I, M, MO, nwin, nsh, sigma_i, sigma_m):
+    """Best shift of the model profile against the image's, per row (step 3 of
+    :mod:`spinereport.edges`). ``I``, ``M`` (this level), ``MO`` (its neighbours) ``(k,
+    n)`` on a common grid of ``n = 2 (nwin + nsh) + 1`` steps centred on the outline;
+    ``sigma_i``, ``sigma_m`` their Gaussian smoothing, steps. For each shift ``j`` in
+    ``-nsh..nsh`` the window of ``2 nwin + 1`` steps about the centre of ``I`` is regressed
+    on ``a + c s + b (M(s - j) + MO(s))``. Returns the shift with the best ``R²`` (``b >
+    0``), refined by a parabola, in steps; that ``R²``; and whether the best is inside
+    the range (not at either end)."""
+    k, n = I.shape
+    Is = _gauss_rows(I, sigma_i)
+    Ms = _gauss_rows(M, sigma_m)
+    MOs = _gauss_rows(MO, sigma_m)
+    c = n // 2
+    nw = 2 * nwin + 1
+    sc = np.empty(nw)
+    for w in range(nw):
+        sc[w] = w - nwin
+    sc /= np.sqrt(sc @ sc)
+    nshift = 2 * nsh + 1
+    delta = np.zeros(k)
+    r2 = np.zeros(k)
+    ok = np.zeros(k, np.bool_)
+    R2 = np.empty(nshift)
+    for i in range(k):
+        Ir = _detrend(Is[i, c - nwin:c + nwin + 1], sc)
+        Inorm = Ir @ Ir + 1e-12
+        for js in range(nshift):
+            # The window's residual after its mean and trend: Ir is orthogonal to both, so
+            # its product with the residual is its product with the window itself.
+            a0 = c - nwin - (js - nsh)
+            b0 = c - nwin
+            s1 = 0.0
+            s2 = 0.0
+            st = 0.0
+            num = 0.0
+            for w in range(nw):
+                m = Ms[i, a0 + w] + MOs[i, b0 + w]
+                s1 += m
+                s2 += m * m
+                st += m * sc[w]
+                num += m * Ir[w]
+            mm = s2 - s1 * s1 / nw - st * st
+            R2[js] = num * num / ((max(mm, 0.0) + 1e-12) * Inorm) if num > 0 else 0.0
+        j = int(np.argmax(R2))
+        jj = min(max(j, 1), nshift - 2)
+        y0, y1, y2 = R2[jj - 1], R2[jj], R2[jj + 1]
+        den = y0 - 2.0 * y1 + y2
+        frac = 0.5 * (y0 - y2) / den if den < -1e-12 else 0.0
+        delta[i] = (jj - nsh) + min(max(frac, -1.0), 1.0)
+        r2[i] = R2[j]
+        ok[i] = 0 < j < nshift - 1
+    return delta, r2, ok

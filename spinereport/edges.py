@@ -187,7 +187,8 @@ def profile_shifts(image: np.ndarray, P, N, mm_per_px, own: Raster, others=(), *
                    options: EdgeOptions = EdgeOptions()):
     """Shift of the image's outline against the model's at each sample (step 3 of the
     module docstring): ``(delta (k,) mm, r2 (k,), ok (k,) bool)``; ``ok`` is False where
-    the best shift is at the end of the searched range."""
+    the best shift is at the end of the searched range. ``image`` float64, pixel centres
+    at integer ``[column, row]``."""
     o = options
     k = len(P)
     if k == 0:
@@ -196,49 +197,18 @@ def profile_shifts(image: np.ndarray, P, N, mm_per_px, own: Raster, others=(), *
     nwin = int(round(o.half_window_mm / ds))
     nsh = int(round(o.max_shift_mm / ds))
     s = np.arange(-(nwin + nsh), nwin + nsh + 1) * ds
-    scale = (1.0 / mm_per_px)[:, None, None]
-    T = np.column_stack([-N[:, 1], N[:, 0]])
-    line = P[:, None, :] + s[None, :, None] * scale * N[:, None, :]
-    I = np.zeros((k, len(s)))
-    for tg in o.tangential_mm:
-        X = line + (tg * scale) * T[:, None, :]
-        I += ndimage.map_coordinates(image, [X[..., 1].ravel(), X[..., 0].ravel()], order=1,
-                                     mode="nearest").reshape(k, len(s))
-    I /= len(o.tangential_mm)
-    M = own.sample(line)
-    MO = np.zeros_like(M)
+    P = np.ascontiguousarray(P, dtype=np.float64)
+    N = np.ascontiguousarray(N, dtype=np.float64)
+    scale = np.ascontiguousarray(1.0 / np.asarray(mm_per_px, dtype=np.float64))
+    I = K.line_profiles(image, P, N, scale, s, np.asarray(o.tangential_mm, dtype=np.float64))
+    line = np.ascontiguousarray(P[:, None, :] + (s[None, :, None] * scale[:, None, None]) * N[:, None, :])
+    M = np.zeros((k, len(s)))
+    MO = np.zeros((k, len(s)))
+    K.raster_sample(own.image, float(own.lo[0]), float(own.lo[1]), own.up, line, M)
     for r in others:
-        MO += r.sample(line)
-    I = ndimage.gaussian_filter1d(I, o.sigma_mm / ds, axis=1)
-    sm = np.hypot(o.sigma_mm, o.blur_mm) / ds
-    M = ndimage.gaussian_filter1d(M, sm, axis=1)
-    MO = ndimage.gaussian_filter1d(MO, sm, axis=1)
-
-    c = len(s) // 2
-    win = slice(c - nwin, c + nwin + 1)
-    sc = s[win] - s[win].mean()
-    sc /= np.sqrt(sc @ sc)
-
-    def residual_part(X):          # remove the mean and the linear trend along s (last axis)
-        X = X - X.mean(axis=-1, keepdims=True)
-        return X - (X @ sc)[..., None] * sc
-
-    Ir = residual_part(I[:, win])
-    Inorm = (Ir * Ir).sum(axis=1) + 1e-12
-    shifts = np.arange(-nsh, nsh + 1)
-    windows = np.lib.stride_tricks.sliding_window_view(M, 2 * nwin + 1, axis=1)
-    Mr = residual_part(windows[:, c - nwin - shifts, :] + MO[:, None, win])   # M(s - δ) + others(s)
-    num = np.einsum("kjw,kw->kj", Mr, Ir)
-    R2 = np.where(num > 0, num * num / ((np.einsum("kjw,kjw->kj", Mr, Mr) + 1e-12) * Inorm[:, None]), 0.0)
-    j = np.argmax(R2, axis=1)
-    r = np.arange(k)
-    jj = np.clip(j, 1, len(shifts) - 2)
-    y0, y1, y2 = R2[r, jj - 1], R2[r, jj], R2[r, jj + 1]
-    den = y0 - 2.0 * y1 + y2
-    frac = np.where(den < -1e-12, 0.5 * (y0 - y2) / np.where(den < -1e-12, den, -1.0), 0.0)
-    delta = (shifts[jj] + np.clip(frac, -1.0, 1.0)) * ds
-    ok = (j > 0) & (j < len(shifts) - 1)
-    return delta, R2[r, j], ok
+        K.raster_sample(r.image, float(r.lo[0]), float(r.lo[1]), r.up, line, MO)
+    steps, r2, ok = K.profile_match(I, M, MO, nwin, nsh, o.sigma_mm / ds, np.hypot(o.sigma_mm, o.blur_mm) / ds)
+    return steps * ds, r2, ok
 
 
 def detect_view(image: np.ndarray, camera, models: dict, poses: dict, spacing_mm, *,

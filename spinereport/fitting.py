@@ -161,10 +161,14 @@ class PoseCost:
 
     ``holes=False`` evaluates without the hole test (see
     :func:`spinereport.silhouette.outline_distances`): for the search stages only.
+
+    ``active_cache``: a dict, owned by the caller, that keeps the active sets built for
+    this model and cameras, so that the next cost on them (a refit from a nearby pose)
+    reuses them instead of building its own. The values are the same either way.
     """
 
     def __init__(self, model: VertebraModel, views, *, up: int, active_deg: float | None = None,
-                 holes: bool = True):
+                 holes: bool = True, active_cache: dict | None = None):
         self.model = model
         self.views = list(views)
         self.up = up
@@ -176,7 +180,8 @@ class PoseCost:
         self._vertices = np.ascontiguousarray(model.vertices, dtype=np.float64)
         self._active = None
         self._active_base = None
-        self._local = None
+        self._cache = {} if active_cache is None else active_cache
+        self._key = (id(model), self.active_deg, tuple((v.name, id(v.camera)) for v in self.views))
         self.base = np.eye(4)
 
     def set_base(self, base: np.ndarray):
@@ -184,23 +189,33 @@ class PoseCost:
         base has turned by more than a quarter of ``active_deg`` (or moved 5 mm) from where
         they were built; each evaluation checks its pose against that, so values stay exact."""
         self.base = np.array(base, dtype=np.float64)
-        if self.active_deg is not None and (
-                self._active_base is None or _angle_deg(self.base, self._active_base) > self.active_deg / 4
-                or np.linalg.norm(self.base[:3, 3] - self._active_base[:3, 3]) > 5.0):
+        if self.active_deg is not None and not self._near_active(self._active_base):
             self._build_active()
 
+    def _near_active(self, built) -> bool:
+        return built is not None and (_angle_deg(self.base, built) <= self.active_deg / 4
+                                      and np.linalg.norm(self.base[:3, 3] - built[:3, 3]) <= 5.0)
+
     def _build_active(self):
+        cached = self._cache.get(self._key)
+        cameras = tuple(v.camera for v in self.views)
+        if (cached is not None and cached[0] is self.model and all(a is b for a, b in zip(cached[1], cameras))
+                and self._near_active(cached[2])):
+            self._active_base, self._active = cached[2], cached[3]
+            return
         self._active_base = self.base.copy()
         self._active = [self._active_set(v) for v in self.views]
+        self._cache[self._key] = (self.model, cameras, self._active_base, self._active)
 
     def _active_set(self, view):
         m = self.model
-        if self._local is None:
+        local = self._cache.get(("local", id(m)))
+        if local is None or local[0] is not m:
             tri = m.vertices[m.faces]
             n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
             n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-            self._local = (n, tri.mean(axis=1))
-        n_loc, c_loc = self._local
+            local = self._cache[("local", id(m))] = (m, n, tri.mean(axis=1))
+        _, n_loc, c_loc = local
         R, t = self._active_base[:3, :3], self._active_base[:3, 3]
         c = ((n_loc @ R.T) * view.camera.ray_direction(c_loc @ R.T + t)).sum(axis=1)
         lim = np.sin(np.radians(self.active_deg + 1.0))
@@ -340,18 +355,20 @@ def _irls(cost, pose, *, max_iter: int = 25, tol: float = 1e-5, floor_mm: float 
     parameters (None if no step was linearised)."""
     cost.set_base(pose)
     x = np.zeros(6)
-    f = cost(x)
+    # Each trial step is linearised at once (its distances are D_mean's terms), so an
+    # accepted step's derivatives come with its value.
+    d, J, w = cost.linearised(x)
+    f = float((w * d).sum())
     mu = 1e-2
     H = None
     free = np.arange(6) if free is None else np.asarray(free)
     for _ in range(max_iter):
-        d, J, w = cost.linearised(x)
         if not np.isfinite(d).all():
             break
-        J = J[:, free]
+        Jf = J[:, free]
         W = w / np.maximum(d, floor_mm)
-        H = J.T @ (W[:, None] * J)
-        g = J.T @ w
+        H = Jf.T @ (W[:, None] * Jf)
+        g = Jf.T @ w
         gained = 0.0
         for _ in range(6):
             delta = np.zeros(6)
@@ -359,9 +376,11 @@ def _irls(cost, pose, *, max_iter: int = 25, tol: float = 1e-5, floor_mm: float 
                 delta[free] = -np.linalg.solve(H + mu * np.diag(np.diag(H) + 1e-9), g)
             except np.linalg.LinAlgError:
                 break
-            fn = cost(x + delta)
+            dn, Jn, wn = cost.linearised(x + delta)
+            fn = float((wn * dn).sum())
             if fn < f:
                 gained, f, x = f - fn, fn, x + delta
+                d, J, w = dn, Jn, wn
                 mu = max(mu / 3.0, 1e-4)
                 break
             mu *= 8.0
@@ -456,7 +475,8 @@ def contour_angle_start(model: VertebraModel, views, base: np.ndarray, *, up: in
 
 
 def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options: FitOptions = FitOptions(),
-                 extra_starts=(), coarse_model: VertebraModel | None = None) -> FitResult:
+                 extra_starts=(), coarse_model: VertebraModel | None = None,
+                 active_cache: dict | None = None) -> FitResult:
     """Fit one vertebra's pose to its picked contours (see the module docstring).
 
     Parameters
@@ -471,6 +491,8 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
         More starting orientations (their translation is replaced by the start's).
     coarse_model : VertebraModel, optional
         Decimated copy for the coarse stages; made here when not given.
+    active_cache : dict, optional
+        Shared with later fits of this model (see :class:`PoseCost`).
     """
     t0 = time.perf_counter()
     opts = options
@@ -513,18 +535,18 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
     stages["coarse"] = c_cost.evaluations - stages["starts"]
 
     # Fine stage on the full model, from the coarse optimum, on exact active sets.
-    pose, terms, f_evals, f_stages = _fine_stage(model, views, pose, opts, budget)
+    pose, terms, f_evals, f_stages = _fine_stage(model, views, pose, opts, budget, active_cache)
     stages.update(f_stages)
     return FitResult(pose, float(sum(terms)), tuple(terms), c_cost.evaluations + f_evals,
                      time.perf_counter() - t0, label, [(lbl, f0) for f0, _, lbl in scored], stages)
 
 
-def _fine_stage(model, views, pose, opts: FitOptions, budget: int):
+def _fine_stage(model, views, pose, opts: FitOptions, budget: int, active_cache=None):
     """Gauss–Newton, then whitened Nelder–Mead on the full model from ``pose``, then the
     hole test: ``(pose, D_mean terms per view, evaluations, stage evaluations)``."""
     stages = {}
     f_up = raster_factor(views, opts.fine_raster_mm)
-    f_cost = PoseCost(model, views, up=f_up, active_deg=opts.active_deg)
+    f_cost = PoseCost(model, views, up=f_up, active_deg=opts.active_deg, active_cache=active_cache)
     basis = None
     if opts.fine_irls:
         f_cost.holes = opts.gn_holes
@@ -564,10 +586,12 @@ def _fine_stage(model, views, pose, opts: FitOptions, budget: int):
     return pose, terms, f_cost.evaluations, stages
 
 
-def refine_vertebra(model: VertebraModel, views, pose: np.ndarray, *, options: FitOptions = FitOptions()) -> FitResult:
+def refine_vertebra(model: VertebraModel, views, pose: np.ndarray, *, options: FitOptions = FitOptions(),
+                    active_cache: dict | None = None) -> FitResult:
     """The fine stage of :func:`fit_vertebra` alone, from ``pose`` (a fitted one): for a
-    fit to more points (:mod:`spinereport.edges`) that starts beside its optimum."""
+    fit to more points (:mod:`spinereport.edges`) that starts beside its optimum.
+    ``active_cache`` as :func:`fit_vertebra`'s."""
     t0 = time.perf_counter()
     pose, terms, evals, stages = _fine_stage(model, views, np.array(pose, dtype=np.float64), options,
-                                             options.max_evaluations)
+                                             options.max_evaluations, active_cache)
     return FitResult(pose, float(sum(terms)), tuple(terms), evals, time.perf_counter() - t0, "refined", [], stages)

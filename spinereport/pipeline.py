@@ -105,7 +105,7 @@ def _start(case: Case, acq: Acquisition, level: str):
     return T, tri.residual_mm
 
 
-def _fit_level(case, acq, level, options: FitOptions, extra_starts=()) -> LevelResult:
+def _fit_level(case, acq, level, options: FitOptions, extra_starts=(), active_cache=None) -> LevelResult:
     t0 = time.perf_counter()
     start, resid = _start(case, acq, level)
     if resid > MAX_CENTRE_RESIDUAL_MM:
@@ -115,7 +115,7 @@ def _fit_level(case, acq, level, options: FitOptions, extra_starts=()) -> LevelR
             f"other by {resid:.1f} mm RMS (limit {MAX_CENTRE_RESIDUAL_MM:.0f} mm); check "
             f"points.json {level} centres {c}"))
     fit = fit_vertebra(case.models[level], _views(case, acq, level), start, options=options,
-                       extra_starts=extra_starts)
+                       extra_starts=extra_starts, active_cache=active_cache)
     return LevelResult(level, "ok", pose=fit.pose, d_mean_mm=fit.d_mean_mm,
                        d_mean_views_mm=fit.d_mean_views_mm, evaluations=fit.evaluations,
                        seconds=time.perf_counter() - t0, start_pose=start, start_residual_mm=resid)
@@ -157,6 +157,8 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
         return replace(o, fine_nm=False) if quick else o
 
     results = {}
+    # Each level's active sets (fitting.PoseCost), shared by its fits and refits.
+    caches = {lv: {} for lv in case.levels}
     for lv in case.levels:
         if lv in case.level_problems:
             results[lv] = LevelResult(lv, "failed", reason=case.level_problems[lv])
@@ -167,7 +169,8 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
         extra = [(f"orientation of {nb}", results[nb].pose) for nb in _neighbours(lv, results, span=1)
                  if results[nb].status == "ok"]
         try:
-            results[lv] = _fit_level(case, acq, lv, search_options(lv), extra_starts=extra)
+            results[lv] = _fit_level(case, acq, lv, search_options(lv), extra_starts=extra,
+                                     active_cache=caches[lv])
         except Exception as exc:  # one level's failure spares the others
             reraise_if_stopping(exc)
             results[lv] = LevelResult(lv, "failed", reason=f"fit failed: {type(exc).__name__}: {exc}")
@@ -181,7 +184,7 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
         extra = [(f"orientation of {nb}", results[nb].pose)
                  for nb in _neighbours(lv, [k for k, r in results.items() if r.status == "ok"], span=1)]
         try:
-            again = _fit_level(case, acq, lv, search_options(lv), extra_starts=extra)
+            again = _fit_level(case, acq, lv, search_options(lv), extra_starts=extra, active_cache=caches[lv])
         except Exception as exc:
             reraise_if_stopping(exc)
             continue
@@ -191,9 +194,9 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
             results[lv] = again
             say(f"{lv}: refitted from its neighbours: D_mean {again.d_mean_mm:.3f} mm")
     if options.image_contours:
-        _image_refine(case, acq, results, options, options_for, say)
+        _image_refine(case, acq, results, options, options_for, say, caches)
         if quick:
-            _polish_unrefined(case, acq, results, options_for, say)
+            _polish_unrefined(case, acq, results, options_for, say, caches)
     for lv, r in results.items():
         if r.status == "ok":
             reason = _doubt(lv, results)
@@ -222,7 +225,8 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
     return out
 
 
-def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptions, options_for, say) -> None:
+def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptions, options_for, say,
+                  caches) -> None:
     """Refine the fitted levels with image contour points (:mod:`spinereport.edges`), in
     place. Each round detects the edges along every fitted outline at the current poses
     and refits each level (fine stage) to its picked and image points together; the
@@ -310,7 +314,7 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
             try:
                 fit = refine_vertebra(case.models[lv], views, poses[lv],
                                       options=(options.image_reference_fit or options_for(lv)) if lv in refs
-                                      else options.image_fit)
+                                      else options.image_fit, active_cache=caches[lv])
             except Exception as exc:
                 reraise_if_stopping(exc)
                 notes[lv] = f"refinement failed: {type(exc).__name__}: {exc}"
@@ -329,7 +333,8 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
             continue
         views = _views(case, acq, lv)
         up = raster_factor(views, options_for(lv).report_raster_mm)
-        terms = PoseCost(case.models[lv], views, up=up).per_view(poses[lv])
+        terms = PoseCost(case.models[lv], views, up=up, active_deg=options_for(lv).active_deg,
+                         active_cache=caches[lv]).per_view(poses[lv])
         d = float(sum(terms))
         limit = r.d_mean_mm + max(options.image_max_rise_mm, options.image_max_rise_fraction * r.d_mean_mm)
         if d > limit:
@@ -343,13 +348,14 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
             f"D_mean of the picked points {r.d_mean_picked_fit_mm:.3f} -> {d:.3f} mm")
 
 
-def _polish_unrefined(case: Case, acq: Acquisition, results: dict, options_for, say) -> None:
+def _polish_unrefined(case: Case, acq: Acquisition, results: dict, options_for, say, caches) -> None:
     """Finish, on their picked points alone, the fits that image contours did not refine."""
     for lv, r in results.items():
         if r.status != "ok" or r.image_refined:
             continue
         try:
-            fit = refine_vertebra(case.models[lv], _views(case, acq, lv), r.pose, options=options_for(lv))
+            fit = refine_vertebra(case.models[lv], _views(case, acq, lv), r.pose, options=options_for(lv),
+                                  active_cache=caches[lv])
         except Exception as exc:
             reraise_if_stopping(exc)
             say(f"{lv}: polishing failed: {type(exc).__name__}: {exc}")

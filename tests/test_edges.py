@@ -32,6 +32,81 @@ def test_thickness_of_a_box_is_its_depth():
     assert abs(r.image[c[1], c[0]] - 20.0) < 0.05
 
 
+def _numpy_profile_match(I, M, MO, nwin, nsh, sigma_i, sigma_m):
+    """The regression of step 3 written plainly (scipy filters, explicit least squares)."""
+    from scipy import ndimage
+
+    I = ndimage.gaussian_filter1d(I, sigma_i, axis=1)
+    M = ndimage.gaussian_filter1d(M, sigma_m, axis=1)
+    MO = ndimage.gaussian_filter1d(MO, sigma_m, axis=1)
+    c = I.shape[1] // 2
+    s = np.arange(-nwin, nwin + 1, dtype=float)
+    out = []
+    for i in range(len(I)):
+        y = I[i, c - nwin:c + nwin + 1]
+        best = (-1.0, 0)
+        r2 = []
+        for j in range(-nsh, nsh + 1):
+            m = M[i, c - nwin - j:c + nwin + 1 - j] + MO[i, c - nwin:c + nwin + 1]
+            X = np.column_stack([np.ones_like(s), s, m])
+            coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+            X0 = X[:, :2]
+            res0 = y - X0 @ np.linalg.lstsq(X0, y, rcond=None)[0]
+            res = y - X @ coef
+            r2.append(1.0 - (res @ res) / (res0 @ res0) if coef[2] > 0 else 0.0)
+        out.append(np.array(r2))
+    return np.array(out)
+
+
+def test_compiled_profile_matching_is_the_plain_regression():
+    rng = np.random.default_rng(3)
+    k, nwin, nsh = 12, 20, 12
+    n = 2 * (nwin + nsh) + 1
+    s = np.arange(n) - n // 2
+    true_shift = rng.uniform(-8, 8, k)
+    M = 1.0 / (1.0 + np.exp(-(s[None, :] + 0.0) / 2.0)) * np.ones((k, 1))     # an edge at 0
+    MO = rng.normal(0, 0.05, (k, n))
+    I = 3.0 + 0.01 * s + 2.0 / (1.0 + np.exp(-(s[None, :] - true_shift[:, None]) / 2.0)) + MO
+    I += rng.normal(0, 0.01, (k, n))
+    steps, r2, ok = K.profile_match(I, M, MO, nwin, nsh, 3.5, 4.6)
+    ref = _numpy_profile_match(I, M, MO, nwin, nsh, 3.5, 4.6)
+    np.testing.assert_allclose(r2, ref.max(axis=1), atol=1e-9)
+    assert (np.argmax(ref, axis=1) - nsh == np.round(steps)).mean() > 0.9     # parabola stays within ±0.5
+    assert ok.all()
+    np.testing.assert_allclose(steps, true_shift, atol=0.3)
+
+
+def test_compiled_profiles_sample_as_scipy_does():
+    from scipy import ndimage
+
+    rng = np.random.default_rng(4)
+    img = rng.normal(size=(40, 50))
+    P = rng.uniform(-3, 53, (30, 2))                 # some beyond the edge: clamped
+    N = rng.normal(size=(30, 2))
+    N /= np.linalg.norm(N, axis=1, keepdims=True)
+    scale = rng.uniform(2.0, 6.0, 30)
+    s = np.linspace(-1.0, 1.0, 9)
+    tang = np.array([-0.5, 0.0, 0.5])
+    I = K.line_profiles(img, P, N, scale, s, tang)
+    T = np.column_stack([-N[:, 1], N[:, 0]])
+    ref = np.zeros_like(I)
+    for t in tang:
+        X = P[:, None, :] + (s[None, :, None] * N[:, None, :] + t * T[:, None, :]) * scale[:, None, None]
+        ref += ndimage.map_coordinates(img, [X[..., 1].ravel(), X[..., 0].ravel()], order=1,
+                                       mode="nearest").reshape(I.shape)
+    np.testing.assert_allclose(I, ref / len(tang), atol=1e-12)
+    # A raster with a zero border: bilinear with its pixel centres at +0.5, zero beyond.
+    R = np.zeros((30, 30))
+    R[3:-3, 3:-3] = rng.uniform(size=(24, 24))
+    lo, up = np.array([5.0, 7.0]), 1.5
+    X = rng.uniform(0.0, 30.0, (6, 8, 2))
+    out = np.zeros((6, 8))
+    K.raster_sample(R, lo[0], lo[1], up, X, out)
+    q = (X - lo) * up - 0.5
+    ref = ndimage.map_coordinates(R, [q[..., 1].ravel(), q[..., 0].ravel()], order=1, mode="constant").reshape(6, 8)
+    np.testing.assert_allclose(out, ref, atol=1e-12)
+
+
 def _blob_scene(shift_mm=0.0):
     cam = EOSView("frontal", 1300.0, 987.0, 199.5, 400, (0.5, 0.5))
     V, F = blob_mesh()

@@ -29,6 +29,33 @@ def test_active_sets_give_the_full_models_value(lumbar_eos_case):
             assert active(p) == pytest.approx(full(p), abs=1e-12)
 
 
+def test_a_shared_active_cache_is_reused_nearby_and_gives_the_same_values(lumbar_eos_case):
+    case, acq = lumbar_eos_case
+    views = _views(case, acq, "L3")
+    model, base = case.models["L3"], case.truth["L3"]
+    cache = {}
+    first = PoseCost(model, views, up=4, active_deg=4.0, active_cache=cache)
+    first.set_base(base)
+    near = PoseCost(model, views, up=4, active_deg=4.0, active_cache=cache)
+    near.set_base(pose_from_params([0.5, -0.3, 0.2, 0.4, 0.0, -0.2], base))
+    assert near._active is first._active                       # reused, not rebuilt
+    far = PoseCost(model, views, up=4, active_deg=4.0, active_cache=cache)
+    far.set_base(pose_from_params([0.0, 0.0, 3.0, 0.0, 0.0, 0.0], base))
+    assert far._active is not first._active                    # turned too far: its own sets
+    other = PoseCost(case.models["L4"], _views(case, acq, "L4"), up=4, active_deg=4.0, active_cache=cache)
+    other.set_base(case.truth["L4"])
+    assert other._active is not first._active                  # another model never shares
+    alone = PoseCost(model, views, up=4, active_deg=4.0)
+    alone.set_base(near.base)
+    full = PoseCost(model, views, up=4)
+    full.set_base(near.base)
+    rng = np.random.default_rng(1)
+    for _ in range(6):
+        p = np.r_[rng.normal(0, 1.0, 3), rng.normal(0, 0.5, 3)]
+        assert near(p) == pytest.approx(alone(p), abs=1e-12) == pytest.approx(full(p), abs=1e-12)
+
+
+
 @pytest.mark.parametrize("axis, angle", [(1, 20.0), (1, -25.0), (0, -15.0), (0, 20.0)])
 def test_contour_angles_read_in_plane_turns(lumbar_eos_case, axis, angle):
     """Picked points of a model turned in the frontal plane (about Y) or the sagittal
