@@ -120,6 +120,11 @@ class ViewData:
     spacing_mm: tuple
 
 
+#: The active sets serve poses within this distance (mm) of where they were built (and
+#: within the active turn): the beam's direction hardly changes over it.
+ACTIVE_SHIFT_MM = 5.0
+
+
 def _angle_deg(A: np.ndarray, B: np.ndarray) -> float:
     """Angle of the rotation between the poses ``A`` and ``B`` (4×4), degrees."""
     dR = A[:3, :3] @ B[:3, :3].T
@@ -192,18 +197,28 @@ class PoseCost:
         if self.active_deg is not None and not self._near_active(self._active_base):
             self._build_active()
 
-    def _near_active(self, built) -> bool:
-        return built is not None and (_angle_deg(self.base, built) <= self.active_deg / 4
-                                      and np.linalg.norm(self.base[:3, 3] - built[:3, 3]) <= 5.0)
+    def _near_active(self, built, turn_deg=None, at=None) -> bool:
+        """Whether the sets built at ``built`` serve ``at`` (default the base): within
+        ``turn_deg`` (default a quarter of the active turn) and ``ACTIVE_SHIFT_MM``."""
+        at = self.base if at is None else at
+        turn = self.active_deg / 4 if turn_deg is None else turn_deg
+        return built is not None and (_angle_deg(at, built) <= turn
+                                      and np.linalg.norm(at[:3, 3] - built[:3, 3]) <= ACTIVE_SHIFT_MM)
 
-    def _build_active(self):
+    def _build_active(self, at=None):
+        """Active sets for poses about ``at`` (default the base): another cost's from the
+        shared cache when they were built near enough, else new ones."""
+        at = self.base if at is None else np.asarray(at, dtype=np.float64)
         cached = self._cache.get(self._key)
         cameras = tuple(v.camera for v in self.views)
+        # Another cost's sets serve a pose up to half the active turn from theirs: the
+        # refits that share them move a fraction of a degree (and any pose beyond the
+        # active turn is evaluated on the whole model anyway).
         if (cached is not None and cached[0] is self.model and all(a is b for a, b in zip(cached[1], cameras))
-                and self._near_active(cached[2])):
+                and self._near_active(cached[2], self.active_deg / 2, at)):
             self._active_base, self._active = cached[2], cached[3]
             return
-        self._active_base = self.base.copy()
+        self._active_base = at.copy()
         self._active = [self._active_set(v) for v in self.views]
         self._cache[self._key] = (self.model, cameras, self._active_base, self._active)
 
@@ -227,8 +242,9 @@ class PoseCost:
         if self.active_deg is None:
             return False
         if self._active_base is None:
-            self._build_active()
-        return _angle_deg(pose, self._active_base) <= self.active_deg
+            self._build_active(pose)
+        return (_angle_deg(pose, self._active_base) <= self.active_deg
+                and np.linalg.norm(pose[:3, 3] - self._active_base[:3, 3]) <= ACTIVE_SHIFT_MM)
 
     def per_view(self, pose: np.ndarray) -> list[float]:
         active = self._within(pose)

@@ -20,3 +20,15 @@ def lumbar_eos_case():
     assert path.is_dir(), f"the shared examples are expected at {path}"
     case = read_case(path)
     return case, build_cameras(case)
+
+
+@pytest.fixture(scope="session")
+def lumbar_conv_case():
+    """The shared rotating-table example, read once: (Case, Acquisition)."""
+    from spinereport.calibration import build_cameras
+    from spinereport.case import read_case
+
+    path = SHARED / "examples" / "lumbar-conv"
+    assert path.is_dir(), f"the shared examples are expected at {path}"
+    case = read_case(path)
+    return case, build_cameras(case)

@@ -29,6 +29,29 @@ def test_active_sets_give_the_full_models_value(lumbar_eos_case):
             assert active(p) == pytest.approx(full(p), abs=1e-12)
 
 
+@pytest.mark.parametrize("which", ["lumbar_eos_case", "lumbar_conv_case"])
+def test_a_cost_without_a_base_builds_its_active_sets_where_it_is_evaluated(which, request):
+    # A cost evaluated before any set_base (the pipeline's final D_mean) must not use
+    # sets built at its default base, the world origin: for a pinhole camera the beam
+    # there is turned away from the beam through the vertebra.
+    case, acq = request.getfixturevalue(which)
+    for lv in ("L2", "L4"):
+        views = _views(case, acq, lv)
+        T = case.truth[lv]
+        full = PoseCost(case.models[lv], views, up=4).per_view(T)
+        assert np.isfinite(full).all()
+        active = PoseCost(case.models[lv], views, up=4, active_deg=4.0).per_view(T)
+        np.testing.assert_allclose(active, full, atol=1e-12)
+        # Same at a pose turned a little from the identity (within the active turn of the
+        # default base) and 200 mm up the spine: the sets follow the pose evaluated.
+        U = np.eye(4)
+        U[:3, :3] = Rotation.from_euler("xyz", [1.0, -1.0, 0.5], degrees=True).as_matrix()
+        U[:3, 3] = T[:3, 3] + [0.0, 0.0, 200.0]
+        full = PoseCost(case.models[lv], views, up=4).per_view(U)
+        active = PoseCost(case.models[lv], views, up=4, active_deg=4.0).per_view(U)
+        np.testing.assert_allclose(active, full, atol=1e-12)
+
+
 def test_a_shared_active_cache_is_reused_nearby_and_gives_the_same_values(lumbar_eos_case):
     case, acq = lumbar_eos_case
     views = _views(case, acq, "L3")
