@@ -11,7 +11,7 @@ from numba import njit
 
 __all__ = ["project_rational", "silhouette_segments", "bounds", "draw_segments", "outer_pieces", "outer_distances", "projected_distances",
            "nearest_jacobian", "active_subset",
-           "min_distances", "thickness", "line_profiles", "raster_sample", "profile_match"]
+           "min_distances", "thickness", "line_profiles", "raster_sample", "profile_match", "beam_cosines"]
 
 
 @njit(cache=True, nogil=True)
@@ -866,3 +866,26 @@ def profile_match(I, M, MO, nwin, nsh, sigma_i, sigma_m):
         r2[i] = R2[j]
         ok[i] = 0 < j < nshift - 1
     return delta, r2, ok
+
+
+@njit(cache=True, nogil=True)
+def beam_cosines(n_loc, c_loc, R, t, M, o):
+    """Cosine between each face's normal and the beam through its centre, the model at
+    pose ``(R, t)``: ``n_loc``, ``c_loc`` ``(m, 3)`` local unit normals and centres, the
+    beam through world point ``p`` along ``M p + o`` (:meth:`Camera.ray_affine`)."""
+    m = n_loc.shape[0]
+    out = np.empty(m)
+    for f in range(m):
+        nw = np.zeros(3)
+        cw = np.zeros(3)
+        for i in range(3):
+            nw[i] = R[i, 0] * n_loc[f, 0] + R[i, 1] * n_loc[f, 1] + R[i, 2] * n_loc[f, 2]
+            cw[i] = R[i, 0] * c_loc[f, 0] + R[i, 1] * c_loc[f, 1] + R[i, 2] * c_loc[f, 2] + t[i]
+        dot = 0.0
+        nn = 0.0
+        for i in range(3):
+            d = M[i, 0] * cw[0] + M[i, 1] * cw[1] + M[i, 2] * cw[2] + o[i]
+            dot += nw[i] * d
+            nn += d * d
+        out[f] = dot / np.sqrt(nn)
+    return out

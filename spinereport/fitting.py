@@ -229,12 +229,13 @@ class PoseCost:
             tri = m.vertices[m.faces]
             n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
             n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-            local = self._cache[("local", id(m))] = (m, n, tri.mean(axis=1))
+            local = self._cache[("local", id(m))] = (m, np.ascontiguousarray(n), np.ascontiguousarray(tri.mean(axis=1)))
         _, n_loc, c_loc = local
-        R, t = self._active_base[:3, :3], self._active_base[:3, 3]
-        c = ((n_loc @ R.T) * view.camera.ray_direction(c_loc @ R.T + t)).sum(axis=1)
+        M, o = view.camera.ray_affine()
+        c = K.beam_cosines(n_loc, c_loc, np.ascontiguousarray(self._active_base[:3, :3]),
+                           np.ascontiguousarray(self._active_base[:3, 3]), M, o)
         lim = np.sin(np.radians(self.active_deg + 1.0))
-        vid, faces, edges, ef = K.active_subset(np.ascontiguousarray(c), lim, m.faces, self.edges,
+        vid, faces, edges, ef = K.active_subset(c, lim, m.faces, self.edges,
                                                 self.edge_faces, len(m.vertices))
         return np.ascontiguousarray(m.vertices[vid], dtype=np.float64), faces, edges, ef
 

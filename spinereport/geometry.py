@@ -59,6 +59,10 @@ class Camera(Protocol):
     def ray_direction(self, points: np.ndarray) -> np.ndarray:
         """Unit direction of the ray through each point, ``(n, 3)``, source to detector."""
 
+    def ray_affine(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(M (3, 3), o (3,))``: the ray through point ``p`` runs along ``M p + o``
+        (:meth:`ray_direction` normalised), for both camera models."""
+
     def rational(self) -> tuple[np.ndarray, np.ndarray]:
         """``(A, B)``, each ``(2, 4)``: pixel ``k`` of world point ``p`` is
         ``(A[k] · [p, 1]) / (B[k] · [p, 1])``. Both camera models are of this form, which
@@ -144,6 +148,14 @@ class EOSView:
         v[:, b] = self.source_to_isocenter_mm + p[:, b]
         return v / np.linalg.norm(v, axis=1, keepdims=True)
 
+    def ray_affine(self):
+        h, b = self._axes()
+        M = np.zeros((3, 3))
+        M[h, h] = M[b, b] = 1.0
+        o = np.zeros(3)
+        o[b] = self.source_to_isocenter_mm
+        return M, o
+
 
 @dataclass(frozen=True)
 class PinholeView:
@@ -176,6 +188,9 @@ class PinholeView:
         """Unit direction from the source through each point, ``(n, 3)``."""
         v = _points3(points) - self.center
         return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+    def ray_affine(self):
+        return np.eye(3), -self.center
 
     @property
     def center(self) -> np.ndarray:

@@ -127,3 +127,23 @@ def test_posed_rational_projection_is_the_cameras_own(kind):
     for cam in _cams(kind):
         want = cam.project(V @ T[:3, :3].T + T[:3, 3])
         np.testing.assert_allclose(project_rational(V, *posed_rational(cam, T)), want, atol=1e-9)
+
+
+@pytest.mark.parametrize("kind", ["eos", "conventional"])
+def test_ray_affine_runs_along_the_rays_and_the_beam_cosines_use_it(kind):
+    from spinereport._kernels import beam_cosines
+
+    rng = np.random.default_rng(5)
+    P = rng.uniform(-150, 150, (50, 3))
+    for cam in _cams(kind):
+        M, o = cam.ray_affine()
+        v = P @ M.T + o
+        np.testing.assert_allclose(v / np.linalg.norm(v, axis=1, keepdims=True), cam.ray_direction(P), atol=1e-12)
+        # rays pass through the point and project onto it: a step along one stays on its pixel
+        np.testing.assert_allclose(cam.project(P + 5.0 * cam.ray_direction(P)), cam.project(P), atol=1e-9)
+        n = rng.normal(size=(50, 3))
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        t = rng.uniform(-50, 50, 3)
+        want = ((n @ R.T) * cam.ray_direction(P @ R.T + t)).sum(axis=1)
+        np.testing.assert_allclose(beam_cosines(n, np.ascontiguousarray(P), R, t, M, o), want, atol=1e-12)
