@@ -558,10 +558,13 @@ def fit_vertebra(model: VertebraModel, views, start_pose: np.ndarray, *, options
                      time.perf_counter() - t0, label, [(lbl, f0) for f0, _, lbl in scored], stages)
 
 
-def _fine_stage(model, views, pose, opts: FitOptions, budget: int, active_cache=None):
+def _fine_stage(model, views, pose, opts: FitOptions, budget: int, active_cache=None, exact_value=True):
     """Gauss–Newton, then whitened Nelder–Mead on the full model from ``pose``, then the
-    hole test: ``(pose, D_mean terms per view, evaluations, stage evaluations)``."""
+    hole test: ``(pose, D_mean terms per view, evaluations, stage evaluations)``. With
+    ``exact_value=False`` the terms are not computed: the search's own value (without the
+    hole test) is returned in their place, as a one-element list."""
     stages = {}
+    f = float("nan")
     f_up = raster_factor(views, opts.fine_raster_mm)
     f_cost = PoseCost(model, views, up=f_up, active_deg=opts.active_deg, active_cache=active_cache)
     basis = None
@@ -593,6 +596,10 @@ def _fine_stage(model, views, pose, opts: FitOptions, budget: int, active_cache=
         if exact > f + 1e-12:
             pose, f = polish(pose)
             stages["fine_holes"] = 1
+    if not exact_value:
+        stages["fine"] = f_cost.evaluations - stages.get("fine_gn", 0)
+        stages.pop("fine_holes", None)
+        return pose, [f], f_cost.evaluations, stages
     if raster_factor(views, opts.report_raster_mm) == f_up:
         f_cost.holes = True
         terms = f_cost.per_view(pose)      # its active sets give the whole model's value
@@ -604,11 +611,14 @@ def _fine_stage(model, views, pose, opts: FitOptions, budget: int, active_cache=
 
 
 def refine_vertebra(model: VertebraModel, views, pose: np.ndarray, *, options: FitOptions = FitOptions(),
-                    active_cache: dict | None = None) -> FitResult:
+                    active_cache: dict | None = None, exact_value: bool = True) -> FitResult:
     """The fine stage of :func:`fit_vertebra` alone, from ``pose`` (a fitted one): for a
     fit to more points (:mod:`spinereport.edges`) that starts beside its optimum.
-    ``active_cache`` as :func:`fit_vertebra`'s."""
+    ``active_cache`` as :func:`fit_vertebra`'s. With ``exact_value=False`` (a caller that
+    needs only the pose) ``d_mean_mm`` is the search's own value, without the hole test,
+    and ``d_mean_views_mm`` is empty."""
     t0 = time.perf_counter()
     pose, terms, evals, stages = _fine_stage(model, views, np.array(pose, dtype=np.float64), options,
-                                             options.max_evaluations, active_cache)
-    return FitResult(pose, float(sum(terms)), tuple(terms), evals, time.perf_counter() - t0, "refined", [], stages)
+                                             options.max_evaluations, active_cache, exact_value)
+    return FitResult(pose, float(sum(terms)), tuple(terms) if exact_value else (), evals,
+                     time.perf_counter() - t0, "refined", [], stages)

@@ -314,7 +314,7 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
             try:
                 fit = refine_vertebra(case.models[lv], views, poses[lv],
                                       options=(options.image_reference_fit or options_for(lv)) if lv in refs
-                                      else options.image_fit, active_cache=caches[lv])
+                                      else options.image_fit, active_cache=caches[lv], exact_value=False)
             except Exception as exc:
                 reraise_if_stopping(exc)
                 notes[lv] = f"refinement failed: {type(exc).__name__}: {exc}"

@@ -163,6 +163,21 @@ def test_gauss_newton_stage_lowers_d_mean_to_near_the_optimum(lumbar_eos_case):
     assert np.all(np.linalg.eigvalsh(H) > -1e-9)
 
 
+def test_a_refit_without_its_exact_value_ends_at_the_same_pose(lumbar_eos_case):
+    from spinereport.fitting import FitOptions, refine_vertebra
+
+    case, acq = lumbar_eos_case
+    views = _views(case, acq, "L3")
+    start = pose_from_params([0.5, -0.5, 0.5, 0.3, -0.3, 0.2], case.truth["L3"])
+    opts = FitOptions(fine_nm=False, gn_tol_mm=1e-4)
+    exact = refine_vertebra(case.models["L3"], views, start, options=opts)
+    quick = refine_vertebra(case.models["L3"], views, start, options=opts, exact_value=False)
+    np.testing.assert_array_equal(quick.pose, exact.pose)
+    assert quick.d_mean_views_mm == () and len(exact.d_mean_views_mm) == 2
+    # the search's value leaves out the hole test, which can only lengthen a distance
+    assert quick.d_mean_mm <= exact.d_mean_mm + 1e-12
+
+
 def test_the_setup_warm_up_fits_its_ellipsoid_in_both_geometries():
     """``make setup`` compiles the kernels by fitting an ellipsoid (spinereport.warm); the
     fits find it again from 1.7 mm off, in both camera models."""
