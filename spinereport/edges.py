@@ -41,7 +41,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
 
 from . import _kernels as K
 from .geometry import posed_rational
@@ -114,13 +113,6 @@ class Raster:
         out = np.zeros(len(q), bool)
         out[ok] = self.image[q[ok, 1], q[ok, 0]] > 1e-9
         return out
-
-    def sample(self, p: np.ndarray) -> np.ndarray:
-        """Bilinear values at pixels ``p (..., 2)``; 0 outside."""
-        q = (np.asarray(p) - self.lo) * self.up - 0.5
-        v = ndimage.map_coordinates(self.image, [q[..., 1].ravel(), q[..., 0].ravel()], order=1,
-                                    mode="constant", cval=0.0)
-        return v.reshape(q.shape[:-1])
 
 
 @dataclass(frozen=True)
