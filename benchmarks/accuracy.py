@@ -21,6 +21,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import stats, table  # noqa: E402
 
+# The package of this tree, not whichever is installed (comparing two checkouts).
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from spinereport.levels import region_of  # noqa: E402
 from spinereport.pipeline import run_case  # noqa: E402
 

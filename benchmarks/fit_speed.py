@@ -14,12 +14,15 @@ import argparse
 import os
 import sys
 import time
+from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
+# The package of this tree, not whichever is installed (comparing two checkouts).
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from spinereport.calibration import build_cameras  # noqa: E402
 from spinereport.case import read_case  # noqa: E402
 from spinereport.pipeline import RunOptions, fit_case  # noqa: E402

@@ -29,6 +29,7 @@ from pathlib import Path
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "tests"))       # report_helpers: results from poses
+sys.path.insert(0, str(HERE.parent))                # the package of this tree, not an installed one
 
 import numpy as np  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
