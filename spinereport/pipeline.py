@@ -66,6 +66,12 @@ class RunOptions:
     #: Most image contour points per view for a reference vertebra (the others take
     #: ``edges.max_points``).
     image_reference_points: int = 400
+    #: A reference vertebra's offsets are its own: the median of its shifts against its
+    #: own fit to the picked points, per view, rather than the view's over all levels.
+    #: Its outline's offset can differ from the others' by 0.05-0.1 mm, and at a
+    #: reference that turns into a tilt of a few tenths of a degree, multiplied up the
+    #: region (thoracic EOS tx RMSE 1.07 -> 0.52 mm on seeds 1000-1002).
+    image_reference_own_offsets: bool = True
     #: Options of the other levels' refits with image contours: Gauss–Newton from their
     #: fit, whose optimum the hundreds of image points make smooth enough.
     image_fit: FitOptions = field(default_factory=lambda: FitOptions(fine_nm=False, gn_tol_mm=1e-4))
@@ -231,7 +237,7 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
     place. Each round detects the edges along every fitted outline at the current poses
     and refits each level (fine stage) to its picked and image points together; the
     views' offsets come from the first round, against the fits to the picked points
-    alone. A level whose picked points end well above their own optimum keeps that
+    alone (a reference vertebra's are its own, see :class:`RunOptions`). A level whose picked points end well above their own optimum keeps that
     optimum (see :class:`RunOptions`)."""
     eo = options.edges
     # The first round searches further: an axial rotation a few degrees off (the least
@@ -243,6 +249,11 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
     poses = {lv: r.pose for lv, r in ok.items()}
     order = {lv: level_index(lv) for lv in poses}
     offsets, counts, notes, found = {}, {lv: {} for lv in ok}, {}, {}
+    own = {}                                          # reference -> view -> its own offset
+
+    def offset_of(lv, v):
+        return own.get(lv, {}).get(v, offsets[v])
+
     extra = {lv: [0, 0.0] for lv in ok}
     refs = set(case.references.values())
 
@@ -290,12 +301,15 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
                     return
             for lv in todo:
                 found.setdefault(lv, {})[v] = det[lv]
+                if (rnd == 0 and lv in refs and options.image_reference_own_offsets
+                        and len(det[lv].delta) >= options.image_min_points):
+                    own.setdefault(lv, {})[v] = float(np.median(det[lv].delta))
                 cap = options.image_reference_points if lv in refs else eo.max_points
-                points[lv][v] = contour_points(det[lv], offsets[v], trim_mm=eo_round.trim_mm, max_points=cap)
+                points[lv][v] = contour_points(det[lv], offset_of(lv, v), trim_mm=eo_round.trim_mm, max_points=cap)
         for lv in todo:
             n = {v: len(points[lv][v]) for v in VIEWS}
             counts[lv] = n
-            wide = {v: spread_mm(found[lv][v].delta, offsets[v]) for v in VIEWS}
+            wide = {v: spread_mm(found[lv][v].delta, offset_of(lv, v)) for v in VIEWS}
             fit_r2 = {v: float(np.median(found[lv][v].r2)) if len(found[lv][v].r2) else 0.0 for v in VIEWS}
             bad = [v for v in VIEWS if wide[v] > eo.max_level_spread_mm and fit_r2[v] < eo.min_median_r2]
             if bad:
@@ -323,7 +337,7 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
             extra[lv][0] += fit.evaluations
             extra[lv][1] += fit.seconds
     for lv, r in ok.items():
-        r.image_offsets_mm = dict(offsets)
+        r.image_offsets_mm = {v: offset_of(lv, v) for v in offsets}
         r.image_points = counts.get(lv, {})
         r.d_mean_picked_fit_mm = r.d_mean_mm
         r.evaluations += extra[lv][0]
