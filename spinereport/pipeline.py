@@ -66,12 +66,15 @@ class RunOptions:
     #: Most image contour points per view for a reference vertebra (the others take
     #: ``edges.max_points``).
     image_reference_points: int = 400
-    #: A reference vertebra's offsets are its own: the median of its shifts against its
-    #: own fit to the picked points, per view, rather than the view's over all levels.
-    #: Its outline's offset can differ from the others' by 0.05-0.1 mm, and at a
-    #: reference that turns into a tilt of a few tenths of a degree, multiplied up the
-    #: region (thoracic EOS tx RMSE 1.07 -> 0.52 mm on seeds 1000-1002).
-    image_reference_own_offsets: bool = True
+    #: Give the reference vertebrae offsets of their own: per view, the median of their
+    #: shifts against their own fit to the picked points, rather than the view's over
+    #: all levels. A reference's outline can sit 0.05-0.1 mm off the view's offset, and
+    #: at a reference that becomes a tilt of a few tenths of a degree, multiplied up the
+    #: region. But its own median also carries its picked-point fit's error. Measured:
+    #: simulated thoracic EOS tx RMSE 1.07 -> 0.52 mm (seeds 1000-1002), while a 24-level
+    #: EOS case goes 0.07 -> 0.33 mm and the rotating-table example's rz 0.35 -> 0.45°.
+    #: Off by default.
+    image_reference_own_offsets: bool = False
     #: Options of the other levels' refits with image contours: Gauss–Newton from their
     #: fit, whose optimum the hundreds of image points make smooth enough.
     image_fit: FitOptions = field(default_factory=lambda: FitOptions(fine_nm=False, gn_tol_mm=1e-4))
@@ -237,7 +240,7 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
     place. Each round detects the edges along every fitted outline at the current poses
     and refits each level (fine stage) to its picked and image points together; the
     views' offsets come from the first round, against the fits to the picked points
-    alone (a reference vertebra's are its own, see :class:`RunOptions`). A level whose picked points end well above their own optimum keeps that
+    alone (with ``image_reference_own_offsets``, a reference vertebra's are its own). A level whose picked points end well above their own optimum keeps that
     optimum (see :class:`RunOptions`)."""
     eo = options.edges
     # The first round searches further: an axial rotation a few degrees off (the least

@@ -167,11 +167,11 @@ def test_image_contours_refine_the_fit(tmp_path, modality):
     assert sum(b for _, b in angles) < 0.5 * sum(a for a, _ in angles), angles
 
 
-def test_a_reference_vertebra_takes_its_own_offsets(tmp_path):
+def test_a_reference_vertebra_can_take_its_own_offsets(tmp_path):
     root, truth, _ = write_case(tmp_path / "c", modality="eos", levels=("L3", "L4", "L5"), seed=5,
                                 contour_noise_px=1.0, radiographs="projections")
-    shared = run_case(root, options=RunOptions(image_reference_own_offsets=False)).result
-    own = run_case(root).result
+    shared = run_case(root).result
+    own = run_case(root, options=RunOptions(image_reference_own_offsets=True)).result
     for res in (shared, own):
         # the other levels carry the view's offsets, the same in both runs
         assert res.levels["L3"].image_offsets_mm == res.levels["L4"].image_offsets_mm
