@@ -224,39 +224,42 @@ def _pieces(q, max_len):
 @njit(cache=True, nogil=True)
 def _bands(q, nrm, width):
     """Bucket the segments by horizontal bands of ``width`` rows: CSR ``(start, items, n)``,
-    and beside ``items`` the ``pk (len(items), 5)`` rows ``(ax, ay, bx, by, nx)`` of each
-    segment (end points, column of its normal), so that a ray walks contiguous memory."""
+    and beside ``items`` the ``pk (5, len(items))`` columns ``(ax, ay, bx, by, nx)`` of each
+    segment (end points, column of its normal): a ray walks contiguous memory, one array
+    per coordinate, which the compiler vectorises."""
     n_seg = q.shape[0]
     top = 1.0
     for s in range(n_seg):
         top = max(top, q[s, 0, 1], q[s, 1, 1])
     nb = int(top / width) + 1
     counts = np.zeros(nb + 1, np.int64)
+    first = np.empty(n_seg, np.int64)
+    last = np.empty(n_seg, np.int64)
     for s in range(n_seg):
         b0 = max(int(min(q[s, 0, 1], q[s, 1, 1]) / width), 0)
         b1 = min(int(max(q[s, 0, 1], q[s, 1, 1]) / width), nb - 1)
+        first[s] = b0
+        last[s] = b1
         for b in range(b0, b1 + 1):
             counts[b + 1] += 1
     start = np.cumsum(counts)
     fill = start[:-1].copy()
     items = np.empty(start[-1], np.int64)
-    pk = np.empty((start[-1], 5))
+    pk = np.empty((5, start[-1]))
     for s in range(n_seg):
-        b0 = max(int(min(q[s, 0, 1], q[s, 1, 1]) / width), 0)
-        b1 = min(int(max(q[s, 0, 1], q[s, 1, 1]) / width), nb - 1)
-        for b in range(b0, b1 + 1):
+        for b in range(first[s], last[s] + 1):
             k = fill[b]
             items[k] = s
-            pk[k, 0] = q[s, 0, 0]
-            pk[k, 1] = q[s, 0, 1]
-            pk[k, 2] = q[s, 1, 0]
-            pk[k, 3] = q[s, 1, 1]
-            pk[k, 4] = nrm[s, 0]
+            pk[0, k] = q[s, 0, 0]
+            pk[1, k] = q[s, 0, 1]
+            pk[2, k] = q[s, 1, 0]
+            pk[3, k] = q[s, 1, 1]
+            pk[4, k] = nrm[s, 0]
             fill[b] += 1
     return start, items, nb, pk
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _coverage(x, y, sign, pk, start, nb, width):
     """Shadow layers at ``(x, y)``, in pairs, counted along the horizontal ray towards
     ``sign`` · columns: +1 for each segment it leaves from its faces' side, −1 for each
@@ -266,18 +269,17 @@ def _coverage(x, y, sign, pk, start, nb, width):
     if b < 0 or b >= nb:
         return 0
     cov = 0
+    pax, pay, pbx, pby, pnx = pk[0], pk[1], pk[2], pk[3], pk[4]
+    # Branch-free, so that it vectorises: a segment the row does not cross may divide by
+    # zero (hence numpy's error model), and is then not counted anyway.
     for k in range(start[b], start[b + 1]):
-        ay = pk[k, 1]
-        by = pk[k, 3]
-        if (ay > y) == (by > y):
-            continue
-        w = pk[k, 0] + (y - ay) / (by - ay) * (pk[k, 2] - pk[k, 0])
-        if (w - x) * sign <= 0.0:
-            continue
-        if pk[k, 4] * sign > 0.0:
-            cov += 1
-        else:
-            cov -= 1
+        ay = pay[k]
+        by = pby[k]
+        ax = pax[k]
+        w = ax + (y - ay) / (by - ay) * (pbx[k] - ax)
+        hit = ((ay > y) != (by > y)) & ((w - x) * sign > 0.0)
+        c = 1 if pnx[k] * sign > 0.0 else -1
+        cov += c if hit else 0
     return cov
 
 
@@ -301,7 +303,7 @@ def _is_outer(mx, my, s, nrm, start, pk, nb, width, raster, steps, ratio, margin
 
 
 @njit(cache=True, nogil=True)
-def _probe_crossings(s, n, q, nrm, start, items, pk, nb, width, seen, stamp, crt, crs):
+def _probe_crossings(s, n, q, nrm, start, items, pk, nb, width, seen, stamp, crt, crs, near):
     """The segments that cross the path of the probes of segment ``s``'s ``n`` pieces
     (their middles, moved off ``s`` as :func:`_is_outer` does), from the first probe to
     the last: writes where (``crt``, 0 … 1 along the path) and how the layer count
@@ -309,7 +311,7 @@ def _probe_crossings(s, n, q, nrm, start, items, pk, nb, width, seen, stamp, crt
     many; −1 when one touches the path, runs along it or crosses it at a probe (the count
     is then taken at each probe). ``seen`` (one slot per segment) must not hold ``stamp``
     beforehand. The layer count changes only across a segment, so one count and these
-    changes give the count at every probe."""
+    changes give the count at every probe. ``near``: scratch, as long as the longest band."""
     ax, ay, bx, by = q[s, 0, 0], q[s, 0, 1], q[s, 1, 0], q[s, 1, 1]
     ex, ey = 1e-4 * nrm[s, 0], 1e-4 * nrm[s, 1]
     t0, t1 = 0.5 / n, (n - 0.5) / n
@@ -322,15 +324,21 @@ def _probe_crossings(s, n, q, nrm, start, items, pk, nb, width, seen, stamp, crt
     b1 = min(int(np.floor(yhi / width)), nb - 1)
     m = 0
     seen[s] = stamp
+    pax, pay, pbx, pby = pk[0], pk[1], pk[2], pk[3]
     for b in range(b0, b1 + 1):
-        for k in range(start[b], start[b + 1]):
+        k0 = start[b]
+        # the bounding boxes first, in one pass that vectorises
+        for k in range(k0, start[b + 1]):
+            near[k - k0] = not (max(pax[k], pbx[k]) < xlo or min(pax[k], pbx[k]) > xhi
+                                or max(pay[k], pby[k]) < ylo or min(pay[k], pby[k]) > yhi)
+        for k in range(k0, start[b + 1]):
+            if not near[k - k0]:
+                continue
             r = items[k]
             if seen[r] == stamp:
                 continue                       # s itself, or met in another band
             seen[r] = stamp
-            cx, cy, gx, gy = pk[k, 0], pk[k, 1], pk[k, 2], pk[k, 3]
-            if max(cx, gx) < xlo or min(cx, gx) > xhi or max(cy, gy) < ylo or min(cy, gy) > yhi:
-                continue
+            cx, cy, gx, gy = pk[0, k], pk[1, k], pk[2, k], pk[3, k]
             o1 = dx * (cy - p0y) - dy * (cx - p0x)
             o2 = dx * (gy - p0y) - dy * (gx - p0x)
             if (o1 > 0.0 and o2 > 0.0) or (o1 < 0.0 and o2 < 0.0):
@@ -364,6 +372,23 @@ def _seg_dist(px, py, ax, ay, bx, by, sx, sy):
         t = min(max(((px - ax) * dx + (py - ay) * dy) / dd, 0.0), 1.0)
     ex, ey = px - ax - t * dx, py - ay - t * dy
     return np.sqrt(ex * ex + ey * ey)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _seg_dists(px, py, pk, k0, k1, sx, sy, out):
+    """:func:`_seg_dist` from ``p`` to the segments ``pk[:, k0:k1]`` into ``out[:k1 - k0]``,
+    the same operations branch-free so that they vectorise (a zero-length segment divides
+    by zero, and its quotient is not used)."""
+    px, py = px * sx, py * sy
+    pax, pay, pbx, pby = pk[0], pk[1], pk[2], pk[3]
+    for k in range(k0, k1):
+        ax, ay, bx, by = pax[k] * sx, pay[k] * sy, pbx[k] * sx, pby[k] * sy
+        dx, dy = bx - ax, by - ay
+        dd = dx * dx + dy * dy
+        tt = ((px - ax) * dx + (py - ay) * dy) / dd
+        t = min(max(tt, 0.0), 1.0) if dd > 0 else 0.0
+        ex, ey = px - ax - t * dx, py - ay - t * dy
+        out[k - k0] = np.sqrt(ex * ex + ey * ey)
 
 
 #: Height of the bands, raster pixels.
@@ -439,6 +464,8 @@ def outer_distances(q, qthird, pts, sx, sy, max_len, raster, steps, ratio, margi
     cand_d = np.empty(n_seg)
     cand_s = np.empty(n_seg, np.int64)
     piece_d = np.empty(int(counts.max()))
+    band_d = np.empty(int(np.max(start[1:] - start[:-1])))
+    near_band = np.empty(band_d.shape[0], np.bool_)
     for i in range(n_pts):
         px, py = pts[i, 0], pts[i, 1]
         b0 = min(max(int(np.floor(py / BAND)), 0), nb - 1)
@@ -466,15 +493,16 @@ def outer_distances(q, qthird, pts, sx, sy, max_len, raster, steps, ratio, margi
             else:
                 b = -1
             if b >= 0:
+                _seg_dists(px, py, pk, start[b], start[b + 1], sx, sy, band_d)
                 for k in range(start[b], start[b + 1]):
                     s = items[k]
                     if stamp[s] == i:
                         continue
                     stamp[s] = i
-                    ax, bx = pk[k, 0], pk[k, 2]
+                    ax, bx = pk[0, k], pk[2, k]
                     if (min(ax, bx) - px) * sx >= best or (px - max(ax, bx)) * sx >= best:
                         continue                   # too far sideways
-                    d = _seg_dist(px, py, ax, pk[k, 1], bx, pk[k, 3], sx, sy)
+                    d = band_d[k - start[b]]
                     if d < best:
                         cand_d[nc] = d
                         cand_s[nc] = s
@@ -525,7 +553,7 @@ def outer_distances(q, qthird, pts, sx, sy, max_len, raster, steps, ratio, margi
                             # one ray count and the changes along the probes' path give
                             # every piece's count: covered, inner; uncovered, outer without
                             # a raster, else that piece's raster look-up decides
-                            m = _probe_crossings(s, n, q, nrm, start, items, pk, nb, BAND, seen, n_scans, crt, crs)
+                            m = _probe_crossings(s, n, q, nrm, start, items, pk, nb, BAND, seen, n_scans, crt, crs, near_band)
                             if m >= 0:
                                 nx = nrm[s, 0]
                                 cov = _coverage(mx + 1e-4 * nx, my + 1e-4 * nrm[s, 1], 1.0 if nx >= 0.0 else -1.0,
@@ -675,6 +703,30 @@ def active_subset(c, lim, faces, edges, edge_faces, n_vertices):
 
 
 @njit(cache=True, nogil=True)
+def _row_span(ax, ay, bx, by, cx, cy, py):
+    """Smallest and largest column where the row ``py`` meets the triangle ``abc``'s
+    edges (``lo > hi`` when it meets none)."""
+    lo = np.inf
+    hi = -np.inf
+    for e in range(3):
+        if e == 0:
+            x0, y0, x1, y1 = ax, ay, bx, by
+        elif e == 1:
+            x0, y0, x1, y1 = bx, by, cx, cy
+        else:
+            x0, y0, x1, y1 = cx, cy, ax, ay
+        if (y0 - py) * (y1 - py) <= 0.0:
+            if y0 == y1:
+                lo = min(lo, x0, x1)
+                hi = max(hi, x0, x1)
+            else:
+                x = x0 + (py - y0) / (y1 - y0) * (x1 - x0)
+                lo = min(lo, x)
+                hi = max(hi, x)
+    return lo, hi
+
+
+@njit(cache=True, nogil=True)
 def thickness(uv, depth, faces, H, W):
     """Signed sum of the depths of the projected triangles covering each pixel centre.
 
@@ -702,7 +754,13 @@ def thickness(uv, depth, faces, H, W):
         sign = 1.0 if s > 0 else -1.0
         for y in range(y0, y1 + 1):
             py = y + 0.5
-            for x in range(x0, x1 + 1):
+            # Test only the row's span (widened past rounding); the test itself decides.
+            xs, xe = x0, x1
+            lo, hi = _row_span(ax, ay, bx, by, cx, cy, py)
+            if lo <= hi:
+                xs = max(x0, int(np.ceil(lo - 0.5 - 1e-6)))
+                xe = min(x1, int(np.floor(hi - 0.5 + 1e-6)))
+            for x in range(xs, xe + 1):
                 px = x + 0.5
                 w0 = ((bx - px) * (cy - py) - (by - py) * (cx - px)) / s
                 w1 = ((cx - px) * (ay - py) - (cy - py) * (ax - px)) / s

@@ -55,6 +55,7 @@ the optimum under 0.5 mm picking noise); restarts stop below 1e-4 mm improvement
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -134,8 +135,9 @@ def _angle_deg(A: np.ndarray, B: np.ndarray) -> float:
 def _euler_xyz(deg) -> np.ndarray:
     """``Rz(c) Ry(b) Rx(a)`` for ``deg = (a, b, c)`` degrees: turns about the fixed axes, x
     first (scipy's ``Rotation.from_euler("xyz", ...)``, without its overhead in the hot loop)."""
-    a, b, c = np.radians(deg)
-    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
+    # math's functions on floats: the same values as numpy's here, without the overhead
+    a, b, c = (math.radians(float(v)) for v in deg)
+    ca, sa, cb, sb, cc, sc = math.cos(a), math.sin(a), math.cos(b), math.sin(b), math.cos(c), math.sin(c)
     return np.array([[cc * cb, cc * sb * sa - sc * ca, cc * sb * ca + sc * sa],
                      [sc * cb, sc * sb * sa + cc * ca, sc * sb * ca - cc * sa],
                      [-sb, cb * sa, cb * ca]])
@@ -283,7 +285,13 @@ class PoseCost:
         for k in range(6):
             pk = np.array(params, dtype=np.float64)
             pk[k] += step
-            stepped.append(pose_from_params(pk, self.base))
+            if k < 3:
+                stepped.append(pose_from_params(pk, self.base))
+            else:
+                # a translation step keeps the pose's rotation (the same numbers)
+                T = pose.copy()
+                T[:3, 3] = self.base[:3, 3] + pk[3:]
+                stepped.append(T)
         ds, Js, ws = [], [], []
         for i, (v, scale) in enumerate(zip(self.views, self._scales)):
             if active:

@@ -201,8 +201,25 @@ class PinholeView:
 def posed_rational(camera, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """:meth:`Camera.rational` of ``camera`` for points given in a frame at ``pose``
     (4×4, local → world): ``[p, 1]`` of the world point is ``pose @ [x, 1]``."""
-    A, B = camera.rational()
+    A, B = _rational_of(camera)
     return A @ pose, B @ pose
+
+
+def _rational_of(camera):
+    """``camera.rational()``, kept (read-only) on the camera after the first call: the
+    cameras are immutable, and the hot path asks for it at every evaluation."""
+    cached = getattr(camera, "_rational_cache", None)
+    if cached is None:
+        A, B = camera.rational()
+        A, B = np.array(A, dtype=np.float64), np.array(B, dtype=np.float64)
+        A.setflags(write=False)
+        B.setflags(write=False)
+        cached = (A, B)
+        try:
+            object.__setattr__(camera, "_rational_cache", cached)
+        except (AttributeError, TypeError):
+            pass                     # a camera without an instance dict: no cache
+    return cached
 
 
 @dataclass(frozen=True)

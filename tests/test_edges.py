@@ -32,6 +32,51 @@ def test_thickness_of_a_box_is_its_depth():
     assert abs(r.image[c[1], c[0]] - 20.0) < 0.05
 
 
+def _plain_thickness(uv, depth, faces, H, W):
+    """The thickness image by testing every pixel centre of each triangle's bounding box
+    (what the compiled kernel's row spans must reproduce, value for value)."""
+    img = np.zeros((H, W))
+    for i0, i1, i2 in faces:
+        (ax, ay), (bx, by), (cx, cy) = uv[i0], uv[i1], uv[i2]
+        s = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+        if abs(s) < 1e-12:
+            continue
+        x0, x1 = max(int(np.ceil(min(ax, bx, cx) - 0.5)), 0), min(int(np.floor(max(ax, bx, cx) - 0.5)), W - 1)
+        y0, y1 = max(int(np.ceil(min(ay, by, cy) - 0.5)), 0), min(int(np.floor(max(ay, by, cy) - 0.5)), H - 1)
+        if x1 < x0 or y1 < y0:
+            continue
+        px, py = np.meshgrid(np.arange(x0, x1 + 1) + 0.5, np.arange(y0, y1 + 1) + 0.5)
+        w0 = ((bx - px) * (cy - py) - (by - py) * (cx - px)) / s
+        w1 = ((cx - px) * (ay - py) - (cy - py) * (ax - px)) / s
+        w2 = 1.0 - w0 - w1
+        inside = (w0 >= 0) & (w1 >= 0) & (w2 >= 0)
+        val = np.sign(s) * (w0 * depth[i0] + w1 * depth[i1] + w2 * depth[i2])
+        img[y0:y1 + 1, x0:x1 + 1] += np.where(inside, val, 0.0)
+    return img
+
+
+def test_thickness_tests_only_each_rows_span_and_misses_no_pixel():
+    # Random triangles, with slivers, edges along rows and vertices on pixel centres:
+    # the kernel tests only the span of each row, and must give what testing the whole
+    # bounding box gives.
+    rng = np.random.default_rng(4)
+    uv = rng.uniform(0, 30, (300, 2))
+    uv[:40] = np.round(uv[:40]) + 0.5                    # on pixel centres
+    uv[40:80, 1] = np.round(uv[40:80, 1]) + 0.5          # on row centres
+    faces = rng.integers(0, 300, (400, 3))
+    faces[:50, 1] = faces[:50, 0] + 1                    # pairs of the grid-snapped ones
+    faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])]
+    faces = faces % 300
+    sliver = np.column_stack([uv[:20, 0], uv[:20, 1] + 1e-3 * np.arange(20)])
+    uv = np.vstack([uv, sliver + [0.3, 0.0], sliver + [0.0, 7.0]])
+    faces = np.vstack([faces, np.column_stack([np.arange(20), 300 + np.arange(20), 320 + np.arange(20)])])
+    depth = rng.uniform(-5, 5, len(uv))
+    got = K.thickness(np.ascontiguousarray(uv), depth, np.ascontiguousarray(faces, dtype=np.int64), 31, 32)
+    want = _plain_thickness(uv, depth, faces, 31, 32)
+    assert np.count_nonzero(want) > 500
+    assert np.array_equal(got, want)
+
+
 def _numpy_profile_match(I, M, MO, nwin, nsh, sigma_i, sigma_m):
     """The regression of step 3 written plainly (scipy filters, explicit least squares)."""
     from scipy import ndimage
