@@ -12,4 +12,4 @@ from importlib.metadata import PackageNotFoundError, version as _version
 try:
     __version__ = _version("spinereport")
 except PackageNotFoundError:  # running from a source tree
-    __version__ = "0.2.2"
+    __version__ = "0.2.3"

@@ -70,11 +70,19 @@ class RunOptions:
     #: shifts against their own fit to the picked points, rather than the view's over
     #: all levels. A reference's outline can sit 0.05-0.1 mm off the view's offset, and
     #: at a reference that becomes a tilt of a few tenths of a degree, multiplied up the
-    #: region. But its own median also carries its picked-point fit's error. Measured:
-    #: simulated thoracic EOS tx RMSE 1.07 -> 0.52 mm (seeds 1000-1002), while a 24-level
-    #: EOS case goes 0.07 -> 0.33 mm and the rotating-table example's rz 0.35 -> 0.45°.
-    #: Off by default.
-    image_reference_own_offsets: bool = False
+    #: region. But its own median also carries its picked-point fit's error, as far as
+    #: that error swells or shrinks the outline evenly: moving along the beam does so
+    #: through a pinhole (rotating table: magnification in both directions), in EOS only
+    #: across (the beam is parallel vertically: the width changes, the height does not),
+    #: so there the median says more of the edges than of the fit. ``"eos"`` (the
+    #: default) gives EOS references their own offsets and keeps the view's for the
+    #: rotating table; ``"always"`` or ``"never"`` (or True/False) for every case.
+    #: Measured, own against the view's: EOS, simulated thoracic tx RMSE 1.07 -> 0.52 mm
+    #: (seeds 1000-1002, the one Table 1 cell beyond #2's bounds otherwise); the demo
+    #: and example EOS cases' thoracic tx 0.48 -> 0.09 mm, ry 0.23 -> 0.15°, lumbar tx
+    #: 0.17 -> 0.10 mm; a 24-level EOS case thoracic tx 0.07 -> 0.33 mm. Rotating table,
+    #: simulated thoracic tx 0.7 -> 0.8 mm and the example's rz 0.35 -> 0.45°.
+    image_reference_own_offsets: str | bool = "eos"
     #: Options of the other levels' refits with image contours: Gauss–Newton from their
     #: fit, whose optimum the hundreds of image points make smooth enough.
     image_fit: FitOptions = field(default_factory=lambda: FitOptions(fine_nm=False, gn_tol_mm=1e-4))
@@ -234,14 +242,27 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
     return out
 
 
+def _own_offsets(setting, modality: str) -> bool:
+    """Whether the references of a ``modality`` case take their own offsets, for
+    :attr:`RunOptions.image_reference_own_offsets`."""
+    if setting is True or setting == "always":
+        return True
+    if setting is False or setting == "never":
+        return False
+    if setting == "eos":
+        return modality == "eos"
+    raise ValueError(f"image_reference_own_offsets must be 'eos', 'always' or 'never', got {setting!r}")
+
+
 def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptions, options_for, say,
                   caches) -> None:
     """Refine the fitted levels with image contour points (:mod:`spinereport.edges`), in
     place. Each round detects the edges along every fitted outline at the current poses
     and refits each level (fine stage) to its picked and image points together; the
     views' offsets come from the first round, against the fits to the picked points
-    alone (with ``image_reference_own_offsets``, a reference vertebra's are its own). A level whose picked points end well above their own optimum keeps that
-    optimum (see :class:`RunOptions`)."""
+    alone; a reference vertebra's are its own where ``image_reference_own_offsets`` says
+    so. A level whose picked points end well above their own optimum keeps that optimum
+    (see :class:`RunOptions`)."""
     eo = options.edges
     # The first round searches further: an axial rotation a few degrees off (the least
     # observable turn) moves parts of the outline by more than the later rounds' range.
@@ -259,6 +280,8 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
 
     extra = {lv: [0, 0.0] for lv in ok}
     refs = set(case.references.values())
+    own_offsets = _own_offsets(options.image_reference_own_offsets, case.modality)
+    images = {}                     # view -> the radiograph as float64, made once for every round
 
     def rounds(lv):
         return options.image_reference_rounds if lv in refs else options.image_rounds
@@ -270,7 +293,9 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
             t_det = time.perf_counter()
             eo_round = first if rnd == 0 else eo
             try:
-                det = detect_view(case.images[v], acq.cameras[v], case.models, poses, case.spacing_mm,
+                if v not in images:
+                    images[v] = np.ascontiguousarray(case.images[v], dtype=np.float64)
+                det = detect_view(images[v], acq.cameras[v], case.models, poses, case.spacing_mm,
                                   levels=list(poses) if rnd == 0 else todo, order=order, options=eo_round,
                                   dense=refs)
             except Exception as exc:  # the picked-point fits stand
@@ -304,7 +329,7 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
                     return
             for lv in todo:
                 found.setdefault(lv, {})[v] = det[lv]
-                if (rnd == 0 and lv in refs and options.image_reference_own_offsets
+                if (rnd == 0 and lv in refs and own_offsets
                         and len(det[lv].delta) >= options.image_min_points):
                     own.setdefault(lv, {})[v] = float(np.median(det[lv].delta))
                 cap = options.image_reference_points if lv in refs else eo.max_points

@@ -212,11 +212,22 @@ def test_image_contours_refine_the_fit(tmp_path, modality):
     assert sum(b for _, b in angles) < 0.5 * sum(a for a, _ in angles), angles
 
 
+def test_own_offsets_are_for_eos_references_unless_told():
+    from spinereport.pipeline import _own_offsets
+
+    assert _own_offsets("eos", "eos") and not _own_offsets("eos", "conventional")
+    for modality in ("eos", "conventional"):
+        assert _own_offsets("always", modality) and _own_offsets(True, modality)
+        assert not _own_offsets("never", modality) and not _own_offsets(False, modality)
+    with pytest.raises(ValueError, match="image_reference_own_offsets"):
+        _own_offsets("sometimes", "eos")
+
+
 def test_a_reference_vertebra_can_take_its_own_offsets(tmp_path):
     root, truth, _ = write_case(tmp_path / "c", modality="eos", levels=("L3", "L4", "L5"), seed=5,
                                 contour_noise_px=1.0, radiographs="projections")
-    shared = run_case(root).result
-    own = run_case(root, options=RunOptions(image_reference_own_offsets=True)).result
+    shared = run_case(root, options=RunOptions(image_reference_own_offsets="never")).result
+    own = run_case(root).result                      # an EOS case: the default gives them
     for res in (shared, own):
         # the other levels carry the view's offsets, the same in both runs
         assert res.levels["L3"].image_offsets_mm == res.levels["L4"].image_offsets_mm
