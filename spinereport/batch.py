@@ -115,6 +115,12 @@ def input_hash(case_dir, *, version: str = __version__) -> str:
     return h.hexdigest()
 
 
+def case_bytes(case_dir) -> int:
+    """Total size of a case's files: what the batch orders its work by (largest first,
+    so that a big case does not start last and keep one worker busy alone at the end)."""
+    return sum(p.stat().st_size for p in Path(case_dir).rglob("*") if p.is_file())
+
+
 def _bad_name(name: str) -> str:
     if name in (".", "..") or "/" in name or "\\" in name or name.startswith(".") or "\0" in name:
         return f"case name {name!r} cannot be used as a directory name"
@@ -451,6 +457,7 @@ def run_batch(root, out, *, jobs: int | None = None, force: bool = False, execut
             continue
         tasks.append(CaseTask(str(cdir), str(out), name, digest, version, runner, options))
 
+    tasks.sort(key=lambda t: -case_bytes(t.case_dir))   # stable: equal sizes keep path order
     with _progress(len(tasks), progress) as bar:
         if tasks:
             own = executor is None

@@ -195,3 +195,31 @@ def test_find_cases_follows_links_once(tmp_path):
     (root / "sub" / "loop").symlink_to(root)
     found = batch.find_cases(root)
     assert len(found) == 1 and found[0].resolve() == (store / "kept").resolve()
+
+
+def test_the_largest_cases_start_first_and_the_rows_keep_path_order(tmp_path):
+    from concurrent.futures import Executor, Future
+
+    class Recording(Executor):
+        """Runs each task at once, in this process, and notes the order they came in."""
+
+        def __init__(self):
+            self.order = []
+
+        def submit(self, fn, task):
+            self.order.append(task.name)
+            f = Future()
+            f.set_result(fn(task))
+            return f
+
+    root, out = tmp_path / "cases", tmp_path / "out"
+    write_case(root / "a-small", levels=("L5",), seed=1)
+    write_case(root / "b-large", levels=("L2", "L3", "L4", "L5"), seed=2)
+    write_case(root / "c-medium", levels=("L4", "L5"), seed=3)
+    sizes = {d.name: batch.case_bytes(d) for d in root.iterdir()}
+    assert sizes["b-large"] > sizes["c-medium"] > sizes["a-small"]
+    ex = Recording()
+    s = batch.run_batch(root, out, executor=ex, runner=fake_run_to_dir, progress=False)
+    assert ex.order == ["b-large", "c-medium", "a-small"]
+    assert [r["name"] for r in s.rows] == ["a-small", "b-large", "c-medium"]
+    assert s.exit_code == 0
