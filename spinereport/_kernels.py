@@ -11,7 +11,8 @@ from numba import njit
 
 __all__ = ["project_rational", "silhouette_segments", "bounds", "draw_segments", "outer_pieces", "outer_distances", "projected_distances",
            "nearest_jacobian", "active_subset",
-           "min_distances", "thickness", "line_profiles", "raster_sample", "profile_match", "beam_cosines"]
+           "min_distances", "thickness", "line_profiles", "raster_sample", "profile_match", "face_frames",
+           "beam_cosines"]
 
 
 @njit(cache=True, nogil=True)
@@ -637,14 +638,17 @@ def nearest_jacobian(V, uv, vert, t, As, Bs, pts, sx, sy, step):
         nx, ny = ex / L, ey / L
         for k in range(6):
             A, B = As[k], Bs[k]
-            dc = np.zeros(2)
+            dc0 = 0.0                          # scalars: no array per point and step
+            dc1 = 0.0
             for j, w in ((a, 1.0 - tt), (b, tt)):
                 x, y, z = V[j, 0], V[j, 1], V[j, 2]
-                for c in range(2):
-                    u = ((A[c, 0] * x + A[c, 1] * y + A[c, 2] * z + A[c, 3])
-                         / (B[c, 0] * x + B[c, 1] * y + B[c, 2] * z + B[c, 3]))
-                    dc[c] += w * (u - uv[j, c]) / step
-            J[i, k] = -(nx * dc[0] * sx + ny * dc[1] * sy)
+                u = ((A[0, 0] * x + A[0, 1] * y + A[0, 2] * z + A[0, 3])
+                     / (B[0, 0] * x + B[0, 1] * y + B[0, 2] * z + B[0, 3]))
+                dc0 += w * (u - uv[j, 0]) / step
+                u = ((A[1, 0] * x + A[1, 1] * y + A[1, 2] * z + A[1, 3])
+                     / (B[1, 0] * x + B[1, 1] * y + B[1, 2] * z + B[1, 3]))
+                dc1 += w * (u - uv[j, 1]) / step
+            J[i, k] = -(nx * dc0 * sx + ny * dc1 * sy)
     return J
 
 
@@ -927,23 +931,54 @@ def profile_match(I, M, MO, nwin, nsh, sigma_i, sigma_m):
 
 
 @njit(cache=True, nogil=True)
+def face_frames(V, F):
+    """Unit normals ``(m, 3)`` (``(b - a) × (c - a)``, zero-length ones left unscaled) and
+    centroids ``(m, 3)`` of the triangles ``F`` of ``V``: the same numbers as numpy's
+    ``cross``, ``linalg.norm`` and ``mean`` (the same operations, in the same order)."""
+    m = F.shape[0]
+    n = np.empty((m, 3))
+    c = np.empty((m, 3))
+    for f in range(m):
+        a, b, d = F[f, 0], F[f, 1], F[f, 2]
+        a0, a1, a2 = V[b, 0] - V[a, 0], V[b, 1] - V[a, 1], V[b, 2] - V[a, 2]
+        b0, b1, b2 = V[d, 0] - V[a, 0], V[d, 1] - V[a, 1], V[d, 2] - V[a, 2]
+        x = a1 * b2 - a2 * b1
+        y = a2 * b0 - a0 * b2
+        z = a0 * b1 - a1 * b0
+        L = max(np.sqrt((x * x + y * y) + z * z), 1e-12)
+        n[f, 0], n[f, 1], n[f, 2] = x / L, y / L, z / L
+        for k in range(3):
+            c[f, k] = ((V[a, k] + V[b, k]) + V[d, k]) / 3
+    return n, c
+
+
+@njit(cache=True, nogil=True)
 def beam_cosines(n_loc, c_loc, R, t, M, o):
     """Cosine between each face's normal and the beam through its centre, the model at
     pose ``(R, t)``: ``n_loc``, ``c_loc`` ``(m, 3)`` local unit normals and centres, the
     beam through world point ``p`` along ``M p + o`` (:meth:`Camera.ray_affine`)."""
     m = n_loc.shape[0]
     out = np.empty(m)
+    # scalars, not small arrays: an array per face would be allocated in the loop
     for f in range(m):
-        nw = np.zeros(3)
-        cw = np.zeros(3)
-        for i in range(3):
-            nw[i] = R[i, 0] * n_loc[f, 0] + R[i, 1] * n_loc[f, 1] + R[i, 2] * n_loc[f, 2]
-            cw[i] = R[i, 0] * c_loc[f, 0] + R[i, 1] * c_loc[f, 1] + R[i, 2] * c_loc[f, 2] + t[i]
+        n0, n1, n2 = n_loc[f, 0], n_loc[f, 1], n_loc[f, 2]
+        c0, c1, c2 = c_loc[f, 0], c_loc[f, 1], c_loc[f, 2]
+        nw0 = R[0, 0] * n0 + R[0, 1] * n1 + R[0, 2] * n2
+        nw1 = R[1, 0] * n0 + R[1, 1] * n1 + R[1, 2] * n2
+        nw2 = R[2, 0] * n0 + R[2, 1] * n1 + R[2, 2] * n2
+        cw0 = R[0, 0] * c0 + R[0, 1] * c1 + R[0, 2] * c2 + t[0]
+        cw1 = R[1, 0] * c0 + R[1, 1] * c1 + R[1, 2] * c2 + t[1]
+        cw2 = R[2, 0] * c0 + R[2, 1] * c1 + R[2, 2] * c2 + t[2]
+        d0 = M[0, 0] * cw0 + M[0, 1] * cw1 + M[0, 2] * cw2 + o[0]
+        d1 = M[1, 0] * cw0 + M[1, 1] * cw1 + M[1, 2] * cw2 + o[1]
+        d2 = M[2, 0] * cw0 + M[2, 1] * cw1 + M[2, 2] * cw2 + o[2]
         dot = 0.0
+        dot += nw0 * d0
+        dot += nw1 * d1
+        dot += nw2 * d2
         nn = 0.0
-        for i in range(3):
-            d = M[i, 0] * cw[0] + M[i, 1] * cw[1] + M[i, 2] * cw[2] + o[i]
-            dot += nw[i] * d
-            nn += d * d
+        nn += d0 * d0
+        nn += d1 * d1
+        nn += d2 * d2
         out[f] = dot / np.sqrt(nn)
     return out

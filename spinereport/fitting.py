@@ -228,10 +228,8 @@ class PoseCost:
         m = self.model
         local = self._cache.get(("local", id(m)))
         if local is None or local[0] is not m:
-            tri = m.vertices[m.faces]
-            n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-            n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-            local = self._cache[("local", id(m))] = (m, np.ascontiguousarray(n), np.ascontiguousarray(tri.mean(axis=1)))
+            n, c = K.face_frames(np.ascontiguousarray(m.vertices, dtype=np.float64), np.ascontiguousarray(m.faces))
+            local = self._cache[("local", id(m))] = (m, n, c)
         _, n_loc, c_loc = local
         M, o = view.camera.ray_affine()
         c = K.beam_cosines(n_loc, c_loc, np.ascontiguousarray(self._active_base[:3, :3]),

@@ -147,3 +147,21 @@ def test_ray_affine_runs_along_the_rays_and_the_beam_cosines_use_it(kind):
         t = rng.uniform(-50, 50, 3)
         want = ((n @ R.T) * cam.ray_direction(P @ R.T + t)).sum(axis=1)
         np.testing.assert_allclose(beam_cosines(n, np.ascontiguousarray(P), R, t, M, o), want, atol=1e-12)
+
+
+def test_face_frames_are_numpys_normals_and_centroids_to_the_bit():
+    # the active sets are built from them; the same numbers keep fits reproducible
+    import trimesh
+
+    from spinereport._kernels import face_frames
+
+    m = trimesh.creation.icosphere(subdivisions=3, radius=17.0)
+    rng = np.random.default_rng(8)
+    V = np.asarray(m.vertices) * [1.0, 0.6, 1.4] + rng.normal(scale=0.3, size=m.vertices.shape) + [3.0, -40.0, 900.0]
+    F = np.vstack([np.asarray(m.faces, dtype=np.int64), [[0, 0, 1]]])          # and a degenerate one
+    tri = V[F]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    got_n, got_c = face_frames(V, F)
+    assert np.array_equal(got_n, n)
+    assert np.array_equal(got_c, tri.mean(axis=1))
