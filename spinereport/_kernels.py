@@ -10,7 +10,7 @@ import numpy as np
 from numba import njit
 
 __all__ = ["project_rational", "silhouette_segments", "bounds", "draw_segments", "outer_pieces", "outer_distances", "projected_distances",
-           "nearest_jacobian", "active_subset",
+           "outline_linearised", "nearest_jacobian", "active_subset",
            "min_distances", "thickness", "line_profiles", "raster_sample", "profile_match", "face_frames",
            "beam_cosines"]
 
@@ -617,6 +617,34 @@ def projected_distances(V, A, B, faces, edges, edge_faces, pts, sx, sy, up, marg
         P[i, 0] = (pts[i, 0] - lo[0]) * up + margin
         P[i, 1] = (pts[i, 1] - lo[1]) * up + margin
     return outer_distances(q, qt, P, sx / up, sy / up, max_len, _EMPTY_RASTER, steps, 1.0, margin)[0]
+
+
+@njit(cache=True, nogil=True)
+def outline_linearised(V, A, B, As, Bs, faces, edges, edge_faces, pts, sx, sy, up, margin, max_len, steps, step):
+    """One view of :meth:`spinereport.fitting.PoseCost.linearised` without the hole test,
+    in one call: :func:`project_rational`, :func:`silhouette_segments`,
+    :func:`outer_distances` and :func:`nearest_jacobian` as
+    :func:`spinereport.silhouette.outline_nearest` chains them. Returns the distances
+    ``(p,)`` mm (``inf`` when nothing projects) and their derivatives ``(p, 6)``."""
+    uv = project_rational(V, A, B)
+    seg, third, eid = silhouette_segments(uv, faces, edges, edge_faces)
+    p = pts.shape[0]
+    if seg.shape[0] == 0:
+        return np.full(p, np.inf), np.zeros((p, 6))
+    lo, _ = bounds(seg)
+    q, qt = to_raster(seg, third, lo, up, margin)
+    P = np.empty_like(pts)
+    for i in range(p):
+        P[i, 0] = (pts[i, 0] - lo[0]) * up + margin
+        P[i, 1] = (pts[i, 1] - lo[1]) * up + margin
+    d, near, t = outer_distances(q, qt, P, sx / up, sy / up, max_len, _EMPTY_RASTER, steps, 1.0, margin)
+    vert = np.full((p, 2), -1, np.int64)
+    for i in range(p):
+        if near[i] >= 0:
+            e = eid[near[i]]
+            vert[i, 0] = edges[e, 0]
+            vert[i, 1] = edges[e, 1]
+    return d, nearest_jacobian(V, uv, vert, t, As, Bs, pts, sx, sy, step)
 
 
 @njit(cache=True, nogil=True)

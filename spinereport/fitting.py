@@ -66,7 +66,8 @@ from scipy.spatial.transform import Rotation
 from . import _kernels as K
 from .geometry import posed_rational
 from .models import VertebraModel
-from .silhouette import outer_segments, outline_distances, outline_nearest, projected_outline_distances
+from .silhouette import (MARGIN_PX, PIECE_PX, PROBE_STEPS, outer_segments, outline_distances, outline_nearest,
+                         projected_outline_distances)
 
 __all__ = ["FitOptions", "ViewData", "PoseCost", "FitResult", "fit_vertebra", "pose_from_params",
            "contour_angle_start", "raster_factor", "refine_vertebra"]
@@ -185,6 +186,7 @@ class PoseCost:
         self.active_deg = active_deg
         self._scales = [(v.spacing_mm[1], v.spacing_mm[0]) for v in self.views]
         self._vertices = np.ascontiguousarray(model.vertices, dtype=np.float64)
+        self._contours = [np.ascontiguousarray(v.contour, dtype=np.float64).reshape(-1, 2) for v in self.views]
         self._active = None
         self._active_base = None
         self._cache = {} if active_cache is None else active_cache
@@ -296,14 +298,21 @@ class PoseCost:
                 V, F, E, EF = self._active[i]
             else:
                 V, F, E, EF = self._vertices, self.model.faces, self.edges, self.edge_faces
-            uv = K.project_rational(V, *posed_rational(v.camera, pose))
-            d, vert, t = outline_nearest(uv, F, E, EF, v.contour, scale, up=self.up, holes=self.holes)
+            A, B = posed_rational(v.camera, pose)
             cams = [posed_rational(v.camera, P) for P in stepped]
             As = np.ascontiguousarray([c[0] for c in cams], dtype=np.float64)
             Bs = np.ascontiguousarray([c[1] for c in cams], dtype=np.float64)
-            J = K.nearest_jacobian(V, uv, np.ascontiguousarray(vert, dtype=np.int64), t, As, Bs,
-                                   np.ascontiguousarray(v.contour, dtype=np.float64), float(scale[0]),
-                                   float(scale[1]), float(step))
+            pts = self._contours[i]
+            if not self.holes:
+                # the same chain as below, in one compiled call
+                d, J = K.outline_linearised(V, A, B, As, Bs, F, E, EF, pts, float(scale[0]), float(scale[1]),
+                                            float(self.up), float(MARGIN_PX), PIECE_PX, PROBE_STEPS, float(step))
+            else:
+                uv = K.project_rational(V, A, B)
+                d, vert, t = outline_nearest(uv, F, E, EF, pts, scale, up=self.up, margin_px=MARGIN_PX,
+                                             holes=True)
+                J = K.nearest_jacobian(V, uv, np.ascontiguousarray(vert, dtype=np.int64), t, As, Bs, pts,
+                                       float(scale[0]), float(scale[1]), float(step))
             ds.append(d)
             Js.append(J)
             ws.append(np.full(len(d), 1.0 / max(len(d), 1)))

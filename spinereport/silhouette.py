@@ -43,6 +43,8 @@ __all__ = ["silhouette_edges", "outer_segments", "outline_distances", "outline_n
 PIECE_PX = 2.0
 #: Outward probe distances, raster pixels.
 PROBE_STEPS = np.array([1.5, 2.5, 3.5])
+#: Border of the rasters around the silhouette, raster pixels.
+MARGIN_PX = 3
 
 
 def silhouette_edges(uv: np.ndarray, faces: np.ndarray, edges: np.ndarray,
@@ -60,7 +62,7 @@ def silhouette_edges(uv: np.ndarray, faces: np.ndarray, edges: np.ndarray,
     return K.silhouette_segments(np.ascontiguousarray(uv, dtype=np.float64), faces, edges, edge_faces)[0]
 
 
-def outer_segments(uv, faces, edges, edge_faces, *, up: int = 4, margin_px: int = 3,
+def outer_segments(uv, faces, edges, edge_faces, *, up: int = 4, margin_px: int = MARGIN_PX,
                    connect_up: int | None = None) -> np.ndarray:
     """Segments of the outer boundary of the union of the projected triangles.
 
@@ -120,7 +122,7 @@ _NO_RASTER = np.zeros((0, 0), np.uint8)
 
 
 def outline_distances(uv, faces, edges, edge_faces, points, scale=(1.0, 1.0), *, up: int = 4,
-                      margin_px: int = 3, connect_up: int | None = None, holes: bool = True) -> np.ndarray:
+                      margin_px: int = MARGIN_PX, connect_up: int | None = None, holes: bool = True) -> np.ndarray:
     """Distance from each picked point to the nearest point of the outer outline.
 
     The same value as ``point_segment_distances(points, outer_segments(...), scale)``
@@ -157,7 +159,7 @@ def outline_distances(uv, faces, edges, edge_faces, points, scale=(1.0, 1.0), *,
 
 
 def projected_outline_distances(V, A, B, faces, edges, edge_faces, points, scale=(1.0, 1.0), *,
-                                up: int = 4, margin_px: int = 3) -> np.ndarray:
+                                up: int = 4, margin_px: int = MARGIN_PX) -> np.ndarray:
     """``outline_distances(uv, ..., holes=False)`` for ``uv`` the projection of the
     vertices ``V (n, 3)`` by the rational camera ``(A, B)`` (each ``(2, 4)``: pixel ``k`` is
     ``A[k]·[v, 1] / B[k]·[v, 1]``, see :meth:`spinereport.geometry.Camera.rational`), in
@@ -168,7 +170,7 @@ def projected_outline_distances(V, A, B, faces, edges, edge_faces, points, scale
 
 
 def outline_nearest(uv, faces, edges, edge_faces, points, scale=(1.0, 1.0), *, up: int = 4,
-                    margin_px: int = 3, connect_up: int | None = None, holes: bool = True):
+                    margin_px: int = MARGIN_PX, connect_up: int | None = None, holes: bool = True):
     """:func:`outline_distances`, and where each nearest point is: ``(d (p,) mm,
     vertices (p, 2) int, t (p,))`` — the nearest outline point of point ``i`` lies on the
     edge between vertices ``vertices[i]``, at ``t[i]`` from the first (``-1`` and 0 when

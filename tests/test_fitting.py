@@ -185,3 +185,42 @@ def test_the_setup_warm_up_fits_its_ellipsoid_in_both_geometries():
 
     errors = warm_up()
     assert len(errors) == 2 and max(errors) < 0.2
+
+
+@pytest.mark.parametrize("which", ["lumbar_eos_case", "lumbar_conv_case"])
+def test_the_compiled_linearisation_is_the_step_by_step_one(which, request):
+    # PoseCost.linearised without the hole test runs one compiled chain; it must give
+    # the numbers of projecting, finding the outline and differentiating step by step.
+    from spinereport import _kernels as K
+    from spinereport.geometry import posed_rational
+    from spinereport.silhouette import outline_nearest
+
+    case, acq = request.getfixturevalue(which)
+    lv = "L3"
+    views = _views(case, acq, lv)
+    T = pose_from_params([1.5, -2.0, 3.0, 0.4, -0.3, 0.5], case.truth[lv])
+    cost = PoseCost(case.models[lv], views, up=3, holes=False)
+    cost.set_base(T)
+    x = np.array([0.2, -0.1, 0.3, 0.05, 0.0, -0.05])
+    d, J, w = cost.linearised(x, step=1e-3)
+    pose = pose_from_params(x, T)
+    stepped = []
+    for k in range(6):
+        pk = x.copy()
+        pk[k] += 1e-3
+        stepped.append(pose_from_params(pk, T))
+    ds, Js = [], []
+    for v in views:
+        m = case.models[lv]
+        V = np.ascontiguousarray(m.vertices, dtype=np.float64)
+        uv = K.project_rational(V, *posed_rational(v.camera, pose))
+        scale = (v.spacing_mm[1], v.spacing_mm[0])
+        dd, vert, t = outline_nearest(uv, m.faces, *m.edges, v.contour, scale, up=3, holes=False)
+        As = np.array([posed_rational(v.camera, P)[0] for P in stepped])
+        Bs = np.array([posed_rational(v.camera, P)[1] for P in stepped])
+        Js.append(K.nearest_jacobian(V, uv, vert.astype(np.int64), t, As, Bs, np.ascontiguousarray(v.contour, dtype=float),
+                                     float(scale[0]), float(scale[1]), 1e-3))
+        ds.append(dd)
+    assert np.array_equal(d, np.concatenate(ds))
+    assert np.array_equal(J, np.vstack(Js))
+    assert np.abs(J).sum() > 0 and w.sum() == pytest.approx(len(views))
