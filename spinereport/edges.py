@@ -179,8 +179,8 @@ def profile_shifts(image: np.ndarray, P, N, mm_per_px, own: Raster, others=(), *
                    options: EdgeOptions = EdgeOptions()):
     """Shift of the image's outline against the model's at each sample (step 3 of the
     module docstring): ``(delta (k,) mm, r2 (k,), ok (k,) bool)``; ``ok`` is False where
-    the best shift is at the end of the searched range. ``image`` float64, pixel centres
-    at integer ``[column, row]``."""
+    the best shift is at the end of the searched range. ``image`` float32 or float64,
+    pixel centres at integer ``[column, row]``."""
     o = options
     k = len(P)
     if k == 0:
@@ -213,7 +213,9 @@ def detect_view(image: np.ndarray, camera, models: dict, poses: dict, spacing_mm
     neighbours whose shadows join the model profile; default: the order of ``poses``).
     Levels in ``dense`` keep up to ``options.max_samples_dense`` samples.
     """
-    img = np.ascontiguousarray(image, dtype=np.float64)
+    # float32 radiographs (as the case reader gives them) are sampled as they are: each
+    # value is widened to float64 as it is read, the same numbers without a float64 copy
+    img = np.ascontiguousarray(image if image.dtype in (np.float32, np.float64) else image.astype(np.float64))
     order = order or {lv: i for i, lv in enumerate(poses)}
     levels = list(poses) if levels is None else list(levels)
     needed = [lv for lv in poses

@@ -281,7 +281,6 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
     extra = {lv: [0, 0.0] for lv in ok}
     refs = set(case.references.values())
     own_offsets = _own_offsets(options.image_reference_own_offsets, case.modality)
-    images = {}                     # view -> the radiograph as float64, made once for every round
 
     def rounds(lv):
         return options.image_reference_rounds if lv in refs else options.image_rounds
@@ -293,9 +292,7 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
             t_det = time.perf_counter()
             eo_round = first if rnd == 0 else eo
             try:
-                if v not in images:
-                    images[v] = np.ascontiguousarray(case.images[v], dtype=np.float64)
-                det = detect_view(images[v], acq.cameras[v], case.models, poses, case.spacing_mm,
+                det = detect_view(case.images[v], acq.cameras[v], case.models, poses, case.spacing_mm,
                                   levels=list(poses) if rnd == 0 else todo, order=order, options=eo_round,
                                   dense=refs)
             except Exception as exc:  # the picked-point fits stand

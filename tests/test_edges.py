@@ -140,6 +140,10 @@ def test_compiled_profiles_sample_as_scipy_does():
         ref += ndimage.map_coordinates(img, [X[..., 1].ravel(), X[..., 0].ravel()], order=1,
                                        mode="nearest").reshape(I.shape)
     np.testing.assert_allclose(I, ref / len(tang), atol=1e-12)
+    # a float32 radiograph (as cases are read) is sampled as its float64 copy, to the bit
+    img32 = img.astype(np.float32)
+    assert np.array_equal(K.line_profiles(img32, P, N, scale, s, tang),
+                          K.line_profiles(img32.astype(np.float64), P, N, scale, s, tang))
     # A raster with a zero border: bilinear with its pixel centres at +0.5, zero beyond.
     R = np.zeros((30, 30))
     R[3:-3, 3:-3] = rng.uniform(size=(24, 24))
