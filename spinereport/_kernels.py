@@ -401,27 +401,80 @@ def outer_pieces(seg, q, qthird, max_len, raster, steps, ratio, margin):
     """Every outer piece of the silhouette segments (see the block comment). ``seg`` in
     pixels, ``q`` and ``qthird`` the same in raster coordinates; ``ratio`` and ``margin`` as
     :func:`_is_outer`. Returns the kept parts,
-    pixels ``(p, 2, 2)``, runs of consecutive kept pieces of a segment joined."""
+    pixels ``(p, 2, 2)``, runs of consecutive kept pieces of a segment joined.
+
+    Where several pieces of a segment pass the raster's test, their layer counts come from
+    one count and the crossings along the probes' path (:func:`_probe_crossings`, as
+    :func:`outer_distances` takes them), not from a ray each."""
     n_seg = q.shape[0]
     nrm = _normals(q, qthird)
     start, items, nb, pk = _bands(q, nrm, BAND)
     counts, offset, total = _pieces(q, max_len)
     out = np.empty((total, 2, 2))
+    nmax = int(counts.max()) if n_seg else 1
+    passed = np.empty(nmax, np.bool_)
+    keep = np.empty(nmax + 1, np.bool_)
+    covs = np.empty(nmax, np.int64)
+    seen = np.full(n_seg, -1, np.int64)
+    crt = np.empty(n_seg)
+    crs = np.empty(n_seg, np.int64)
+    near = np.empty(max(int(np.max(start[1:] - start[:-1])), 1), np.bool_)
+    has_raster = raster.shape[0] > 0
     j = 0
     for s in range(n_seg):
         dx = q[s, 1, 0] - q[s, 0, 0]
         dy = q[s, 1, 1] - q[s, 0, 1]
         n = counts[s]
+        nx, ny = nrm[s, 0], nrm[s, 1]
+        sign = 1.0 if nx >= 0.0 else -1.0
+        for k in range(n + 1):
+            keep[k] = False
+        if dx != 0.0 or dy != 0.0:
+            # the raster's test (as _is_outer takes it), piece by piece
+            npass = 0
+            for k in range(n):
+                tm = (k + 0.5) / n
+                ok = not has_raster
+                if has_raster:
+                    rx = (q[s, 0, 0] + tm * dx - margin) * ratio + margin
+                    ry = (q[s, 0, 1] + tm * dy - margin) * ratio + margin
+                    for st in steps:
+                        if _at(raster, rx + st * nx, ry + st * ny) == 128:
+                            ok = True
+                            break
+                passed[k] = ok
+                npass += ok
+            m = -1
+            if npass >= 3:
+                m = _probe_crossings(s, n, q, nrm, start, items, pk, nb, BAND, seen, s, crt, crs, near)
+            if m >= 0:
+                kk = 0
+                while not passed[kk]:
+                    kk += 1
+                tm = (kk + 0.5) / n
+                cov = _coverage(q[s, 0, 0] + tm * dx + 1e-4 * nx, q[s, 0, 1] + tm * dy + 1e-4 * ny, sign,
+                                pk, start, nb, BAND)
+                tk = kk / (n - 1)
+                for k3 in range(n):
+                    t3 = k3 / (n - 1)
+                    c3 = cov
+                    for c in range(m):
+                        if tk < crt[c] < t3:
+                            c3 += crs[c]
+                        elif t3 < crt[c] < tk:
+                            c3 -= crs[c]
+                    keep[k3] = passed[k3] and c3 <= 0
+            else:
+                for k in range(n):
+                    if passed[k]:
+                        tm = (k + 0.5) / n
+                        keep[k] = _coverage(q[s, 0, 0] + tm * dx + 1e-4 * nx, q[s, 0, 1] + tm * dy + 1e-4 * ny,
+                                            sign, pk, start, nb, BAND) <= 0
         run = -1
         for k in range(n + 1):
-            keep = False
-            if k < n and (dx != 0.0 or dy != 0.0):
-                tm = (k + 0.5) / n
-                keep = _is_outer(q[s, 0, 0] + tm * dx, q[s, 0, 1] + tm * dy, s, nrm, start, pk, nb, BAND,
-                                 raster, steps, ratio, margin)
-            if keep and run < 0:
+            if keep[k] and run < 0:
                 run = k
-            elif not keep and run >= 0:
+            elif not keep[k] and run >= 0:
                 t0 = run / n
                 t1 = k / n
                 for c in range(2):

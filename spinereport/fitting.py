@@ -66,8 +66,7 @@ from scipy.spatial.transform import Rotation
 from . import _kernels as K
 from .geometry import posed_rational
 from .models import VertebraModel
-from .silhouette import (MARGIN_PX, PIECE_PX, PROBE_STEPS, outer_segments, outline_distances, outline_nearest,
-                         projected_outline_distances)
+from .silhouette import MARGIN_PX, PIECE_PX, PROBE_STEPS, outer_segments, outline_distances, outline_nearest
 
 __all__ = ["FitOptions", "ViewData", "PoseCost", "FitResult", "fit_vertebra", "pose_from_params",
            "contour_angle_start", "raster_factor", "refine_vertebra"]
@@ -259,9 +258,10 @@ class PoseCost:
                 V, F, E, EF = self._vertices, self.model.faces, self.edges, self.edge_faces
             A, B = posed_rational(v.camera, pose)
             if self.holes:
-                d = outline_distances(K.project_rational(V, A, B), F, E, EF, v.contour, scale, up=self.up)
-            else:
-                d = projected_outline_distances(V, A, B, F, E, EF, v.contour, scale, up=self.up)
+                d = outline_distances(K.project_rational(V, A, B), F, E, EF, self._contours[i], scale, up=self.up)
+            else:       # projected_outline_distances, called directly in the search's loop
+                d = K.projected_distances(V, A, B, F, E, EF, self._contours[i], float(scale[0]), float(scale[1]),
+                                          float(self.up), float(MARGIN_PX), PIECE_PX, PROBE_STEPS)
             out.append(float(d.mean()))
         return out
 

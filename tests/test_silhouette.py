@@ -244,3 +244,38 @@ def test_a_side_crossed_midway_is_outline_only_where_uncovered():
     np.testing.assert_allclose(whole, want, atol=1e-9)
     for holes in (True, False):
         np.testing.assert_allclose(outline_distances(uv, F, E, EF, pts, up=4, holes=holes), want, atol=1e-9)
+
+
+@pytest.mark.parametrize("view", ["frontal", "lateral"])
+def test_outer_pieces_classify_as_one_ray_per_piece(lumbar_eos_case, view):
+    # outer_pieces takes a segment's layer counts from one ray and the crossings along
+    # it; judging each piece on its own (_is_outer, a ray each) must keep the same pieces.
+    from spinereport import _kernels as K
+    from spinereport.silhouette import MARGIN_PX, PIECE_PX, PROBE_STEPS, _prepare
+
+    case, acq = lumbar_eos_case
+    m = case.models["L4"]
+    E, EF = m.edges
+    uv = acq.cameras[view].project(m.world_vertices(case.truth["L4"]))
+    seg, q, qt, lo, img, ratio, _ = _prepare(uv, m.faces, E, EF, 4, MARGIN_PX, None)
+    for raster in (img, np.zeros((0, 0), np.uint8)):
+        got = K.outer_pieces(seg, q, qt, PIECE_PX, raster, PROBE_STEPS, ratio, float(MARGIN_PX))
+        nrm = K._normals(q, qt)
+        start, items, nb, pk = K._bands(q, nrm, K.BAND)
+        counts = K._pieces(q, PIECE_PX)[0]
+        want = []
+        for s in range(len(q)):
+            d = q[s, 1] - q[s, 0]
+            n = int(counts[s])
+            keep = [bool(d.any()) and K._is_outer(*(q[s, 0] + (k + 0.5) / n * d), s, nrm, start, pk, nb, K.BAND,
+                                                  raster, PROBE_STEPS, ratio, float(MARGIN_PX)) for k in range(n)]
+            k = 0
+            while k < n:                                  # runs of kept pieces, joined
+                if keep[k]:
+                    r = k
+                    while k < n and keep[k]:
+                        k += 1
+                    want.append([seg[s, 0] + r / n * (seg[s, 1] - seg[s, 0]), seg[s, 0] + k / n * (seg[s, 1] - seg[s, 0])])
+                k += 1
+        assert len(got) > 50
+        assert np.array_equal(got, np.array(want))
