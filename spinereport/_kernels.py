@@ -362,6 +362,23 @@ def _probe_crossings(s, n, q, nrm, start, items, pk, nb, width, seen, stamp, crt
 
 
 @njit(cache=True, nogil=True)
+def _counts_along(cov, kk, n, m, crt, crs, covs):
+    """Layer counts at all ``n`` probes of a segment into ``covs``, from the count
+    ``cov`` at probe ``kk`` and the ``m`` changes ``crs`` at ``crt`` along the probes'
+    path (:func:`_probe_crossings`)."""
+    tk = kk / (n - 1)
+    for k3 in range(n):
+        t3 = k3 / (n - 1)
+        c3 = cov
+        for c in range(m):
+            if tk < crt[c] < t3:
+                c3 += crs[c]
+            elif t3 < crt[c] < tk:
+                c3 -= crs[c]
+        covs[k3] = c3
+
+
+@njit(cache=True, nogil=True)
 def _seg_dist(px, py, ax, ay, bx, by, sx, sy):
     """Distance from ``p`` to segment ``ab`` after scaling columns by ``sx``, rows by ``sy``."""
     ax, ay, bx, by = ax * sx, ay * sy, bx * sx, by * sy
@@ -454,16 +471,9 @@ def outer_pieces(seg, q, qthird, max_len, raster, steps, ratio, margin):
                 tm = (kk + 0.5) / n
                 cov = _coverage(q[s, 0, 0] + tm * dx + 1e-4 * nx, q[s, 0, 1] + tm * dy + 1e-4 * ny, sign,
                                 pk, start, nb, BAND)
-                tk = kk / (n - 1)
+                _counts_along(cov, kk, n, m, crt, crs, covs)
                 for k3 in range(n):
-                    t3 = k3 / (n - 1)
-                    c3 = cov
-                    for c in range(m):
-                        if tk < crt[c] < t3:
-                            c3 += crs[c]
-                        elif t3 < crt[c] < tk:
-                            c3 -= crs[c]
-                    keep[k3] = passed[k3] and c3 <= 0
+                    keep[k3] = passed[k3] and covs[k3] <= 0
             else:
                 for k in range(n):
                     if passed[k]:
@@ -612,16 +622,7 @@ def outer_distances(q, qthird, pts, sx, sy, max_len, raster, steps, ratio, margi
                                 nx = nrm[s, 0]
                                 cov = _coverage(mx + 1e-4 * nx, my + 1e-4 * nrm[s, 1], 1.0 if nx >= 0.0 else -1.0,
                                                 pk, start, nb, BAND)
-                                tk = kk / (n - 1)
-                                for k3 in range(n):
-                                    t3 = k3 / (n - 1)
-                                    c3 = cov
-                                    for c in range(m):
-                                        if tk < crt[c] < t3:
-                                            c3 += crs[c]
-                                        elif t3 < crt[c] < tk:
-                                            c3 -= crs[c]
-                                    covs[k3] = c3
+                                _counts_along(cov, kk, n, m, crt, crs, covs)
                                 for k3 in range(n):
                                     if covs[k3] > 0:
                                         state[offset[s] + k3] = 0
