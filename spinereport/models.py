@@ -103,10 +103,12 @@ def mesh_edges(faces: np.ndarray, *, pair_pinched: bool = False, vertices: np.nd
     F = np.asarray(faces, dtype=np.int64)
     e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
     fid = np.tile(np.arange(len(F)), 3)
-    key = np.sort(e, axis=1)
-    order = np.lexsort((key[:, 1], key[:, 0]))
-    key, fid = key[order], fid[order]
-    same = (key[1:] == key[:-1]).all(axis=1)
+    lo, hi = np.minimum(e[:, 0], e[:, 1]), np.maximum(e[:, 0], e[:, 1])
+    # edges by (low, high) vertex: one stable sort of a single key, as a lexsort of the two
+    code = lo * (int(F.max()) + 1 if len(F) else 1) + hi
+    order = np.argsort(code, kind="stable")
+    key, fid, code = np.column_stack([lo, hi])[order], fid[order], code[order]
+    same = code[1:] == code[:-1]
     starts = np.flatnonzero(np.r_[True, ~same])
     counts = np.diff(np.r_[starts, len(key)])
     bad = counts != 2
