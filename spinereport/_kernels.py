@@ -11,7 +11,7 @@ from numba import njit
 
 __all__ = ["project_rational", "silhouette_segments", "bounds", "draw_segments", "outer_pieces", "outer_distances", "projected_distances",
            "outline_linearised", "nearest_jacobian", "active_subset",
-           "min_distances", "thickness", "line_profiles", "raster_sample", "profile_match", "face_frames",
+           "min_distances", "thickness", "line_profiles", "raster_sample", "profile_match", "edge_order", "face_frames",
            "beam_cosines"]
 
 
@@ -1010,6 +1010,33 @@ def profile_match(I, M, MO, nwin, nsh, sigma_i, sigma_m):
         r2[i] = R2[j]
         ok[i] = 0 < j < nshift - 1
     return delta, r2, ok
+
+
+@njit(cache=True, nogil=True)
+def edge_order(lo, hi, n_vertices):
+    """The stable order of the edges ``(lo[i], hi[i])`` by ``lo``, then ``hi``: what
+    ``np.argsort(lo * n_vertices + hi, kind="stable")`` gives, by a counting sort on ``lo``
+    and an insertion sort of each (small) run on ``hi``."""
+    n = lo.shape[0]
+    start = np.zeros(n_vertices + 1, np.int64)
+    for i in range(n):
+        start[lo[i] + 1] += 1
+    for v in range(n_vertices):
+        start[v + 1] += start[v]
+    fill = start[:-1].copy()
+    order = np.empty(n, np.int64)
+    for i in range(n):
+        order[fill[lo[i]]] = i
+        fill[lo[i]] += 1
+    for v in range(n_vertices):
+        for j in range(start[v] + 1, start[v + 1]):
+            x = order[j]
+            k = j - 1
+            while k >= start[v] and hi[order[k]] > hi[x]:
+                order[k + 1] = order[k]
+                k -= 1
+            order[k + 1] = x
+    return order
 
 
 @njit(cache=True, nogil=True)

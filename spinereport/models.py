@@ -22,6 +22,7 @@ from functools import cached_property
 
 import numpy as np
 
+from . import _kernels as K
 from .interrupt import reraise_if_stopping
 
 __all__ = ["LPS_TO_RAS", "VertebraModel", "body_frame", "mesh_edges", "load_mesh"]
@@ -104,9 +105,10 @@ def mesh_edges(faces: np.ndarray, *, pair_pinched: bool = False, vertices: np.nd
     e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
     fid = np.tile(np.arange(len(F)), 3)
     lo, hi = np.minimum(e[:, 0], e[:, 1]), np.maximum(e[:, 0], e[:, 1])
-    # edges by (low, high) vertex: one stable sort of a single key, as a lexsort of the two
-    code = lo * (int(F.max()) + 1 if len(F) else 1) + hi
-    order = np.argsort(code, kind="stable")
+    # edges by (low, high) vertex, stably (as a lexsort of the two would order them)
+    nv = int(F.max()) + 1 if len(F) else 1
+    code = lo * nv + hi
+    order = K.edge_order(lo, hi, nv)
     key, fid, code = np.column_stack([lo, hi])[order], fid[order], code[order]
     same = code[1:] == code[:-1]
     starts = np.flatnonzero(np.r_[True, ~same])

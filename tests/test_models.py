@@ -163,3 +163,13 @@ def test_decimated_copies_of_simulated_models_are_decimated(tmp_path):
         except MeshError:
             pinched += 1
     assert pinched, "no model pinched: the case no longer tests the pairing"
+
+
+def test_edge_order_is_the_stable_sort_by_low_then_high_vertex():
+    from spinereport._kernels import edge_order
+
+    rng = np.random.default_rng(2)
+    lo = rng.integers(0, 50, 3000)
+    hi = lo + rng.integers(0, 6, 3000)                  # many repeats, as the edges of faces
+    want = np.lexsort((hi, lo))                         # stable: ties keep their order
+    assert np.array_equal(edge_order(lo, hi, int(hi.max()) + 1), want)
