@@ -211,10 +211,12 @@ class VertebraModel:
         F = np.asarray(F, dtype=np.int64)
         try:
             # decimation leaves the odd edge where two sheets meet; those are split
-            mesh_edges(F, pair_pinched=True)
+            edges = mesh_edges(F, pair_pinched=True, vertices=V)
         except MeshError:
             return self
-        return VertebraModel(self.level, V, F, self.frame_ct)
+        coarse = VertebraModel(self.level, V, F, self.frame_ct)
+        coarse.__dict__["edges"] = edges      # what its ``edges`` would compute again
+        return coarse
 
     def world_vertices(self, pose: np.ndarray) -> np.ndarray:
         """Vertices at ``pose`` (local → world), ``(n, 3)`` mm."""
