@@ -2,8 +2,8 @@
 
 ``make setup`` runs ``python -m spinereport.warm`` after installing, so that the first case
 a fresh install fits does not pay the ~3 s of compilation. It fits a sphere seen by an EOS
-pair and by a pinhole pair (every kernel, with the argument types the pipeline uses) and
-prints how long that took.
+pair and by a pinhole pair, and runs the image contour stage on a float32 radiograph
+(every kernel, with the argument types the pipeline uses), and prints how long that took.
 """
 from __future__ import annotations
 
@@ -31,6 +31,7 @@ def warm_up() -> list[float]:
     """Fit the test ellipsoid in both geometries; returns the position errors, mm."""
     import trimesh
 
+    from .edges import detect_view
     from .fitting import fit_vertebra
     from .geometry import EOSView, PinholeView
     from .models import VertebraModel
@@ -54,6 +55,10 @@ def warm_up() -> list[float]:
         start[:3, 3] += [1.0, 1.0, -1.0]
         fit = fit_vertebra(model, _views(cams, model, pose, spacing), start)
         errors.append(float(np.linalg.norm(fit.pose[:3, 3] - pose[:3, 3])))
+        # the image contour stage's kernels, on a float32 radiograph as cases are read
+        image = np.zeros((2000, 1024), np.float32)
+        for cam in cams.values():
+            detect_view(image, cam, {"L3": model}, {"L3": fit.pose}, spacing)
     print(f"spinereport: numba kernels compiled and cached in {time.perf_counter() - t0:.1f} s "
           f"(test fits within {max(errors):.2f} mm)")
     return errors
