@@ -33,11 +33,12 @@ from . import __version__, figures, render
 from .case import VIEWS
 from .levels import REGIONS
 
-__all__ = ["TEMPLATES", "SECTIONS", "ReportOptions", "FigureSet", "make_figures", "assemble",
+__all__ = ["TEMPLATE_PACKAGE", "SECTIONS", "ReportOptions", "FigureSet", "make_figures", "assemble",
            "write_report", "template_env"]
 
-#: Where the Jinja2 templates live (the repository's ``templates/``; an editable install).
-TEMPLATES = Path(__file__).resolve().parent.parent / "templates"
+#: The package holding the Jinja2 templates: the repository's ``templates/``, mapped into
+#: the package by ``pyproject.toml`` (in a wheel as in an editable install).
+TEMPLATE_PACKAGE = "spinereport.templates"
 
 #: The report's sections, in order: (anchor, title, caption of its figure or None).
 SECTIONS = (
@@ -222,12 +223,15 @@ def make_figures(case, acquisition, result, out_dir, *, options: ReportOptions =
 # ---------------------------------------------------------------- assembling
 
 def template_env():
-    """The Jinja2 environment over :data:`TEMPLATES` (autoescaped HTML)."""
+    """The Jinja2 environment over the templates of :data:`TEMPLATE_PACKAGE` (autoescaped
+    HTML). Raises RuntimeError when they are not installed."""
     import jinja2
 
-    if not TEMPLATES.is_dir():
-        raise RuntimeError(f"report templates not found at {TEMPLATES}")
-    env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(TEMPLATES)),
+    try:
+        loader = jinja2.PackageLoader(TEMPLATE_PACKAGE, "")
+    except (ImportError, ValueError) as exc:
+        raise RuntimeError(f"report templates not found: package {TEMPLATE_PACKAGE} is not installed ({exc})") from None
+    env = jinja2.Environment(loader=loader,
                              autoescape=jinja2.select_autoescape(["html", "j2"]),
                              undefined=jinja2.StrictUndefined, trim_blocks=True, lstrip_blocks=True)
     env.filters["num"] = _fmt

@@ -2,8 +2,8 @@
 
 Synthetic radiographs are rendered here from a known pinhole camera (the ball image is
 the line-integral thickness through the sphere, supersampled and blurred, so its
-centroid is the projection of the ball's centre to well under 0.05 px); the shared
-lumbar-conv example checks the detector against the detections its generator wrote.
+centroid is the projection of the ball's centre to well under 0.05 px); a simulated
+lumbar case checks the detector against the detections its simulator wrote.
 """
 from __future__ import annotations
 
@@ -20,8 +20,6 @@ from spinereport.case import read_case, read_image
 from spinereport.geometry import PinholeView, dlt
 from spinereport.markers import MarkerError, detect_blobs, find_markers
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-LUMBAR_CONV = SHARED / "examples" / "lumbar-conv"
 SPACING = (0.5, 0.5)
 SHAPE = (800, 800)
 
@@ -286,23 +284,22 @@ def test_bad_image_shape_is_a_value_error():
                      spacing_mm=SPACING, view="frontal")
 
 
-# ---------------------------------------------------------------- the shared example
+# ---------------------------------------------------------------- a simulated lumbar case
 
 def _given_camera(cal, view):
     ids = sorted(cal[view])
     return dlt(np.array([cal["markers"][i] for i in ids]), np.array([cal[view][i] for i in ids])).camera
 
 
-def test_lumbar_conv_cameras_from_detected_markers(tmp_path):
+def test_lumbar_conv_cameras_from_detected_markers(lumbar_conv_dir, tmp_path):
     """lumbar-conv with its detections removed: build_cameras finds the markers itself.
 
     The detections it finds must be those calibration.json gives (which carry about
     0.3 px of noise), and the camera must agree with the one from the given detections.
     """
-    assert LUMBAR_CONV.is_dir(), f"the shared example is expected at {LUMBAR_CONV}"
     case_dir = tmp_path / "lumbar-conv"
-    shutil.copytree(LUMBAR_CONV, case_dir)
-    cal = json.loads((LUMBAR_CONV / "calibration.json").read_text())
+    shutil.copytree(lumbar_conv_dir, case_dir)
+    cal = json.loads((lumbar_conv_dir / "calibration.json").read_text())
     (case_dir / "calibration.json").write_text(json.dumps({"markers": cal["markers"]}))
 
     case = read_case(case_dir)
@@ -320,18 +317,18 @@ def test_lumbar_conv_cameras_from_detected_markers(tmp_path):
         assert d.max() < 1.0 and np.median(d) < 0.6, f"{view}: median {np.median(d):.2f}, max {d.max():.2f} px"
         diff = np.linalg.norm(acq.cameras[view].project(X_all) - _given_camera(cal, view).project(X_all), axis=1)
         assert diff.max() < 0.5, f"{view}: cameras differ by up to {diff.max():.2f} px"
-    # the case directory the test read from was a copy; the shared example is untouched
-    assert json.loads((LUMBAR_CONV / "calibration.json").read_text()) == cal
+    # the case directory the test read from was a copy; the original is untouched
+    assert json.loads((lumbar_conv_dir / "calibration.json").read_text()) == cal
 
 
-def test_lumbar_conv_mirrored_image_is_still_calibrated():
+def test_lumbar_conv_mirrored_image_is_still_calibrated(lumbar_conv_dir):
     """A mirrored radiograph of the (mirror-symmetric) lumbar-conv panels still calibrates.
 
     The layout cannot tell a mirrored image from mirrored labels; either way the DLT
     explains the balls to well under a pixel.
     """
-    img, _ = read_image(LUMBAR_CONV / "lateral.png")
-    cal = json.loads((LUMBAR_CONV / "calibration.json").read_text())
+    img, _ = read_image(lumbar_conv_dir / "lateral.png")
+    cal = json.loads((lumbar_conv_dir / "calibration.json").read_text())
     markers = {k: np.array(v) for k, v in cal["markers"].items()}
     found = find_markers(img[:, ::-1], markers, spacing_mm=(0.4, 0.4), view="lateral")
     assert len(found) >= 50

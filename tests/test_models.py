@@ -32,8 +32,9 @@ def test_body_frame_finds_the_body_centroid():
     assert m.center_mass[1] < 8
 
 
-def test_body_frame_on_real_anatomy_matches_the_examples(lumbar_eos_case):
-    """The shared examples' frames (body centroids from the true shapes) against ours."""
+def test_body_frame_on_real_anatomy_matches_the_true_frames(lumbar_eos_case):
+    """On the CT models of the real mean lumbar shapes, the body centroid lies where the
+    simulator's frames put it (found on the true shapes)."""
     case, _ = lumbar_eos_case
     for lv in ("L2", "L3", "L4"):
         m = case.models[lv]

@@ -6,19 +6,9 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from conftest import SHARED
 from spinereport import render
 from spinereport.models import mesh_edges
 from spinereport.silhouette import outer_segments
-
-
-@pytest.fixture(scope="module")
-def lumbar_conv_case():
-    from spinereport.calibration import build_cameras
-    from spinereport.case import read_case
-
-    case = read_case(SHARED / "examples" / "lumbar-conv")
-    return case, build_cameras(case)
 
 
 def _triangles_raster(uv, faces, roi, size):

@@ -12,7 +12,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import SHARED
 from report_helpers import truth_result
 from spinereport.report import write_report
 
@@ -147,12 +146,8 @@ def test_pdf_pages_not_blank_with_header_and_page_numbers(eos_report, tmp_path):
     assert "RMSE" in text
 
 
-def test_conventional_report_shows_calibration_and_failures(tmp_path):
-    from spinereport.calibration import build_cameras
-    from spinereport.case import read_case
-
-    case = read_case(SHARED / "examples" / "lumbar-conv")
-    acq = build_cameras(case)
+def test_conventional_report_shows_calibration_and_failures(lumbar_conv_case, tmp_path):
+    case, acq = lumbar_conv_case
     res = truth_result(case, acq, failed={"L2": "lateral contour has 2 points; need at least 6"})
     paths = write_report(case, acq, res, tmp_path)
     text = paths["html"].read_text()

@@ -11,7 +11,8 @@ import pytest
 from spinereport.case import read_case
 from spinereport.sim.simulate import ensure_demo_cases, marker_panels, simulate_case
 
-CHECK = Path(__file__).resolve().parents[2] / "shared" / "tools" / "check_case.py"
+#: The contract's independent checker (a copy of the one that ships with the contract).
+CHECK = Path(__file__).resolve().parent / "tools" / "check_case.py"
 SMALL = dict(levels="C6-C7", pixel_mm=1.0)
 
 
@@ -108,14 +109,29 @@ def test_marker_panels_not_edge_on():
 
 
 def test_ensure_demo_cases(tmp_path):
-    (tmp_path / "demo.toml").write_text(
+    recipe = tmp_path / "recipe.toml"
+    recipe.write_text(
         '[[case]]\nname = "tiny"\nmodality = "eos"\nlevels = "C7"\nseed = 1\npixel_mm = 1.5\n')
-    first = ensure_demo_cases(tmp_path)
-    assert first == [tmp_path / "tiny"]
-    stamp = (tmp_path / "tiny" / "frontal.png").stat().st_mtime_ns
-    assert ensure_demo_cases(tmp_path) == first
-    assert (tmp_path / "tiny" / "frontal.png").stat().st_mtime_ns == stamp
-    assert json.loads((tmp_path / "tiny" / "simulation.json").read_text())["recipe"]["seed"] == 1
+    first = ensure_demo_cases(tmp_path / "cases", recipe_file=recipe)
+    assert first == [tmp_path / "cases" / "tiny"]
+    stamp = (first[0] / "frontal.png").stat().st_mtime_ns
+    assert ensure_demo_cases(tmp_path / "cases", recipe_file=recipe) == first
+    assert (first[0] / "frontal.png").stat().st_mtime_ns == stamp
+    assert json.loads((first[0] / "simulation.json").read_text())["recipe"]["seed"] == 1
+
+
+def test_the_packaged_demo_recipes_are_valid():
+    """The recipes shipped in the package name three cases whose keys simulate_case takes."""
+    import inspect
+    import tomllib
+
+    from spinereport.data import DEMO_RECIPE, files
+
+    cases = tomllib.loads((files() / DEMO_RECIPE).read_text())["case"]
+    assert [c["name"] for c in cases] == ["demo-eos", "demo-conventional", "demo-eos-scoliosis"]
+    params = set(inspect.signature(simulate_case).parameters)
+    for c in cases:
+        assert set(c) - {"name"} <= params
 
 
 def test_marker_shadows_apart():

@@ -25,8 +25,8 @@ vertebral body. Two sources:
     The shapes are caricatures with the right sizes, not anatomy to measure.
 
 ``mean-lumbar`` (L2-L5)
-    The real mean shapes of ``../shared/data/lumbar-mean-shape/`` (Clouthier et al.,
-    J Biomech 2023;146:111421), read at run time. Their axes are +x anterior, y lateral,
+    The real mean shapes of Clouthier et al. (J Biomech 2023;146:111421; MIT licence),
+    shipped in ``spinereport/data/lumbar-mean-shape/`` and read at run time. Their axes are +x anterior, y lateral,
     +z cranial; they are turned into RAS by the *proper* rotation
     ``(X, Y, Z) = (-y, x, z)`` (det +1, so nothing is mirrored), split into connected
     components and sorted by height (L5 lowest). Their body centroid is found with
@@ -34,7 +34,6 @@ vertebral body. Two sources:
 """
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -43,7 +42,7 @@ import numpy as np
 from ..levels import LEVELS, level_index
 
 __all__ = ["Vertebra", "Morphometry", "morphometry", "procedural_vertebra",
-           "mean_lumbar_vertebrae", "default_mean_shape_dir", "PROCEDURAL_LEVELS",
+           "mean_lumbar_vertebrae", "PROCEDURAL_LEVELS",
            "MEAN_LUMBAR_LEVELS"]
 
 PROCEDURAL_LEVELS: tuple[str, ...] = LEVELS               # C1 .. L5
@@ -348,12 +347,35 @@ def procedural_vertebra(level: str, *, voxel_mm: float = 0.9) -> Vertebra:
                     m.vbh, m.disc)
 
 
-def default_mean_shape_dir() -> Path:
-    """``../shared/data/lumbar-mean-shape`` beside the repository (or ``$SPINEREPORT_MEAN_SHAPE``)."""
-    env = os.environ.get("SPINEREPORT_MEAN_SHAPE")
-    if env:
-        return Path(env)
-    return Path(__file__).resolve().parents[3] / "shared" / "data" / "lumbar-mean-shape"
+def _mean_shape_file(directory, stem: str):
+    """An open binary stream of ``stem`` (``.csv``, or ``.csv.gz`` as the package ships
+    it) in ``directory``, or in the package's data when ``directory`` is None."""
+    import gzip
+
+    if directory is None:
+        from ..data import MEAN_LUMBAR_SHAPE, files
+
+        root = files() / MEAN_LUMBAR_SHAPE
+    else:
+        root = Path(directory)
+    for name, opener in ((f"{stem}.csv.gz", gzip.open), (f"{stem}.csv", None)):
+        f = root / name
+        if f.is_file():
+            fh = f.open("rb")
+            return opener(fh) if opener else fh
+    raise ValueError(f"mean lumbar shape not found: no {stem}.csv or {stem}.csv.gz in {root}")
+
+
+def _read_csv(fh) -> np.ndarray:
+    """A numeric CSV, with or without one header row."""
+    with fh:
+        text = fh.read().decode("utf-8")
+    first, _, rest = text.partition("\n")
+    try:
+        [float(x) for x in first.split(",")]
+    except ValueError:
+        text = rest
+    return np.loadtxt(text.splitlines(), delimiter=",")
 
 
 def mean_lumbar_vertebrae(directory=None) -> dict:
@@ -362,8 +384,8 @@ def mean_lumbar_vertebrae(directory=None) -> dict:
     Parameters
     ----------
     directory : path, optional
-        Folder holding ``meanMesh_vertices.csv`` and ``meanMesh_faces.csv``
-        (default :func:`default_mean_shape_dir`).
+        Folder holding ``meanMesh_vertices.csv`` and ``meanMesh_faces.csv`` (or their
+        ``.csv.gz``); default the copy inside the package (``spinereport/data/``).
 
     Returns
     -------
@@ -373,12 +395,8 @@ def mean_lumbar_vertebrae(directory=None) -> dict:
 
     from ..models import body_frame
 
-    d = Path(directory) if directory is not None else default_mean_shape_dir()
-    vf, ff = d / "meanMesh_vertices.csv", d / "meanMesh_faces.csv"
-    if not vf.is_file() or not ff.is_file():
-        raise ValueError(f"mean lumbar shape not found in {d}")
-    V = np.loadtxt(vf, delimiter=",", skiprows=_header_rows(vf))
-    F = np.loadtxt(ff, delimiter=",", skiprows=_header_rows(ff)).astype(np.int64) - 1
+    V = _read_csv(_mean_shape_file(directory, "meanMesh_vertices"))
+    F = _read_csv(_mean_shape_file(directory, "meanMesh_faces")).astype(np.int64) - 1
     # data (x anterior, y lateral, z cranial) -> RAS by a proper rotation (no mirror)
     R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     V = V @ R.T
@@ -387,25 +405,13 @@ def mean_lumbar_vertebrae(directory=None) -> dict:
     if len(comps) != 4:
         raise ValueError(f"expected 4 vertebrae in the mean shape, found {len(comps)}")
     out = {}
-    heights = {}
     for lv, c in zip(("L5", "L4", "L3", "L2"), comps):
         if c.volume < 0:
             c.invert()
         Fr = body_frame(c.vertices, c.faces)
         out[lv] = np.asarray(c.vertices) - Fr[:3, 3], np.asarray(c.faces, np.int64)
-        heights[lv] = Fr[:3, 3]
     res = {}
     for lv, (Vl, Fl) in out.items():
         m = morphometry(lv)
         res[lv] = Vertebra(lv, Vl, Fl, m.vbh, m.disc)
     return res
-
-
-def _header_rows(path: Path) -> int:
-    with open(path) as fh:
-        first = fh.readline()
-    try:
-        [float(x) for x in first.split(",")]
-        return 0
-    except ValueError:
-        return 1

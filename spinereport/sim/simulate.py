@@ -601,15 +601,17 @@ _DEMO_KEYS = {"modality", "levels", "seed", "mode", "scoliosis_deg", "axial_rota
 
 
 def ensure_demo_cases(cases_dir, *, recipe_file=None, verbose: bool = False) -> list[Path]:
-    """Generate every demo case listed in ``cases/demo.toml`` that is missing or stale
-    (another recipe, or written by another :data:`SIM_VERSION`).
+    """Generate every demo case of the recipes that is missing or stale (another recipe,
+    or written by another :data:`SIM_VERSION`).
 
     Parameters
     ----------
     cases_dir : path
-        Holds ``demo.toml``; each case ``<name>`` is written to ``cases_dir/<name>/``.
+        Each case ``<name>`` is written to ``cases_dir/<name>/`` (created if needed).
     recipe_file : path, optional
-        Default ``cases_dir/demo.toml``.
+        A TOML file of ``[[case]]`` tables (the keyword arguments of :func:`simulate_case`
+        and a ``name``); default the recipes shipped in the package
+        (``spinereport/data/demo.toml``).
 
     Returns
     -------
@@ -617,9 +619,15 @@ def ensure_demo_cases(cases_dir, *, recipe_file=None, verbose: bool = False) -> 
         Every demo case directory, generated or already there.
     """
     cdir = Path(cases_dir)
-    rf = Path(recipe_file) if recipe_file is not None else cdir / "demo.toml"
-    with open(rf, "rb") as fh:
-        cfg = tomllib.load(fh)
+    if recipe_file is None:
+        from ..data import DEMO_RECIPE, files
+
+        rf = files() / DEMO_RECIPE
+        cfg = tomllib.loads(rf.read_text(encoding="utf-8"))
+    else:
+        rf = Path(recipe_file)
+        with open(rf, "rb") as fh:
+            cfg = tomllib.load(fh)
     out = []
     for entry in cfg.get("case", []):
         entry = dict(entry)
@@ -633,6 +641,7 @@ def ensure_demo_cases(cases_dir, *, recipe_file=None, verbose: bool = False) -> 
         if not _up_to_date(path, entry):
             if verbose:
                 print(f"generating demo case {path}", file=sys.stderr)
+            cdir.mkdir(parents=True, exist_ok=True)
             simulate_case(path, name=name, overwrite=True, verbose=verbose, **entry)
         out.append(path)
     return out
