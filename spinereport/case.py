@@ -25,7 +25,7 @@ import numpy as np
 
 from .interrupt import reraise_if_stopping
 from .levels import DEFAULT_REFERENCES, LEVELS, REGIONS, level_index, sort_levels
-from .models import LPS_TO_RAS, MeshError, VertebraModel, body_frame, load_mesh
+from .models import LPS_TO_RAS, MeshError, VertebraModel, body_frame, load_mesh, scale_problem
 
 __all__ = ["VIEWS", "MIN_CONTOUR_POINTS", "CaseError", "Picks", "Case", "read_case", "read_image"]
 
@@ -138,14 +138,35 @@ def _float_array(value) -> np.ndarray:
     """``value`` (nested lists of numbers) as float64; ValueError for anything else
     (strings, booleans, null, objects, ragged lists, integers beyond float range)."""
     try:
-        if any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in _leaves(value)):
-            raise ValueError("not a number")
+        for x in _leaves(value):
+            if isinstance(x, bool) or not isinstance(x, (int, float)):
+                raise ValueError(f"{_brief(x)} is not a number")
+            if isinstance(x, int) and not _finite(x):
+                raise ValueError(f"a number is out of range ({_short(x)})")
     except RecursionError:
         raise ValueError("nested too deeply") from None
     try:
         return np.asarray(value, dtype=np.float64)
     except OverflowError:
-        raise ValueError("number out of range") from None
+        raise ValueError("a number is out of range") from None
+
+
+def _short(x) -> str:
+    """A number for a message: huge integers by their number of digits."""
+    s = str(x)
+    return s if len(s) <= 20 else f"an integer of {len(s.lstrip('-'))} digits"
+
+
+def _brief(value) -> str:
+    s = repr(value)
+    return s if len(s) <= 40 else s[:37] + "..."
+
+
+def _bool(value, where: str) -> bool:
+    """A TOML boolean; anything else (``"false"``, 0, 1) is an error, not a truth value."""
+    if not isinstance(value, bool):
+        _fail(where, f"must be true or false, got {_brief(value)}")
+    return value
 
 
 def _finite(value) -> bool:
@@ -157,7 +178,7 @@ def _finite(value) -> bool:
 
 def _number(value, where: str, *, positive=False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not _finite(value):
-        _fail(where, f"must be a finite number, got {value!r}")
+        _fail(where, f"must be a finite number, got {_short(value) if isinstance(value, int) else _brief(value)}")
     if positive and value <= 0:
         _fail(where, f"must be positive, got {value!r}")
     return float(value)
@@ -166,8 +187,8 @@ def _number(value, where: str, *, positive=False) -> float:
 def _matrix4(value, where: str) -> np.ndarray:
     try:
         M = _float_array(value)
-    except (TypeError, ValueError):
-        _fail(where, "must be a 4x4 matrix of numbers")
+    except (TypeError, ValueError) as exc:
+        _fail(where, f"must be a 4x4 matrix of numbers ({exc})")
     if M.shape != (4, 4) or not np.isfinite(M).all():
         _fail(where, f"must be a finite 4x4 matrix, got shape {M.shape}")
     if not np.allclose(M[3], [0, 0, 0, 1], atol=1e-9):
@@ -238,9 +259,9 @@ def _looks_like_dicom(path: Path) -> bool:
         return False
 
 
-def _find_model(models_dir: Path, level: str):
-    hits = [p for p in sorted(models_dir.glob(f"{level}.*")) if p.suffix.lower() in MODEL_EXTENSIONS]
-    return hits[0] if hits else None
+def _model_files(models_dir: Path, level: str) -> list[Path]:
+    """The model files of ``level`` in ``models_dir`` (any case of the extension)."""
+    return [p for p in sorted(models_dir.glob(f"{level}.*")) if p.suffix.lower() in MODEL_EXTENSIONS]
 
 
 # ---------------------------------------------------------------- reading
@@ -279,13 +300,17 @@ def read_case(root, *, compute_frame=body_frame) -> Case:
         _fail("case.toml: modality", f"must be \"eos\" or \"conventional\", got {modality!r}")
 
     imgcfg = cfg.get("images")
-    if not isinstance(imgcfg, dict):
+    if imgcfg is None:
         _fail("case.toml: [images]", "section missing")
+    if not isinstance(imgcfg, dict):
+        _fail("case.toml: [images]", f"must be a table (frontal, lateral, pixel_spacing_mm), got {_brief(imgcfg)}")
     images, files, header_spacing = {}, {}, None
     for view in VIEWS:
         fname = imgcfg.get(view)
-        if not isinstance(fname, str):
+        if fname is None:
             _fail(f"case.toml: images.{view}", "missing (file name of the radiograph)")
+        if not isinstance(fname, str) or not fname:
+            _fail(f"case.toml: images.{view}", f"must be the file name of the radiograph, got {_brief(fname)}")
         files[view] = root / fname
         images[view], sp = read_image(files[view])
         header_spacing = header_spacing or sp
@@ -356,7 +381,7 @@ def read_case(root, *, compute_frame=body_frame) -> Case:
         truth_raw = _load_json(root / val["truth"], f"case.toml: validation.truth")
         if not isinstance(truth_raw, dict):
             _fail(str(val["truth"]), "must be an object keyed by level name")
-    case.ct_is_truth = bool(val.get("ct_is_truth", False))
+    case.ct_is_truth = _bool(val.get("ct_is_truth", False), "case.toml: validation.ct_is_truth")
 
     if not present:
         _fail("points.json", f"the case has no levels: no entries in points.json and no models in "
@@ -368,11 +393,11 @@ def read_case(root, *, compute_frame=body_frame) -> Case:
         if lv not in LEVELS:
             _fail(str(val["truth"]), f"{lv!r} is not a level name")
         T = _matrix4(M, f"{val['truth']}: {lv}")
-        if lv not in present or _find_model(models_dir, lv) is None:
+        if lv not in present or not (models_dir.is_dir() and _model_files(models_dir, lv)):
             case.level_problems.setdefault(
                 lv, f"{val['truth']} gives a pose for {lv}, but there is no model {mcfg.get('dir', 'models')}/{lv}.stl|.ply|.obj")
             continue
-        if lv not in case.frames_given:
+        if lv not in frames and lv not in case.level_problems:
             case.warnings.append(f"{lv}: truth given but no frame in frames.json; its errors use the computed frame")
         case.truth[lv] = T
     return case
@@ -380,8 +405,10 @@ def read_case(root, *, compute_frame=body_frame) -> Case:
 
 def _read_eos(cfg, case: Case):
     e = cfg.get("eos")
-    if not isinstance(e, dict):
+    if e is None:
         _fail("case.toml: [eos]", "section required when modality = \"eos\"")
+    if not isinstance(e, dict):
+        _fail("case.toml: [eos]", f"must be a table, got {_brief(e)}")
     out = {}
     for key in ("source_to_detector_mm", "source_to_isocenter_mm"):
         if key not in e:
@@ -402,11 +429,15 @@ def _read_eos(cfg, case: Case):
 
 def _read_conventional(cfg, case: Case):
     c = cfg.get("conventional")
-    if not isinstance(c, dict):
+    if c is None:
         _fail("case.toml: [conventional]", "section required when modality = \"conventional\"")
+    if not isinstance(c, dict):
+        _fail("case.toml: [conventional]", f"must be a table, got {_brief(c)}")
     fname = c.get("calibration")
-    if not isinstance(fname, str):
+    if fname is None:
         _fail("case.toml: conventional.calibration", "missing (file name of calibration.json)")
+    if not isinstance(fname, str) or not fname:
+        _fail("case.toml: conventional.calibration", f"must be the file name of calibration.json, got {_brief(fname)}")
     cal = _load_json(case.root / fname, "case.toml: conventional.calibration")
     if not isinstance(cal, dict) or not isinstance(cal.get("markers"), dict) or not cal["markers"]:
         _fail(f"{fname}: markers", "required: the world coordinates of every steel ball")
@@ -448,18 +479,26 @@ def _read_picks(case: Case, lv: str, entry) -> tuple[dict, str | None]:
     out, problem = {}, None
     for view in VIEWS:
         v = entry.get(view)
-        if not isinstance(v, dict):
+        if v is None:
             problem = problem or f"points.json: {lv}.{view} is missing"
             continue
+        if not isinstance(v, dict):
+            problem = problem or (f"points.json: {lv}.{view} must be an object with 'center' and 'contour', "
+                                  f"got {_brief(v)}")
+            continue
         H, W = case.images[view].shape
+        part = "center"
         try:
             center = _float_array(v.get("center", [np.nan, np.nan]))
-            contour = _float_array(v.get("contour", [])) if len(v.get("contour", [])) else np.zeros((0, 2))
-            if contour.ndim > 2 or (contour.ndim == 2 and contour.shape[1] != 2):
-                raise ValueError("not [column, row] pairs")
-            contour = contour.reshape(-1, 2)
-        except (TypeError, ValueError):
-            problem = problem or f"points.json: {lv}.{view}: points must be [column, row] number pairs"
+            part = "contour"
+            raw = v.get("contour", [])
+            if not isinstance(raw, list):
+                raise ValueError(f"must be a list of [column, row] pairs, got {_brief(raw)}")
+            contour = _float_array(raw) if raw else np.zeros((0, 2))
+            if contour.ndim != 2 or contour.shape[1] != 2:
+                raise ValueError(f"must be [column, row] pairs, got an array of shape {contour.shape}")
+        except (TypeError, ValueError) as exc:
+            problem = problem or f"points.json: {lv}.{view}.{part}: {exc}"
             continue
         if center.shape != (2,):
             problem = problem or f"points.json: {lv}.{view}.center must be [column, row]"
@@ -491,14 +530,23 @@ def _read_level(case: Case, lv, models_dir: Path, space, entry, frame_raw, compu
     picks, problem = _read_picks(case, lv, entry)
     if picks:
         case.points[lv] = picks
-    mpath = _find_model(models_dir, lv) if models_dir.is_dir() else None
-    if mpath is None:
+    hits = _model_files(models_dir, lv) if models_dir.is_dir() else []
+    if not hits:
         case.level_problems[lv] = (f"no model: expected {models_dir.name}/{lv}.stl, .ply or .obj")
         return
+    if len(hits) > 1:
+        names = " and ".join(f"{models_dir.name}/{p.name}" for p in hits)
+        case.level_problems[lv] = f"two model files for {lv}: {names}; keep one"
+        return
+    mpath = hits[0]
     try:
         V, F = load_mesh(mpath)
     except MeshError as exc:
         case.level_problems[lv] = f"model {models_dir.name}/{mpath.name}: {exc}"
+        return
+    scale = scale_problem(V)
+    if scale:
+        case.level_problems[lv] = f"model {models_dir.name}/{mpath.name}: {scale}"
         return
     if space == "LPS":
         V = V * np.array([-1.0, -1.0, 1.0])

@@ -25,7 +25,8 @@ class _Parser(argparse.ArgumentParser):
 
 def _run(args) -> int:
     from .case import CaseError
-    from .pipeline import RunOptions, run_to_dir
+    from .outputs import OutputError
+    from .pipeline import ReportError, RunOptions, run_to_dir
 
     def log(msg):
         if args.verbose:
@@ -37,22 +38,36 @@ def _run(args) -> int:
     except CaseError as exc:
         print(f"spinereport: {args.case}: {exc}", file=sys.stderr)
         return 2
+    except OutputError as exc:
+        print(f"spinereport: {exc}", file=sys.stderr)
+        return 2
+    except ReportError as exc:
+        print(os.path.join(args.out, "results.json"))
+        print(f"spinereport: {args.case}: {exc}", file=sys.stderr)
+        return 1
     print(os.path.join(args.out, "results.json"))
     if status:
         print(f"spinereport: {args.case}: some levels failed; see results.json", file=sys.stderr)
     return status
 
 
+def default_demo_cases() -> str:
+    """Where ``spinereport demo`` keeps the demo cases it simulates: the user's cache
+    (``$XDG_CACHE_HOME/spinereport/demo-cases``, by default ``~/.cache/...``)."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "spinereport", "demo-cases")
+
+
 def _demo(args) -> int:
-    """Make the embedded demo cases (first use only), run them as the nightly batch would,
-    and list the reports written."""
+    """Make the demo cases of the packaged recipes (first use only), run them as the
+    nightly batch would, and list the reports written."""
     import json
     from pathlib import Path
 
     from . import batch
     from .sim.simulate import ensure_demo_cases
 
-    cases = Path(args.cases)
+    cases = Path(args.cases or default_demo_cases())
     print(f"spinereport demo: demo cases in {cases}/ (simulated on first use)", file=sys.stderr)
     ensure_demo_cases(cases, verbose=True)
     bargs = build_parser().parse_args(["batch", str(cases), "--out", args.out] +
@@ -61,11 +76,10 @@ def _demo(args) -> int:
     out = Path(args.out)
     summary = out / "summary.json"
     if summary.is_file():
-        names = [c.get("name") for c in json.loads(summary.read_text()).get("cases", [])]
-        for name in names:
-            for f in ("report.html", "report.pdf"):
-                if (out / str(name) / f).is_file():
-                    print(out / str(name) / f)
+        for row in json.loads(summary.read_text()).get("cases", []):
+            for link in ("report", "pdf"):
+                if link in row.get("links", {}):
+                    print(out / row["links"][link])
     print(out / "index.html")
     return status
 
@@ -85,7 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_run)
 
     d = sub.add_parser("demo", help="run the embedded demo cases (simulated on first use) into a report")
-    d.add_argument("--cases", default="cases", help="directory of the demo cases (default: cases)")
+    d.add_argument("--cases", default=None,
+                   help="directory to simulate the demo cases into (default: ~/.cache/spinereport/demo-cases)")
     d.add_argument("--out", default="out/demo", help="output directory (default: out/demo)")
     d.add_argument("--jobs", type=int, default=None, help="worker processes (default: all CPUs)")
     d.set_defaults(func=_demo)

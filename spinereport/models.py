@@ -25,7 +25,8 @@ import numpy as np
 from . import _kernels as K
 from .interrupt import reraise_if_stopping
 
-__all__ = ["LPS_TO_RAS", "VertebraModel", "body_frame", "mesh_edges", "load_mesh"]
+__all__ = ["LPS_TO_RAS", "VertebraModel", "body_frame", "mesh_edges", "load_mesh", "scale_problem",
+           "VERTEBRA_SIZE_MM"]
 
 #: diag(-1, -1, 1, 1): LPS <-> RAS, its own inverse (a rotation of 180° about Z).
 LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
@@ -77,6 +78,34 @@ def load_mesh(path):
         # Inside-out surfaces have negative volume; turn them the right way.
         F = F[:, ::-1].copy()
     return V, F
+
+
+#: The range of a vertebra's size, mm: the largest side of its bounding box, from a
+#: cervical body alone (about 20 mm) to a lumbar vertebra with its transverse processes
+#: (about 95 mm), with a margin either way.
+VERTEBRA_SIZE_MM = (15.0, 150.0)
+#: Units a model file may have been written in by mistake, as mm per unit.
+_UNITS = (("metres", 1000.0), ("centimetres", 10.0), ("inches", 25.4), ("micrometres", 0.001))
+
+
+def scale_problem(vertices) -> str:
+    """Why a model's size says it is not a vertebra in millimetres, or "".
+
+    The size is the largest side of the bounding box of ``vertices`` ((n, 3), the file's
+    units). Outside :data:`VERTEBRA_SIZE_MM`, the message names the unit that would
+    bring it nearest a typical vertebra (60 mm) within the range.
+    """
+    size = float(np.ptp(np.asarray(vertices, float), axis=0).max())
+    lo, hi = VERTEBRA_SIZE_MM
+    if lo <= size <= hi:
+        return ""
+    fits = [(abs(np.log(size * k / 60.0)), unit, size * k) for unit, k in _UNITS if lo <= size * k <= hi]
+    guess = ""
+    if fits:
+        _, unit, mm = min(fits)
+        guess = f"; it looks like {unit} (as mm it would be {mm:.0f} mm across)"
+    return (f"the model is {size:.3g} across (the largest side of its bounding box), but a vertebra is "
+            f"{lo:.0f}-{hi:.0f} mm across{guess}: models must be in millimetres")
 
 
 def mesh_edges(faces: np.ndarray, *, pair_pinched: bool = False, vertices: np.ndarray | None = None):

@@ -2,20 +2,16 @@
 
 :func:`fit_case` is the numerical pipeline on a read case (no I/O); :func:`run_case`
 reads a case directory and fits it; :func:`run_to_dir` also writes ``results.json`` and
-the report into an output directory, atomically (a temporary directory renamed into
-place), and returns the contract's exit status.
+the report into an output directory, each file renamed into place whole and nothing
+else there touched (:mod:`spinereport.outputs`), and returns the contract's exit status.
 """
 from __future__ import annotations
 
 import datetime as _dt
-import glob
-import os
 import shutil
-import tempfile
 import time
 import traceback
 from dataclasses import asdict, dataclass, field, replace
-from pathlib import Path
 
 import numpy as np
 
@@ -28,9 +24,11 @@ from .fitting import FitOptions, PoseCost, ViewData, fit_vertebra, raster_factor
 from .geometry import triangulate
 from .interrupt import reraise_if_stopping
 from .levels import level_index
-from .results import CaseResult, LevelResult, public_mode, write_json_atomic
+from .outputs import check_output_dir, publish, remove_stale_staging, staging_dir
+from .results import CaseResult, LevelResult, write_json_atomic
 
-__all__ = ["RunOptions", "RunOutput", "fit_case", "run_case", "run_to_dir", "MAX_CENTRE_RESIDUAL_MM"]
+__all__ = ["RunOptions", "RunOutput", "ReportError", "RUN_OUTPUTS", "fit_case", "run_case", "run_to_dir",
+           "MAX_CENTRE_RESIDUAL_MM"]
 
 #: Body-centre rays further apart than this (RMS reprojection, mm) do not meet.
 MAX_CENTRE_RESIDUAL_MM = 10.0
@@ -421,32 +419,69 @@ def run_case(case_dir, *, options: RunOptions = RunOptions(), log=None) -> RunOu
     return RunOutput(case, acq, fit_case(case, acq, options=options, log=log))
 
 
-def run_to_dir(case_dir, out_dir, *, options: RunOptions = RunOptions(), log=None) -> int:
-    """Run one case and write its outputs into ``out_dir``, atomically.
+class ReportError(Exception):
+    """The report could not be written; ``results.json`` was. ``status`` is the fit's
+    exit status (0 or 1), ``str(exc)`` one line saying why."""
 
-    Everything is written into a temporary sibling directory first, which then replaces
-    ``out_dir``: an interrupted run leaves the previous output (or none), never half of
-    one. Returns 0 when every level was fitted, 1 when any failed. CaseError propagates.
+    def __init__(self, message: str, status: int):
+        super().__init__(message)
+        self.status = status
+
+
+#: The names a run owns in its output directory.
+RUN_OUTPUTS = ("results.json", "report.html", "report.pdf", "figures")
+
+
+def run_to_dir(case_dir, out_dir, *, options: RunOptions = RunOptions(), log=None) -> int:
+    """Run one case and write its outputs into ``out_dir`` beside whatever else is there.
+
+    The output directory is checked before any fitting
+    (:func:`spinereport.outputs.check_output_dir`: not the case, not inside it, not
+    containing it, writable, not holding files of ours that we did not write). Only
+    :data:`RUN_OUTPUTS` are written, each made in a staging directory and renamed into
+    place: ``results.json`` as soon as the fit is done (an earlier run's report goes with
+    it), then the report. A failed report leaves ``results.json`` (which then says why,
+    under ``report_error``) and raises :class:`ReportError`.
+
+    Returns 0 when every level was fitted, 1 when any failed. CaseError and
+    :class:`~spinereport.outputs.OutputError` propagate.
     """
-    out_dir = Path(out_dir)
-    run = run_case(case_dir, options=options, log=log)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    _remove_stale(out_dir)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial-{os.getpid()}-", dir=out_dir.parent))
-    public_mode(tmp, directory=True)
+    checked = check_output_dir(out_dir, inputs=[case_dir])
+    out = checked.path
+    remove_stale_staging(out)
     try:
-        data = run.result.to_json()
-        data["options"] = _jsonable(asdict(options))
-        write_json_atomic(tmp / "results.json", data)
-        if options.report:
+        run = run_case(case_dir, options=options, log=log)
+    except BaseException:
+        checked.discard_if_unused()
+        raise
+    status = 0 if run.result.all_ok else 1
+    data = run.result.to_json()
+    data["options"] = _jsonable(asdict(options))
+    staging = staging_dir(out)
+    try:
+        write_json_atomic(staging / "results.json", data)
+        publish(staging, out, names=RUN_OUTPUTS)
+        if not options.report:
+            return status
+        try:
             from .report import write_report
 
-            write_report(run.case, run.acquisition, run.result, tmp)
-        _replace_dir(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return 0 if run.result.all_ok else 1
+            write_report(run.case, run.acquisition, run.result, staging)
+        except Exception as exc:
+            reraise_if_stopping(exc)
+            reason = f"{type(exc).__name__}: {exc}".splitlines()[0]
+            if log:
+                log("report failed:\n" + traceback.format_exc())
+            shutil.rmtree(staging, ignore_errors=True)
+            staging = staging_dir(out)
+            data["report_error"] = reason
+            write_json_atomic(staging / "results.json", data)
+            publish(staging, out, names=RUN_OUTPUTS)
+            raise ReportError(f"the report could not be written ({reason}); results.json was", 1) from None
+        publish(staging, out, names=RUN_OUTPUTS[1:])
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return status
 
 
 def _jsonable(x):
@@ -455,34 +490,3 @@ def _jsonable(x):
     if isinstance(x, (list, tuple)):
         return [_jsonable(v) for v in x]
     return x
-
-
-def _remove_stale(out_dir: Path):
-    """Remove the ``.NAME.partial-PID-*`` and ``.NAME.old-PID`` directories that a killed
-    run into ``out_dir`` left beside it (those of processes still alive are kept)."""
-    for kind in ("partial", "old"):
-        for p in out_dir.parent.glob(f".{glob.escape(out_dir.name)}.{kind}-*"):
-            pid = p.name[len(f".{out_dir.name}.{kind}-"):].split("-")[0]
-            if pid.isdigit() and not _alive(int(pid)):
-                shutil.rmtree(p, ignore_errors=True)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def _replace_dir(new: Path, target: Path):
-    """Put ``new`` at ``target``; a previous ``target`` is removed only after."""
-    if target.exists():
-        old = target.with_name(f".{target.name}.old-{os.getpid()}")
-        os.replace(target, old)
-        os.replace(new, target)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(new, target)

@@ -443,12 +443,13 @@ def _wait_for(cond, proc, timeout=90.0, what=""):
 
 def _mid_case(out: Path, moment: str):
     """A condition true once the first case is under way: ``fit`` — its first level has
-    been fitted (case.log in the batch temp dir says so); ``report`` — run_to_dir's
-    ``.NAME.partial-*`` directory exists (the report is being written)."""
+    been fitted (case.log in the batch's staging directory says so); ``report`` — the
+    case's results.json is out and run_to_dir's staging directory is there (the report
+    is being written)."""
     def cond():
-        for work in out.glob(".*.batch-*"):
+        for work in out.glob(".spinereport-staging-*"):
             if moment == "report":
-                if any(work.glob(".*.partial-*")):
+                if (work / "case" / "results.json").is_file() and any((work / "case").glob(".spinereport-staging-*")):
                     return work
             else:
                 log = work / "case.log"
@@ -580,30 +581,33 @@ def test_run_twice_same_results(batch_root, tmp_path, capsys):
 @pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=["SIGTERM", "SIGKILL"])
 def test_run_interrupted_leaves_no_partial(batch_root, tmp_path, sig):
-    """``spinereport run`` stopped while writing its report: the output directory is
-    absent (never half-written); run_to_dir's ``.NAME.partial-*`` is removed at once
-    (SIGTERM) or by the next run into the same directory (SIGKILL)."""
+    """``spinereport run`` stopped while writing its report: the fit's results.json is
+    already out, whole; no report file is half-written; run_to_dir's staging directory is
+    removed at once (SIGTERM) or by the next run into the same directory (SIGKILL)."""
     out = tmp_path / "out"
     proc = subprocess.Popen(_cli("run", batch_root / "beta", "--out", out), cwd=REPO, env=_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     try:
-        _wait_for(lambda: any(tmp_path.glob(".out.partial-*")), proc, what="the report")
+        _wait_for(lambda: (out / "results.json").is_file() and any(out.glob(".spinereport-staging-*")),
+                  proc, what="the report")
         os.killpg(proc.pid, sig)
         _, err = proc.communicate(timeout=20)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-    assert not out.exists() or all((out / f).is_file() for f in OUTPUTS)
+    assert json.loads((out / "results.json").read_text())["format"] == "spinereport-results/1"
+    assert not (out / "report.html").exists() and not (out / "report.pdf").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
     if sig == signal.SIGTERM:
         assert proc.returncode == 128 + signal.SIGTERM, err.decode()
         assert "Traceback" not in err.decode()
-        assert sorted(p.name for p in tmp_path.iterdir()) in ([], ["out"])
+        assert sorted(p.name for p in out.iterdir()) == ["results.json"]
         return
-    assert any(tmp_path.glob(".out.partial-*"))
+    assert any(out.glob(".spinereport-staging-*"))
     with contextlib.redirect_stdout(io.StringIO()):
         assert main(["run", str(batch_root / "beta"), "--out", str(out), "--no-report"]) == 0
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    assert sorted(p.name for p in out.iterdir()) == ["results.json"]
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
