@@ -30,7 +30,7 @@ $(STAMP): requirements.lock pyproject.toml
 	  $(PYTHON) -m venv $(VENV); }
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -r requirements.lock
-	$(PY) -m pip install -q --no-deps -e .
+	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
 	$(PY) -m spinereport.warm
 	@touch $(STAMP)
 
@@ -40,8 +40,10 @@ demo: setup
 test: setup
 	PYOPENGL_PLATFORM=osmesa $(PY) -m pytest -q -n 2 --durations=15 tests
 
-bench: setup
-	$(PY) benchmarks/accuracy.py ../shared/examples/lumbar-eos ../shared/examples/lumbar-conv
+# Accuracy and speed on the demo cases (made by `make demo`); see benchmarks/README.md.
+bench: demo
+	$(PY) benchmarks/accuracy.py cases/demo-eos cases/demo-conventional cases/demo-eos-scoliosis
+	$(PY) benchmarks/fit_speed.py cases/demo-eos cases/demo-conventional cases/demo-eos-scoliosis
 
 clean:
 	rm -rf $(VENV) out

@@ -77,9 +77,9 @@ def _demo(args) -> int:
     summary = out / "summary.json"
     if summary.is_file():
         for row in json.loads(summary.read_text()).get("cases", []):
-            for link in ("report", "pdf"):
+            for link, fname in (("report", "report.html"), ("pdf", "report.pdf")):
                 if link in row.get("links", {}):
-                    print(out / row["links"][link])
+                    print(out / row["dir"] / fname)
     print(out / "index.html")
     return status
 

@@ -91,7 +91,12 @@ def load_config(path=None, *, environ=None) -> MailConfig:
 
     def get(key):
         if key in cfg:
-            return cfg[key]
+            value = cfg[key]
+            want = {"port": int, "starttls": bool}.get(key, str)
+            if not isinstance(value, want) or (want is int and isinstance(value, bool)):
+                kind = {int: "a number", bool: "true or false", str: "a string"}[want]
+                raise MailConfigError(f"{where}: [smtp] {key} must be {kind}, got {value!r}")
+            return value
         return env.get(f"SPINEREPORT_SMTP_{key.upper()}")
 
     host = get("host")
@@ -154,16 +159,16 @@ def batch_message(summary, *, sender: str, to) -> EmailMessage:
     out = Path(summary.out)
     attached, skipped, total = [], [], 0
     for r in summary.changed:
-        rel = r["links"].get("pdf")
-        if not rel:
+        if "pdf" not in r["links"]:
             continue
+        rel = f"{r['dir']}/report.pdf"        # the links are URL-encoded; the directory is not
         p = out / rel
         size = p.stat().st_size
         if total + size > MAX_ATTACH_BYTES:
             skipped.append(rel)
             continue
         total += size
-        attached.append((p, f"{r['name']}.pdf"))
+        attached.append((p, f"{r['dir']}.pdf"))
     if skipped:
         body += "\nNot attached (too large in total): " + ", ".join(skipped) + "\n"
     msg.set_content(body)

@@ -62,7 +62,9 @@ def _name_max(existing: Path) -> int:
 
 
 def _existing_ancestor(p: Path) -> Path:
-    while not p.exists() and p != p.parent:
+    """The nearest of ``p`` and its parents that exists (``os.path.lexists`` answers
+    False, where ``Path.exists`` raises, for a name too long)."""
+    while not os.path.lexists(p) and p != p.parent:
         p = p.parent
     return p
 
@@ -122,11 +124,11 @@ def check_output_dir(out_dir, *, inputs=(), what: str = "the case") -> OutputDir
                      "contains": f"contains {what}"}[rel]
             raise OutputError(f"--out {out_dir} {where} ({src}); a case directory is input only: "
                               f"choose an output directory outside it")
-    if resolved.exists() and not resolved.is_dir():
+    if os.path.lexists(resolved) and not resolved.is_dir():
         raise OutputError(f"--out {out_dir}: exists and is not a directory")
     created = []
     p = resolved
-    while not p.exists() and p != p.parent:
+    while not os.path.lexists(p) and p != p.parent:
         created.append(p)
         p = p.parent
     try:
