@@ -717,7 +717,11 @@ def add_arguments(parser) -> None:
                         help="TOML file with [smtp] host, port, user, password, starttls, from")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--no-image-contours", action="store_true",
-                        help="fit to the picked points only, as the paper does (no refinement with the radiographs' edges)")
+                        help="fit to the picked points only, as the paper does (no refinement with the radiographs; "
+                             "centre-only levels then fail)")
+    parser.add_argument("--image-method", choices=("intensity", "edges", "edges+intensity"), default="intensity",
+                        help="how the radiographs refine the fits: the DRR matched to them (default), edge points "
+                             "along the outline, or both in turn")
 
 
 def run(args) -> int:
@@ -749,10 +753,10 @@ def run(args) -> int:
             executor = client.get_executor()
         try:
             options = None
-            if args.no_image_contours:
+            if args.no_image_contours or args.image_method != "intensity":
                 from .pipeline import RunOptions
 
-                options = RunOptions(image_contours=False)
+                options = RunOptions(image_contours=not args.no_image_contours, image_method=args.image_method)
             summary = run_batch(args.root, args.out, jobs=args.jobs, force=args.force,
                                 executor=executor, progress=not args.no_progress, options=options)
         except (ValueError, OutputError, BatchBusy) as exc:

@@ -74,6 +74,13 @@ class Case:
     references : dict region -> level
     level_problems : dict level -> str
         Why a level cannot be fitted, for levels that cannot.
+    centre_only : set of str
+        Levels with both body centres but fewer than :data:`MIN_CONTOUR_POINTS` contour
+        points in a view: fitted from the images alone (centre-only mode).
+    ct : dict level -> :class:`~spinereport.ctinput.CTLevel`
+        The case's CT cropped to each labelled level (``[ct]``; empty without it).
+    ct_files : dict
+        ``volume`` and ``labels`` paths of ``[ct]`` (empty without it).
     warnings : list of str
     """
 
@@ -93,6 +100,9 @@ class Case:
     ct_is_truth: bool = False
     references: dict = field(default_factory=lambda: dict(DEFAULT_REFERENCES))
     level_problems: dict = field(default_factory=dict)
+    centre_only: set = field(default_factory=set)
+    ct: dict = field(default_factory=dict)
+    ct_files: dict = field(default_factory=dict)
     frames_given: set = field(default_factory=set)
     warnings: list = field(default_factory=list)
 
@@ -388,6 +398,8 @@ def read_case(root, *, compute_frame=body_frame) -> Case:
                              f"{mcfg.get('dir', 'models')}/")
     for lv in sort_levels(present):
         _read_level(case, lv, models_dir, space, points.get(lv), frames.get(lv), compute_frame)
+    case.centre_only -= set(case.level_problems)
+    _read_ct(cfg, case, space)
 
     for lv, M in truth_raw.items():
         if lv not in LEVELS:
@@ -401,6 +413,67 @@ def read_case(root, *, compute_frame=body_frame) -> Case:
             case.warnings.append(f"{lv}: truth given but no frame in frames.json; its errors use the computed frame")
         case.truth[lv] = T
     return case
+
+
+def _read_ct(cfg, case: Case, space: str):
+    """``[ct]``: the CT the models were made from and its vertebra labels (optional),
+    cropped per level into ``case.ct``. A level without a label, or whose model does not
+    lie on its label, gets a warning (its DRR is then made from its mesh); when no model
+    lies on its label the CT and the models are not in one space: a CaseError."""
+    c = cfg.get("ct")
+    if c is None:
+        return
+    if not isinstance(c, dict):
+        _fail("case.toml: [ct]", f"must be a table (volume, labels), got {_brief(c)}")
+    unknown = set(c) - {"volume", "labels"}
+    if unknown:
+        _fail(f"case.toml: ct.{sorted(unknown)[0]}", "unknown key (ct takes volume and labels)")
+    paths = {}
+    for key, what in (("volume", "a NIfTI file or a DICOM series directory"),
+                      ("labels", "a TotalSegmentator multilabel NIfTI or a directory of per-level masks")):
+        if key not in c:
+            _fail(f"case.toml: ct.{key}", f"missing ({what})")
+        if not isinstance(c[key], str) or not c[key]:
+            _fail(f"case.toml: ct.{key}", f"must be the path of {what}, got {_brief(c[key])}")
+        p = case.root / c[key]
+        if not p.exists():
+            _fail(f"case.toml: ct.{key}", f"not found: {c[key]}")
+        paths[key] = p
+    from .ctinput import model_overlap, read_ct_levels
+
+    wanted = [lv for lv in case.models]
+    if not wanted:
+        return
+    try:
+        levels = read_ct_levels(paths["volume"], paths["labels"], levels=wanted)
+    except ValueError as exc:
+        _fail(f"case.toml: [ct]", str(exc))
+    except Exception as exc:
+        reraise_if_stopping(exc)
+        _fail(f"case.toml: [ct]", f"cannot read the CT ({type(exc).__name__}: {exc})")
+    flip = np.diag([-1.0, -1.0, 1.0])
+    on, flipped, off = [], [], []
+    for lv, ct in levels.items():
+        m = case.models[lv]
+        V = m.vertices @ m.frame_ct[:3, :3].T + m.frame_ct[:3, 3]          # model space, RAS
+        if model_overlap(ct, V) >= 0.8:
+            on.append(lv)
+        else:
+            (flipped if model_overlap(ct, V @ flip) >= 0.8 else off).append(lv)
+    if not on:
+        hint = (f"; they would be if models.space were \"{'RAS' if space == 'LPS' else 'LPS'}\""
+                if flipped else "")
+        _fail("case.toml: [ct]", f"no model lies on its label in {paths['volume'].name}: the CT and the models "
+                                 f"are not in one space{hint}")
+    for lv in flipped + off:
+        case.warnings.append(f"{lv}: its model does not lie on its label in {paths['labels'].name}; "
+                             f"its DRR is made from the model")
+    missing = [lv for lv in wanted if lv not in levels]
+    if missing:
+        case.warnings.append(f"no label in {paths['labels'].name} for {', '.join(missing)}; "
+                             f"their DRRs are made from their models")
+    case.ct = {lv: levels[lv] for lv in on}
+    case.ct_files = {k: str(c[k]) for k in paths}
 
 
 def _read_eos(cfg, case: Case):
@@ -470,13 +543,14 @@ def _read_conventional(cfg, case: Case):
             case.calibration_hints[key] = _number(c[key], f"case.toml: conventional.{key}", positive=True)
 
 
-def _read_picks(case: Case, lv: str, entry) -> tuple[dict, str | None]:
-    """Picks of both views for a level, or the reason they cannot be used."""
+def _read_picks(case: Case, lv: str, entry) -> tuple[dict, str | None, bool]:
+    """Picks of both views for a level, the reason they cannot be used (or None), and
+    whether the level is centre-only (both centres, too few contour points in a view)."""
     if entry is None:
-        return {}, f"no entry for {lv} in points.json"
+        return {}, f"no entry for {lv} in points.json", False
     if not isinstance(entry, dict):
-        return {}, f"points.json: {lv} must be an object with 'frontal' and 'lateral'"
-    out, problem = {}, None
+        return {}, f"points.json: {lv} must be an object with 'frontal' and 'lateral'", False
+    out, problem, few = {}, None, None
     for view in VIEWS:
         v = entry.get(view)
         if v is None:
@@ -521,15 +595,21 @@ def _read_picks(case: Case, lv: str, entry) -> tuple[dict, str | None]:
             problem = problem or (f"{view} contour has {int(outside.sum())} point(s) outside the {W}x{H} image "
                                   f"(points.json: {lv}.{view}.contour)")
         if len(contour) < MIN_CONTOUR_POINTS:
-            problem = problem or (f"{view} contour has {len(contour)} points; need at least {MIN_CONTOUR_POINTS} "
-                                  f"(points.json: {lv}.{view}.contour)")
-    return out, problem
+            few = few or (f"{view} contour has {len(contour)} points; need at least {MIN_CONTOUR_POINTS} "
+                          f"(points.json: {lv}.{view}.contour)")
+    if few and problem:
+        # a level with too few contour points is fitted from its centres: say what it lacks
+        problem = f"{problem}; a level with fewer than {MIN_CONTOUR_POINTS} contour points per view is " \
+                  f"fitted from its body centres and the images, and needs both centres ({few})"
+    return out, problem, bool(few) and problem is None
 
 
 def _read_level(case: Case, lv, models_dir: Path, space, entry, frame_raw, compute_frame):
-    picks, problem = _read_picks(case, lv, entry)
+    picks, problem, centre_only = _read_picks(case, lv, entry)
     if picks:
         case.points[lv] = picks
+    if centre_only:
+        case.centre_only.add(lv)
     hits = _model_files(models_dir, lv) if models_dir.is_dir() else []
     if not hits:
         case.level_problems[lv] = (f"no model: expected {models_dir.name}/{lv}.stl, .ply or .obj")
@@ -567,3 +647,4 @@ def _read_level(case: Case, lv, models_dir: Path, space, entry, frame_raw, compu
     case.models[lv] = VertebraModel(lv, local, F, Fm)
     if problem:
         case.level_problems[lv] = problem
+        case.centre_only.discard(lv)

@@ -34,7 +34,7 @@ def _run(args) -> int:
 
     try:
         status = run_to_dir(args.case, args.out, log=log, options=RunOptions(
-            report=not args.no_report, image_contours=not args.no_image_contours))
+            report=not args.no_report, image_contours=not args.no_image_contours, image_method=args.image_method))
     except CaseError as exc:
         print(f"spinereport: {args.case}: {exc}", file=sys.stderr)
         return 2
@@ -94,7 +94,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True, help="output directory")
     r.add_argument("--no-report", action="store_true", help="write results.json only")
     r.add_argument("--no-image-contours", action="store_true",
-                   help="fit to the picked points only, as the paper does (no refinement with the radiographs' edges)")
+                   help="fit to the picked points only, as the paper does (no refinement with the radiographs; "
+                        "centre-only levels then fail)")
+    r.add_argument("--image-method", choices=("intensity", "edges", "edges+intensity"), default="intensity",
+                   help="how the radiographs refine the fits: the DRR matched to them (default), edge points "
+                        "along the outline, or both in turn")
     r.add_argument("-v", "--verbose", action="store_true", help="log each level to stderr")
     r.set_defaults(func=_run)
 

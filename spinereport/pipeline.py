@@ -19,12 +19,15 @@ from . import __version__
 from .alignment import pose_errors, region_stats, relative_poses
 from .calibration import Acquisition, build_cameras
 from .case import VIEWS, Case, read_case
-from .edges import EdgeOptions, contour_points, detect_view, spread_mm
-from .fitting import FitOptions, PoseCost, ViewData, fit_vertebra, raster_factor, refine_vertebra
+from .case import MIN_CONTOUR_POINTS
+from .edges import EdgeOptions
+from .fitting import FitOptions, fit_vertebra
 from .geometry import triangulate
 from .interrupt import reraise_if_stopping
 from .levels import level_index
 from .outputs import check_output_dir, publish, remove_stale_staging, staging_dir
+from .refine import (MatchOptions, StageContext, picked_views, polish_unrefined, refine_with_edges,
+                     refine_with_intensity)
 from .results import CaseResult, LevelResult, write_json_atomic
 
 __all__ = ["RunOptions", "RunOutput", "ReportError", "RUN_OUTPUTS", "fit_case", "run_case", "run_to_dir",
@@ -36,69 +39,68 @@ MAX_CENTRE_RESIDUAL_MM = 10.0
 #: above the median of its fitted neighbours (two levels either side).
 DOUBT_FACTOR = 1.8
 DOUBT_MARGIN_MM = 0.3
+#: The image stages (:attr:`RunOptions.image_method`).
+IMAGE_METHODS = ("intensity", "edges", "edges+intensity")
 
 
 @dataclass(frozen=True)
 class RunOptions:
-    """Options of a run; saved in results.json beside the output."""
+    """Options of a run; saved in results.json beside the output. Measurements behind
+    the defaults are in ``benchmarks/README.md``."""
 
     fit: FitOptions = field(default_factory=FitOptions)
-    #: The reference vertebrae (C7, T12, L5) are searched harder: their orientation error
-    #: is multiplied by the distance to every level of their region.
-    #: Their fine stage's Nelder–Mead has a tighter tolerance and up to 3 restarts (on the
-    #: examples and demo cases it ends 0.0006 mm lower than the plain Nelder–Mead with 6
-    #: restarts that it replaced, in 0.8 of its evaluations), and their coarse stage the
-    #: tighter tolerances and the second restart that the other levels go without.
+    #: The reference vertebrae (C7, T12, L5) are searched harder, since their
+    #: orientation error is multiplied by the distance to every level of their region:
+    #: tighter tolerances and more restarts in both stages.
     reference_fit: FitOptions = field(default_factory=lambda: FitOptions(
         coarse_faces=4000, coarse_xatol=0.1, coarse_fatol=3e-3, coarse_restarts=2,
         white_xatol=0.02, fatol=1e-5, restart_tol_mm=1e-5, max_restarts=3, max_evaluations=6000))
-    #: Refine every fit with the radiographs' own edges along its outline
-    #: (:mod:`spinereport.edges`; an extension of the paper), this many rounds.
+    #: Refine the fits with the radiographs (an extension of the paper; off: the paper's
+    #: method alone, and centre-only levels cannot be fitted).
     image_contours: bool = True
+    #: Which image stage refines: ``"intensity"`` (the DRR matched to the radiographs,
+    #: :mod:`spinereport.intensity`), ``"edges"`` (edge points along the outline,
+    #: :mod:`spinereport.edges`), or ``"edges+intensity"`` (the edges' refit, then the
+    #: match from it). Centre-only levels need the intensity stage.
+    image_method: str = "intensity"
+    #: The intensity stage's settings.
+    match: MatchOptions = field(default_factory=MatchOptions)
+    #: Image contour (edge stage) rounds, for the other levels and for the references.
     image_rounds: int = 2
-    #: Rounds for the reference vertebrae, refitted with their own (thorough) options.
     image_reference_rounds: int = 2
-    #: The first round's search range and outlier limit (the later ones take ``edges``').
+    #: The edge stage's first round searches further and trims less (an axial rotation a
+    #: few degrees off moves parts of the outline by more than the later rounds' range).
     image_first_shift_mm: float = 2.0
     image_first_trim_mm: float = 1.5
     #: Most image contour points per view for a reference vertebra (the others take
     #: ``edges.max_points``).
     image_reference_points: int = 400
-    #: Give the reference vertebrae offsets of their own: per view, the median of their
-    #: shifts against their own fit to the picked points, rather than the view's over
-    #: all levels. A reference's outline can sit 0.05-0.1 mm off the view's offset, and
-    #: at a reference that becomes a tilt of a few tenths of a degree, multiplied up the
-    #: region. But its own median also carries its picked-point fit's error, as far as
-    #: that error swells or shrinks the outline evenly: moving along the beam does so
-    #: through a pinhole (rotating table: magnification in both directions), in EOS only
-    #: across (the beam is parallel vertically: the width changes, the height does not),
-    #: so there the median says more of the edges than of the fit. ``"eos"`` (the
-    #: default) gives EOS references their own offsets and keeps the view's for the
-    #: rotating table; ``"always"`` or ``"never"`` (or True/False) for every case.
-    #: Measured, own against the view's: EOS, simulated thoracic tx RMSE 1.07 -> 0.52 mm
-    #: (seeds 1000-1002, the one Table 1 cell beyond #2's bounds otherwise); the demo
-    #: and example EOS cases' thoracic tx 0.48 -> 0.09 mm, ry 0.23 -> 0.15°, lumbar tx
-    #: 0.17 -> 0.10 mm; a 24-level EOS case thoracic tx 0.07 -> 0.33 mm. Rotating table,
-    #: simulated thoracic tx 0.7 -> 0.8 mm and the example's rz 0.35 -> 0.45°.
+    #: Whether the reference vertebrae's edge shifts are taken relative to their own
+    #: median rather than the view's: ``"eos"`` (EOS cases only; a depth error widens an
+    #: EOS outline only across, so there the median is mostly the edges'), ``"always"``
+    #: or ``"never"`` (or True/False).
     image_reference_own_offsets: str | bool = "eos"
-    #: Options of the other levels' refits with image contours: Gauss–Newton from their
-    #: fit, whose optimum the hundreds of image points make smooth enough.
+    #: Options of the edge stage's refits: Gauss–Newton from the fit, whose optimum the
+    #: hundreds of image points make smooth enough; the references' likewise (None: their
+    #: ``reference_fit``).
     image_fit: FitOptions = field(default_factory=lambda: FitOptions(fine_nm=False, gn_tol_mm=1e-4))
-    #: Options of the reference vertebrae's refits (None: ``reference_fit``); with some
-    #: 400 image points per view Gauss–Newton does as well as the thorough search.
     image_reference_fit: FitOptions | None = field(default_factory=lambda: FitOptions(fine_nm=False, gn_tol_mm=1e-4))
     edges: EdgeOptions = field(default_factory=EdgeOptions)
-    #: A level needs this many image contour points in each view to be refined.
+    #: A level needs this many image contour points in each view to be refined by edges.
     image_min_points: int = 20
-    #: A refined pose is kept only if the picked points' D_mean there is at most this
-    #: much above their own optimum's: max(mm, fraction of it). Otherwise the image and
-    #: the operator disagree, and the operator wins.
+    #: An edge refit is kept only if the picked points' D_mean there is at most
+    #: max(``image_max_rise_mm``, ``image_max_rise_fraction`` × it) above their own
+    #: optimum's; otherwise the image and the operator disagree, and the operator wins.
     image_max_rise_mm: float = 0.3
-    #: Fits to the picked points stop after Gauss–Newton when image contours follow
-    #: (those not refined are finished afterwards).
-    image_quick_start: bool = True
     image_max_rise_fraction: float = 0.6
+    #: Fits to the picked points stop after Gauss–Newton when an image stage follows
+    #: (those it does not refine are finished afterwards).
+    image_quick_start: bool = True
     report: bool = True
+
+    def __post_init__(self):
+        if self.image_method not in IMAGE_METHODS:
+            raise ValueError(f"image_method must be one of {', '.join(IMAGE_METHODS)}, got {self.image_method!r}")
 
 
 @dataclass
@@ -108,8 +110,7 @@ class RunOutput:
     result: CaseResult
 
 
-def _views(case: Case, acq: Acquisition, level: str):
-    return [ViewData(v, acq.cameras[v], case.points[level][v].contour, case.spacing_mm) for v in VIEWS]
+_views = picked_views
 
 
 def _start(case: Case, acq: Acquisition, level: str):
@@ -142,7 +143,9 @@ def _neighbours(level, fitted, span=2):
 
 
 def _doubt(level, results) -> str:
-    ok = {lv: r for lv, r in results.items() if r.status == "ok"}
+    ok = {lv: r for lv, r in results.items() if r.status == "ok" and r.fit_mode == "contours"}
+    if level not in ok:
+        return ""
     nb = _neighbours(level, ok)
     if not nb:
         return ""
@@ -162,10 +165,11 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
     def options_for(level):
         return options.reference_fit if level in case.references.values() else options.fit
 
-    # With image contours to follow, the fit to the picked points stops after Gauss–Newton
+    # With an image stage to follow, the fit to the picked points stops after Gauss–Newton
     # (the references' after their thorough coarse search): it only has to be beside its
-    # optimum. Levels that are then not refined are polished to it (_polish_unrefined).
+    # optimum. Levels that are then not refined are polished to it (polish_unrefined).
     quick = options.image_contours and options.image_quick_start
+    intensity = options.image_contours and "intensity" in options.image_method
 
     def search_options(level):
         o = options_for(level)
@@ -179,10 +183,17 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
             results[lv] = LevelResult(lv, "failed", reason=case.level_problems[lv])
             say(f"{lv}: failed: {case.level_problems[lv]}")
             continue
+        if lv in case.centre_only:
+            # fitted from its centres by the intensity stage, below, or not at all
+            results[lv] = LevelResult(lv, "failed", fit_mode="centre-only", reason=_centre_only_reason(
+                case, lv, "" if intensity else (
+                    "the image stage is off (--no-image-contours)" if not options.image_contours
+                    else f"image_method {options.image_method!r} has no intensity stage")))
+            continue
         # The already-fitted neighbour's orientation is one more start: in a deformed
         # spine neighbours are turned alike, far from the zero-rotation start.
         extra = [(f"orientation of {nb}", results[nb].pose) for nb in _neighbours(lv, results, span=1)
-                 if results[nb].status == "ok"]
+                 if results[nb].status == "ok" and results[nb].fit_mode == "contours"]
         try:
             results[lv] = _fit_level(case, acq, lv, search_options(lv), extra_starts=extra,
                                      active_cache=caches[lv])
@@ -197,7 +208,8 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
     # Second look at doubtful optima: start again from the fitted neighbours' orientations.
     for lv in [lv for lv, r in results.items() if r.status == "ok" and _doubt(lv, results)]:
         extra = [(f"orientation of {nb}", results[nb].pose)
-                 for nb in _neighbours(lv, [k for k, r in results.items() if r.status == "ok"], span=1)]
+                 for nb in _neighbours(lv, [k for k, r in results.items() if r.status == "ok"
+                                            and r.fit_mode == "contours"], span=1)]
         try:
             again = _fit_level(case, acq, lv, search_options(lv), extra_starts=extra, active_cache=caches[lv])
         except Exception as exc:
@@ -209,11 +221,19 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
             results[lv] = again
             say(f"{lv}: refitted from its neighbours: D_mean {again.d_mean_mm:.3f} mm")
     if options.image_contours:
-        _image_refine(case, acq, results, options, options_for, say, caches)
+        ctx = StageContext(case, acq, options, options_for, say, caches,
+                           click_poses={lv: r.pose.copy() for lv, r in results.items() if r.status == "ok"})
+        if "edges" in options.image_method:
+            refine_with_edges(ctx, results)
+        if intensity:
+            for lv in case.centre_only:
+                del results[lv]
+            refine_with_intensity(ctx, results)
         if quick:
-            _polish_unrefined(case, acq, results, options_for, say, caches)
+            polish_unrefined(ctx, results)
+    results = {lv: results[lv] for lv in case.levels if lv in results}
     for lv, r in results.items():
-        if r.status == "ok":
+        if r.status == "ok" and r.fit_mode == "contours":
             reason = _doubt(lv, results)
             r.doubtful, r.doubt_reason = bool(reason), reason
 
@@ -240,167 +260,15 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
     return out
 
 
-def _own_offsets(setting, modality: str) -> bool:
-    """Whether the references of a ``modality`` case take their own offsets, for
-    :attr:`RunOptions.image_reference_own_offsets`."""
-    if setting is True or setting == "always":
-        return True
-    if setting is False or setting == "never":
-        return False
-    if setting == "eos":
-        return modality == "eos"
-    raise ValueError(f"image_reference_own_offsets must be 'eos', 'always' or 'never', got {setting!r}")
-
-
-def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptions, options_for, say,
-                  caches) -> None:
-    """Refine the fitted levels with image contour points (:mod:`spinereport.edges`), in
-    place. Each round detects the edges along every fitted outline at the current poses
-    and refits each level (fine stage) to its picked and image points together; the
-    views' offsets come from the first round, against the fits to the picked points
-    alone; a reference vertebra's are its own where ``image_reference_own_offsets`` says
-    so. A level whose picked points end well above their own optimum keeps that optimum
-    (see :class:`RunOptions`)."""
-    eo = options.edges
-    # The first round searches further: an axial rotation a few degrees off (the least
-    # observable turn) moves parts of the outline by more than the later rounds' range.
-    first = replace(eo, max_shift_mm=options.image_first_shift_mm, trim_mm=options.image_first_trim_mm)
-    ok = {lv: r for lv, r in results.items() if r.status == "ok"}
-    if not ok:
-        return
-    poses = {lv: r.pose for lv, r in ok.items()}
-    order = {lv: level_index(lv) for lv in poses}
-    offsets, counts, notes, found = {}, {lv: {} for lv in ok}, {}, {}
-    own = {}                                          # reference -> view -> its own offset
-
-    def offset_of(lv, v):
-        return own.get(lv, {}).get(v, offsets[v])
-
-    extra = {lv: [0, 0.0] for lv in ok}
-    refs = set(case.references.values())
-    own_offsets = _own_offsets(options.image_reference_own_offsets, case.modality)
-
-    def rounds(lv):
-        return options.image_reference_rounds if lv in refs else options.image_rounds
-
-    for rnd in range(max(rounds(lv) for lv in poses)):
-        todo = [lv for lv in poses if rounds(lv) > rnd]
-        points = {lv: {} for lv in todo}
-        for v in VIEWS:
-            t_det = time.perf_counter()
-            eo_round = first if rnd == 0 else eo
-            try:
-                det = detect_view(case.images[v], acq.cameras[v], case.models, poses, case.spacing_mm,
-                                  levels=list(poses) if rnd == 0 else todo, order=order, options=eo_round,
-                                  dense=refs)
-            except Exception as exc:  # the picked-point fits stand
-                reraise_if_stopping(exc)
-                note = f"image contours not used: edge detection failed in the {v} view: {type(exc).__name__}: {exc}"
-                for r in ok.values():
-                    r.image_note = note
-                say(note)
-                return
-            share = (time.perf_counter() - t_det) / len(det)      # each level's part of the time
-            for lv in det:
-                extra[lv][1] += share
-            if rnd == 0:
-                shifts = np.concatenate([e.delta for e in det.values()])
-                if len(shifts) < options.image_min_points:
-                    note = f"image contours not used: the {v} radiograph shows too few edges along the fitted outlines"
-                    for r in ok.values():
-                        r.image_note = note
-                    say(note)
-                    return
-                offsets[v] = float(np.median(shifts))
-                spread = spread_mm(shifts, offsets[v])
-                fit_r2 = float(np.median(np.concatenate([e.r2 for e in det.values()])))
-                if spread > eo.max_spread_mm or fit_r2 < eo.min_median_r2:
-                    note = (f"image contours not used: the {v} radiograph's edges do not follow the fitted "
-                            f"outlines (their shifts spread {spread:.2f} mm, limit {eo.max_spread_mm:.2f}; "
-                            f"median R² {fit_r2:.2f}, least {eo.min_median_r2:.2f})")
-                    for r in ok.values():
-                        r.image_note = note
-                    say(note)
-                    return
-            for lv in todo:
-                found.setdefault(lv, {})[v] = det[lv]
-                if (rnd == 0 and lv in refs and own_offsets
-                        and len(det[lv].delta) >= options.image_min_points):
-                    own.setdefault(lv, {})[v] = float(np.median(det[lv].delta))
-                cap = options.image_reference_points if lv in refs else eo.max_points
-                points[lv][v] = contour_points(det[lv], offset_of(lv, v), trim_mm=eo_round.trim_mm, max_points=cap)
-        for lv in todo:
-            n = {v: len(points[lv][v]) for v in VIEWS}
-            counts[lv] = n
-            wide = {v: spread_mm(found[lv][v].delta, offset_of(lv, v)) for v in VIEWS}
-            fit_r2 = {v: float(np.median(found[lv][v].r2)) if len(found[lv][v].r2) else 0.0 for v in VIEWS}
-            bad = [v for v in VIEWS if wide[v] > eo.max_level_spread_mm and fit_r2[v] < eo.min_median_r2]
-            if bad:
-                v = bad[0]
-                notes[lv] = (f"image contours not used: the {v} radiograph's edges do not follow this level's "
-                             f"outline (their shifts spread {wide[v]:.2f} mm, limit {eo.max_level_spread_mm:.2f}; "
-                             f"median R² {fit_r2[v]:.2f}, least {eo.min_median_r2:.2f})")
-                continue
-            if min(n.values()) < options.image_min_points:
-                notes[lv] = (f"too few image contour points ({n['frontal']} frontal, {n['lateral']} lateral; "
-                             f"{options.image_min_points} needed in each view)")
-                continue
-            notes.pop(lv, None)
-            views = [ViewData(v, acq.cameras[v], np.vstack([case.points[lv][v].contour, points[lv][v]]),
-                              case.spacing_mm) for v in VIEWS]
-            try:
-                fit = refine_vertebra(case.models[lv], views, poses[lv],
-                                      options=(options.image_reference_fit or options_for(lv)) if lv in refs
-                                      else options.image_fit, active_cache=caches[lv], exact_value=False)
-            except Exception as exc:
-                reraise_if_stopping(exc)
-                notes[lv] = f"refinement failed: {type(exc).__name__}: {exc}"
-                continue
-            poses[lv] = fit.pose
-            extra[lv][0] += fit.evaluations
-            extra[lv][1] += fit.seconds
-    for lv, r in ok.items():
-        r.image_offsets_mm = {v: offset_of(lv, v) for v in offsets}
-        r.image_points = counts.get(lv, {})
-        r.d_mean_picked_fit_mm = r.d_mean_mm
-        r.evaluations += extra[lv][0]
-        r.seconds += extra[lv][1]
-        if lv in notes:
-            r.image_note = notes[lv]
-            continue
-        views = _views(case, acq, lv)
-        up = raster_factor(views, options_for(lv).report_raster_mm)
-        terms = PoseCost(case.models[lv], views, up=up, active_deg=options_for(lv).active_deg,
-                         active_cache=caches[lv]).per_view(poses[lv])
-        d = float(sum(terms))
-        limit = r.d_mean_mm + max(options.image_max_rise_mm, options.image_max_rise_fraction * r.d_mean_mm)
-        if d > limit:
-            r.image_note = (f"image contours not used: the picked points' D_mean would rise from "
-                            f"{r.d_mean_mm:.3f} to {d:.3f} mm (limit {limit:.3f}); the radiograph's edges "
-                            f"disagree with the picked contours")
-            say(f"{lv}: {r.image_note}")
-            continue
-        r.pose, r.d_mean_mm, r.d_mean_views_mm, r.image_refined = poses[lv], d, tuple(terms), True
-        say(f"{lv}: refined with {r.image_points['frontal']} + {r.image_points['lateral']} image contour points: "
-            f"D_mean of the picked points {r.d_mean_picked_fit_mm:.3f} -> {d:.3f} mm")
-
-
-def _polish_unrefined(case: Case, acq: Acquisition, results: dict, options_for, say, caches) -> None:
-    """Finish, on their picked points alone, the fits that image contours did not refine."""
-    for lv, r in results.items():
-        if r.status != "ok" or r.image_refined:
-            continue
-        try:
-            fit = refine_vertebra(case.models[lv], _views(case, acq, lv), r.pose, options=options_for(lv),
-                                  active_cache=caches[lv])
-        except Exception as exc:
-            reraise_if_stopping(exc)
-            say(f"{lv}: polishing failed: {type(exc).__name__}: {exc}")
-            continue
-        if fit.d_mean_mm <= r.d_mean_mm:
-            r.pose, r.d_mean_mm, r.d_mean_views_mm = fit.pose, fit.d_mean_mm, fit.d_mean_views_mm
-        r.evaluations += fit.evaluations
-        r.seconds += fit.seconds
+def _centre_only_reason(case: Case, level: str, why_not: str) -> str:
+    """Why a centre-only level was not fitted: its contours are too short for the paper's
+    method, and ``why_not`` the centre-only fit did not run ("" when it is to run)."""
+    few = [f"{v} contour has {len(case.points[level][v].contour)} points" for v in VIEWS
+           if len(case.points[level][v].contour) < MIN_CONTOUR_POINTS]
+    msg = f"{'; '.join(few)}; need at least {MIN_CONTOUR_POINTS} for a fit to the picked contours"
+    if why_not:
+        msg += f"; a level with its body centres alone is fitted from the images, but {why_not}"
+    return msg
 
 
 def _geometry(case: Case) -> dict:

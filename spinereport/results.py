@@ -15,11 +15,14 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["FORMAT", "LevelResult", "RelativePose", "RegionStats", "ViewCalibration",
+__all__ = ["FORMAT", "FIT_MODES", "ImageMatch", "LevelResult", "RelativePose", "RegionStats", "ViewCalibration",
            "CaseResult", "write_json_atomic", "public_mode"]
 
 FORMAT = "spinereport-results/1"
 NAN = float("nan")
+#: How a level was fitted: to its picked contours (the paper's method, perhaps refined
+#: by the images), or from its picked body centres and the images alone.
+FIT_MODES = ("contours", "centre-only")
 
 
 def _num(x):
@@ -37,12 +40,55 @@ def _vec(v):
 
 
 @dataclass
+class ImageMatch:
+    """How one level's intensity match went (:mod:`spinereport.intensity`).
+
+    ``source``: what its DRR was made from, ``"ct"`` (the case's CT, label-masked) or
+    ``"mesh"`` (the model's thickness); ``refined``: whether the reported pose is the
+    match's. ``similarity`` and ``similarity_start``: the robust correlation of the
+    normalised gradient fields at the end and at the start (1: identical); ``sd``: the
+    standard deviations of the pose's rx, ry, rz (degrees), tx, ty, tz (mm) that the
+    image term's curvature alone allows (large: the images do not decide that
+    component). ``click_chi2_rise``: how much the match raised the picked points' χ²
+    (their squared distances to the outline over their noise ``click_sigma_mm``) from
+    the fit to them alone, against ``click_chi2_limit``; ``click_points`` how many;
+    ``centre_offset_mm``: the RMS distance, over both views, from the picked body
+    centres to the projection of the fitted frame's origin. ``seconds``: CPU time of the
+    match. ``note``: why the match was not used, or why the level is doubtful."""
+
+    source: str = ""
+    refined: bool = False
+    similarity: float = NAN
+    similarity_start: float = NAN
+    sd: tuple = (NAN,) * 6
+    click_chi2_rise: float = NAN
+    click_chi2_limit: float = NAN
+    click_sigma_mm: float = NAN
+    click_points: int = 0
+    centre_offset_mm: float = NAN
+    seconds: float = NAN
+    note: str = ""
+
+    def to_json(self) -> dict:
+        return {"source": self.source, "refined": bool(self.refined), "similarity": _num(self.similarity),
+                "similarity_start": _num(self.similarity_start),
+                "sd": {"rotation_deg": _vec(self.sd[:3]), "translation_mm": _vec(self.sd[3:])},
+                "click_chi2_rise": _num(self.click_chi2_rise), "click_chi2_limit": _num(self.click_chi2_limit),
+                "click_sigma_mm": _num(self.click_sigma_mm), "click_points": int(self.click_points),
+                "centre_offset_mm": _num(self.centre_offset_mm), "seconds": _num(self.seconds),
+                "note": self.note}
+
+
+@dataclass
 class LevelResult:
     """One level's fit.
 
     ``pose`` is the fitted local → world 4×4 (None when failed); ``d_mean_mm`` the
     paper's D_mean at the optimum (sum of both views' means, mm at the detector);
-    ``doubtful`` marks an optimum whose D_mean is well above its neighbours'.
+    ``doubtful`` marks an optimum whose D_mean is well above its neighbours', or a
+    centre-only fit the images could not decide. ``fit_mode`` is one of
+    :data:`FIT_MODES`; a centre-only level's ``d_mean_mm`` is the D_mean of the few
+    contour points picked on it (NaN when a view has none).
     """
 
     level: str
@@ -57,14 +103,20 @@ class LevelResult:
     start_residual_mm: float = NAN    # triangulation residual of the body centres
     doubtful: bool = False
     doubt_reason: str = ""
-    #: Image contours (:mod:`spinereport.edges`): whether the pose was refined with them,
-    #: how many points each view gave, the views' offsets (mm), the picked points' D_mean
-    #: at their own optimum, and why not when not.
+    #: Whether an image stage refined the pose (``image_method`` says which: "edges" or
+    #: "intensity").
     image_refined: bool = False
+    #: Image contours (:mod:`spinereport.edges`): how many points each view gave, the
+    #: views' offsets (mm), the picked points' D_mean at their own optimum, and why the
+    #: stage did not refine the level when it did not.
     image_points: dict = field(default_factory=dict)
     image_offsets_mm: dict = field(default_factory=dict)
     d_mean_picked_fit_mm: float = NAN
     image_note: str = ""
+    fit_mode: str = "contours"
+    image_method: str = ""
+    #: The intensity match (:mod:`spinereport.intensity`), when it ran for the level.
+    image_match: ImageMatch | None = None
 
     def to_json(self) -> dict:
         d = {"status": self.status}
@@ -79,6 +131,9 @@ class LevelResult:
                 "start_pose": _mat(self.start_pose),
                 "centre_triangulation_residual_mm": _num(self.start_residual_mm),
                 "doubtful": bool(self.doubtful),
+                "fit_mode": self.fit_mode,
+                "image_refined": bool(self.image_refined),
+                "image_method": self.image_method,
             })
             if self.doubtful:
                 d["doubt_reason"] = self.doubt_reason
@@ -90,7 +145,10 @@ class LevelResult:
                 if self.image_note:
                     ic["note"] = self.image_note
                 d["image_contours"] = ic
+            if self.image_match is not None:
+                d["image_match"] = self.image_match.to_json()
         else:
+            d["fit_mode"] = self.fit_mode
             d["reason"] = self.reason
         return d
 

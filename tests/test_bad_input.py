@@ -233,10 +233,23 @@ def test_point_outside_image(case, tmp_path, capsys):
 
 
 def test_too_few_contour_points(case, tmp_path, capsys):
+    # the paper's method alone cannot fit it; the image stage fits it from its centres
     edit_json(case, "points.json", lambda d: d["L4"]["lateral"].__setitem__("contour", d["L4"]["lateral"]["contour"][:2]))
+    code = main(["run", str(case), "--out", str(tmp_path / "out"), "--no-report", "--no-image-contours"])
+    assert code == 1
+    reason = level_failed(tmp_path, "L4")
+    assert "lateral contour has 2 points; need at least 6" in reason and "--no-image-contours" in reason
+
+
+def test_too_few_contour_points_and_no_centre(case, tmp_path, capsys):
+    def cut(d):
+        d["L4"]["lateral"]["contour"] = d["L4"]["lateral"]["contour"][:2]
+        del d["L4"]["frontal"]["center"]
+    edit_json(case, "points.json", cut)
     code, _ = run(case, tmp_path, capsys)
     assert code == 1
-    assert "lateral contour has 2 points; need at least 6" in level_failed(tmp_path, "L4")
+    reason = level_failed(tmp_path, "L4")
+    assert "frontal body centre is missing" in reason and "lateral contour has 2 points" in reason
 
 
 def test_centre_rays_do_not_meet(case, tmp_path, capsys):

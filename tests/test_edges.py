@@ -14,6 +14,9 @@ from spinereport.pipeline import RunOptions, run_case, run_to_dir
 from spinereport.silhouette import outline_distances
 from synthetic import blob_mesh, pose, projection_image, write_case
 
+#: The edge stage (the default image stage is the intensity match).
+EDGES = RunOptions(image_method="edges")
+
 
 def test_thickness_of_a_box_is_its_depth():
     # A 10 x 20 x 30 mm box seen along Z by an orthographic "camera": u = x, v = y, depth = z.
@@ -203,7 +206,7 @@ def test_image_contours_refine_the_fit(tmp_path, modality):
     root, truth, _ = write_case(tmp_path / modality, modality=modality, levels=("L3", "L4", "L5"), seed=5,
                                 contour_noise_px=1.0, radiographs="projections")
     plain = run_case(root, options=RunOptions(image_contours=False)).result
-    refined = run_case(root).result
+    refined = run_case(root, options=EDGES).result
     for lv, T in truth.items():
         a, b = plain.levels[lv], refined.levels[lv]
         assert b.image_refined and min(b.image_points.values()) >= 100, (lv, b.image_note)
@@ -217,7 +220,7 @@ def test_image_contours_refine_the_fit(tmp_path, modality):
 
 
 def test_own_offsets_are_for_eos_references_unless_told():
-    from spinereport.pipeline import _own_offsets
+    from spinereport.refine import _own_offsets
 
     assert _own_offsets("eos", "eos") and not _own_offsets("eos", "conventional")
     for modality in ("eos", "conventional"):
@@ -230,8 +233,8 @@ def test_own_offsets_are_for_eos_references_unless_told():
 def test_a_reference_vertebra_can_take_its_own_offsets(tmp_path):
     root, truth, _ = write_case(tmp_path / "c", modality="eos", levels=("L3", "L4", "L5"), seed=5,
                                 contour_noise_px=1.0, radiographs="projections")
-    shared = run_case(root, options=RunOptions(image_reference_own_offsets="never")).result
-    own = run_case(root).result                      # an EOS case: the default gives them
+    shared = run_case(root, options=RunOptions(image_method="edges", image_reference_own_offsets="never")).result
+    own = run_case(root, options=EDGES).result                      # an EOS case: the default gives them
     for res in (shared, own):
         # the other levels carry the view's offsets, the same in both runs
         assert res.levels["L3"].image_offsets_mm == res.levels["L4"].image_offsets_mm
@@ -246,7 +249,7 @@ def test_a_reference_vertebra_can_take_its_own_offsets(tmp_path):
 def test_noise_radiographs_keep_the_picked_point_fit(tmp_path):
     root, truth, _ = write_case(tmp_path / "c", modality="eos", levels=("L4", "L5"), seed=3)
     out = tmp_path / "out"
-    assert run_to_dir(root, out, options=RunOptions(report=False)) == 0
+    assert run_to_dir(root, out, options=RunOptions(report=False, image_method="edges")) == 0
     levels = json.loads((out / "results.json").read_text())["levels"]
     for lv, T in truth.items():
         ic = levels[lv]["image_contours"]
@@ -260,7 +263,7 @@ def test_command_line_can_leave_the_radiographs_out(tmp_path):
 
     root, truth, _ = write_case(tmp_path / "c", modality="eos", levels=("L4", "L5"), seed=2,
                                 contour_noise_px=1.0, radiographs="projections")
-    assert main(["run", str(root), "--out", str(tmp_path / "with"), "--no-report"]) == 0
+    assert main(["run", str(root), "--out", str(tmp_path / "with"), "--no-report", "--image-method", "edges"]) == 0
     assert main(["run", str(root), "--out", str(tmp_path / "without"), "--no-report", "--no-image-contours"]) == 0
     a = json.loads((tmp_path / "with" / "results.json").read_text())
     b = json.loads((tmp_path / "without" / "results.json").read_text())
@@ -270,7 +273,7 @@ def test_command_line_can_leave_the_radiographs_out(tmp_path):
 
 
 def test_a_failing_edge_stage_leaves_the_picked_point_fits(tmp_path, monkeypatch):
-    import spinereport.pipeline as pipeline
+    import spinereport.refine as pipeline
 
     root, truth, _ = write_case(tmp_path / "c", modality="eos", levels=("L4", "L5"), seed=2,
                                 contour_noise_px=0.5, radiographs="projections")
@@ -282,7 +285,7 @@ def test_a_failing_edge_stage_leaves_the_picked_point_fits(tmp_path, monkeypatch
 
     plain = run_case(root, options=RunOptions(image_contours=False)).result
     monkeypatch.setattr(pipeline, "detect_view", broken)
-    res = run_case(root).result
+    res = run_case(root, options=EDGES).result
     assert calls
     for lv in truth:
         r = res.levels[lv]

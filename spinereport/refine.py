@@ -1,0 +1,558 @@
+"""The image-refinement stage: after the fits to the picked points, each level's pose is
+refined with its radiographs.
+
+Two methods, each a function of a :class:`StageContext` (the case, its cameras, the
+run's options, the per-level fit options, a logger and the fits' shared caches) and the
+results so far (level -> :class:`~spinereport.results.LevelResult`, changed in place):
+
+* :func:`refine_with_edges` — *image contours* (:mod:`spinereport.edges`): edge points
+  found along each fitted outline by 1-D profile matching join the picked points in
+  D_mean for a Gauss–Newton refit;
+* :func:`refine_with_intensity` — *intensity matching* (:mod:`spinereport.intensity`):
+  the vertebra's DRR, with its neighbours', registered to both radiographs with the
+  picked points in the cost; it also fits the *centre-only* levels (body centres
+  picked, no contour) from the images alone.
+
+:func:`polish_unrefined` then finishes, on the picked points alone, the contour fits
+that neither refined. A level the images cannot decide keeps its fit to the picked
+points, with the reason in ``image_note``; an undecidable centre-only level is marked
+``doubtful`` with the reason.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Callable
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .calibration import Acquisition
+from .case import VIEWS, Case
+from .drr import BoneVolume
+from .edges import contour_points, detect_view, spread_mm
+from .fitting import PoseCost, ViewData, raster_factor, refine_vertebra
+from .geometry import triangulate
+from .intensity import (CentreTerm, ClickTerm, IntensityOptions, Neighbour, PriorTerm, ViewImage, VolumePyramid,
+                        register)
+from .interrupt import reraise_if_stopping
+from .levels import level_index
+from .results import ImageMatch, LevelResult
+
+__all__ = ["StageContext", "MatchOptions", "picked_views", "level_volume", "refine_with_edges",
+           "refine_with_intensity", "polish_unrefined"]
+
+
+@dataclass
+class StageContext:
+    """What an image stage works on: the case and its cameras, the run's options
+    (:class:`spinereport.pipeline.RunOptions`), the fit options of each level
+    (``options_for(level)``), a logger (``say(message)``) and each level's active-set
+    cache shared by its fits (:class:`~spinereport.fitting.PoseCost`); ``click_poses``,
+    each contour level's fit to its picked points alone (what the image stages started
+    from)."""
+
+    case: Case
+    acq: Acquisition
+    options: object
+    options_for: Callable
+    say: Callable = lambda msg: None
+    caches: dict = None
+    click_poses: dict = None
+
+
+def picked_views(case: Case, acq: Acquisition, level: str):
+    """The :class:`~spinereport.fitting.ViewData` of ``level``'s picked contours."""
+    return [ViewData(v, acq.cameras[v], case.points[level][v].contour, case.spacing_mm) for v in VIEWS]
+
+
+def _own_offsets(setting, modality: str) -> bool:
+    """Whether the references of a ``modality`` case take their own offsets, for
+    the run's ``image_reference_own_offsets``."""
+    if setting is True or setting == "always":
+        return True
+    if setting is False or setting == "never":
+        return False
+    if setting == "eos":
+        return modality == "eos"
+    raise ValueError(f"image_reference_own_offsets must be 'eos', 'always' or 'never', got {setting!r}")
+
+
+def refine_with_edges(ctx: StageContext, results: dict) -> None:
+    """Refine the fitted levels with image contour points (:mod:`spinereport.edges`), in
+    place. Each round detects the edges along every fitted outline at the current poses
+    and refits each level (fine stage) to its picked and image points together; the
+    views' offsets come from the first round, against the fits to the picked points
+    alone; a reference vertebra's are its own where ``image_reference_own_offsets`` says
+    so. A level whose picked points end well above their own optimum keeps that optimum
+    (``image_max_rise_mm``, ``image_max_rise_fraction``)."""
+    case, acq, options, options_for, say, caches = ctx.case, ctx.acq, ctx.options, ctx.options_for, ctx.say, ctx.caches
+    eo = options.edges
+    # The first round searches further: an axial rotation a few degrees off (the least
+    # observable turn) moves parts of the outline by more than the later rounds' range.
+    first = replace(eo, max_shift_mm=options.image_first_shift_mm, trim_mm=options.image_first_trim_mm)
+    ok = {lv: r for lv, r in results.items() if r.status == "ok"}
+    if not ok:
+        return
+    poses = {lv: r.pose for lv, r in ok.items()}
+    order = {lv: level_index(lv) for lv in poses}
+    offsets, counts, notes, found = {}, {lv: {} for lv in ok}, {}, {}
+    own = {}                                          # reference -> view -> its own offset
+
+    def offset_of(lv, v):
+        return own.get(lv, {}).get(v, offsets[v])
+
+    extra = {lv: [0, 0.0] for lv in ok}
+    refs = set(case.references.values())
+    own_offsets = _own_offsets(options.image_reference_own_offsets, case.modality)
+
+    def rounds(lv):
+        return options.image_reference_rounds if lv in refs else options.image_rounds
+
+    for rnd in range(max(rounds(lv) for lv in poses)):
+        todo = [lv for lv in poses if rounds(lv) > rnd]
+        points = {lv: {} for lv in todo}
+        for v in VIEWS:
+            t_det = time.perf_counter()
+            eo_round = first if rnd == 0 else eo
+            try:
+                det = detect_view(case.images[v], acq.cameras[v], case.models, poses, case.spacing_mm,
+                                  levels=list(poses) if rnd == 0 else todo, order=order, options=eo_round,
+                                  dense=refs)
+            except Exception as exc:  # the picked-point fits stand
+                reraise_if_stopping(exc)
+                note = f"image contours not used: edge detection failed in the {v} view: {type(exc).__name__}: {exc}"
+                for r in ok.values():
+                    r.image_note = note
+                say(note)
+                return
+            share = (time.perf_counter() - t_det) / len(det)      # each level's part of the time
+            for lv in det:
+                extra[lv][1] += share
+            if rnd == 0:
+                shifts = np.concatenate([e.delta for e in det.values()])
+                if len(shifts) < options.image_min_points:
+                    note = f"image contours not used: the {v} radiograph shows too few edges along the fitted outlines"
+                    for r in ok.values():
+                        r.image_note = note
+                    say(note)
+                    return
+                offsets[v] = float(np.median(shifts))
+                spread = spread_mm(shifts, offsets[v])
+                fit_r2 = float(np.median(np.concatenate([e.r2 for e in det.values()])))
+                if spread > eo.max_spread_mm or fit_r2 < eo.min_median_r2:
+                    note = (f"image contours not used: the {v} radiograph's edges do not follow the fitted "
+                            f"outlines (their shifts spread {spread:.2f} mm, limit {eo.max_spread_mm:.2f}; "
+                            f"median R² {fit_r2:.2f}, least {eo.min_median_r2:.2f})")
+                    for r in ok.values():
+                        r.image_note = note
+                    say(note)
+                    return
+            for lv in todo:
+                found.setdefault(lv, {})[v] = det[lv]
+                if (rnd == 0 and lv in refs and own_offsets
+                        and len(det[lv].delta) >= options.image_min_points):
+                    own.setdefault(lv, {})[v] = float(np.median(det[lv].delta))
+                cap = options.image_reference_points if lv in refs else eo.max_points
+                points[lv][v] = contour_points(det[lv], offset_of(lv, v), trim_mm=eo_round.trim_mm, max_points=cap)
+        for lv in todo:
+            n = {v: len(points[lv][v]) for v in VIEWS}
+            counts[lv] = n
+            wide = {v: spread_mm(found[lv][v].delta, offset_of(lv, v)) for v in VIEWS}
+            fit_r2 = {v: float(np.median(found[lv][v].r2)) if len(found[lv][v].r2) else 0.0 for v in VIEWS}
+            bad = [v for v in VIEWS if wide[v] > eo.max_level_spread_mm and fit_r2[v] < eo.min_median_r2]
+            if bad:
+                v = bad[0]
+                notes[lv] = (f"image contours not used: the {v} radiograph's edges do not follow this level's "
+                             f"outline (their shifts spread {wide[v]:.2f} mm, limit {eo.max_level_spread_mm:.2f}; "
+                             f"median R² {fit_r2[v]:.2f}, least {eo.min_median_r2:.2f})")
+                continue
+            if min(n.values()) < options.image_min_points:
+                notes[lv] = (f"too few image contour points ({n['frontal']} frontal, {n['lateral']} lateral; "
+                             f"{options.image_min_points} needed in each view)")
+                continue
+            notes.pop(lv, None)
+            views = [ViewData(v, acq.cameras[v], np.vstack([case.points[lv][v].contour, points[lv][v]]),
+                              case.spacing_mm) for v in VIEWS]
+            try:
+                fit = refine_vertebra(case.models[lv], views, poses[lv],
+                                      options=(options.image_reference_fit or options_for(lv)) if lv in refs
+                                      else options.image_fit, active_cache=caches[lv], exact_value=False)
+            except Exception as exc:
+                reraise_if_stopping(exc)
+                notes[lv] = f"refinement failed: {type(exc).__name__}: {exc}"
+                continue
+            poses[lv] = fit.pose
+            extra[lv][0] += fit.evaluations
+            extra[lv][1] += fit.seconds
+    for lv, r in ok.items():
+        r.image_offsets_mm = {v: offset_of(lv, v) for v in offsets}
+        r.image_points = counts.get(lv, {})
+        r.d_mean_picked_fit_mm = r.d_mean_mm
+        r.evaluations += extra[lv][0]
+        r.seconds += extra[lv][1]
+        if lv in notes:
+            r.image_note = notes[lv]
+            continue
+        views = picked_views(case, acq, lv)
+        up = raster_factor(views, options_for(lv).report_raster_mm)
+        terms = PoseCost(case.models[lv], views, up=up, active_deg=options_for(lv).active_deg,
+                         active_cache=caches[lv]).per_view(poses[lv])
+        d = float(sum(terms))
+        limit = r.d_mean_mm + max(options.image_max_rise_mm, options.image_max_rise_fraction * r.d_mean_mm)
+        if d > limit:
+            r.image_note = (f"image contours not used: the picked points' D_mean would rise from "
+                            f"{r.d_mean_mm:.3f} to {d:.3f} mm (limit {limit:.3f}); the radiograph's edges "
+                            f"disagree with the picked contours")
+            say(f"{lv}: {r.image_note}")
+            continue
+        r.pose, r.d_mean_mm, r.d_mean_views_mm, r.image_refined = poses[lv], d, tuple(terms), True
+        r.image_method = "edges"
+        say(f"{lv}: refined with {r.image_points['frontal']} + {r.image_points['lateral']} image contour points: "
+            f"D_mean of the picked points {r.d_mean_picked_fit_mm:.3f} -> {d:.3f} mm")
+
+
+def polish_unrefined(ctx: StageContext, results: dict) -> None:
+    """Finish, on their picked points alone, the contour fits that no image stage refined."""
+    case, acq, options_for, say, caches = ctx.case, ctx.acq, ctx.options_for, ctx.say, ctx.caches
+    for lv, r in results.items():
+        if r.status != "ok" or r.image_refined or r.fit_mode != "contours":
+            continue
+        try:
+            fit = refine_vertebra(case.models[lv], picked_views(case, acq, lv), r.pose, options=options_for(lv),
+                                  active_cache=caches[lv])
+        except Exception as exc:
+            reraise_if_stopping(exc)
+            say(f"{lv}: polishing failed: {type(exc).__name__}: {exc}")
+            continue
+        if fit.d_mean_mm <= r.d_mean_mm:
+            r.pose, r.d_mean_mm, r.d_mean_views_mm = fit.pose, fit.d_mean_mm, fit.d_mean_views_mm
+        r.evaluations += fit.evaluations
+        r.seconds += fit.seconds
+
+
+# ---------------------------------------------------------------- intensity matching
+
+@dataclass(frozen=True)
+class MatchOptions:
+    """Settings of the intensity-matching stage (:func:`refine_with_intensity`)."""
+
+    intensity: IntensityOptions = field(default_factory=IntensityOptions)
+    #: Levels either side whose predicted shadows join a level's prediction.
+    neighbours: int = 2
+    #: The mesh's DRR: voxels of this size, a cortical shell this thick whose attenuation
+    #: is ``mesh_cortex_ratio`` times the core's (real vertebrae are brightest at their rim).
+    mesh_voxel_mm: float = 1.0
+    mesh_cortex_mm: float = 1.0
+    mesh_cortex_ratio: float = 5.0
+    #: The picked points' noise is their RMS distance to the outline at their own fit
+    #: (``n - 6`` degrees of freedom), at least this (mm).
+    click_sigma_floor_mm: float = 0.2
+    #: A match may raise the picked points' χ² by at most this (χ² of 6 degrees of
+    #: freedom at 0.999: the clicks' noise allows the pose no further).
+    click_chi2_limit: float = 22.5
+    #: A match whose similarity ends below this is not used (contour levels), or makes a
+    #: centre-only level doubtful (``min_similarity_centre``).
+    min_similarity: float = 0.3
+    min_similarity_centre: float = 0.4
+    #: Centre-only levels: the picked body centres' SD per image axis (mm), the
+    #: orientation prior's SD about the start (deg), the turns about the vertebra's
+    #: axis tried at the coarsest level (deg), the contour points' noise when a few are
+    #: picked (mm).
+    centre_sigma_mm: float = 2.0
+    orientation_sd_deg: float = 10.0
+    axial_starts_deg: tuple = (0.0, -8.0, 8.0, -16.0, 16.0)
+    few_points_sigma_mm: float = 0.5
+    #: A centre-only level is doubtful when the images leave a component's SD above
+    #: these, when its origin projects further than ``max_centre_offset_mm`` from the
+    #: picked centres, or when another start ends at another pose within
+    #: ``ambiguity`` (relative cost) of the best.
+    max_sd_deg: float = 1.5
+    max_sd_mm: float = 1.5
+    max_centre_offset_mm: float = 6.0
+    ambiguity: float = 0.01
+    #: Passes over the case: a second one re-matches every level with its neighbours'
+    #: shadows at their matched poses.
+    passes: int = 1
+
+
+def level_volume(case: Case, level: str, options: MatchOptions) -> tuple[VolumePyramid, str]:
+    """The level's :class:`~spinereport.intensity.VolumePyramid` and its source: the
+    case's CT when it has the level's label (``"ct"``), else the model (``"mesh"``)."""
+    m = case.models[level]
+    ct = case.ct.get(level)
+    if ct is not None:
+        return VolumePyramid(BoneVolume.from_ct(ct.hu, ct.affine, ct.mask, m.frame_ct)), "ct"
+    return VolumePyramid(BoneVolume.from_mesh(m.vertices, m.faces, voxel_mm=options.mesh_voxel_mm,
+                                              cortex_mm=options.mesh_cortex_mm,
+                                              cortex_ratio=options.mesh_cortex_ratio)), "mesh"
+
+
+def _rotation_between(a, b) -> np.ndarray:
+    """The smallest rotation taking direction ``a`` to ``b`` (3×3)."""
+    a = a / np.linalg.norm(a)
+    b = b / np.linalg.norm(b)
+    v = np.cross(a, b)
+    c = float(a @ b)
+    if np.linalg.norm(v) < 1e-12:
+        return np.eye(3) if c > 0 else Rotation.from_rotvec(np.pi * np.array([1.0, 0, 0])).as_matrix()
+    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + vx + vx @ vx / (1.0 + c)
+
+
+def _centre_start(case: Case, acq: Acquisition, level: str, poses: dict, centres: dict) -> tuple[np.ndarray, str]:
+    """A centre-only level's start: at its triangulated body centre, turned as its
+    fitted neighbours are (their turn from the CT, applied to this level's frame), or
+    else as a rigid fit of the CT's body centres nearby to the triangulated ones."""
+    m = case.models[level]
+    T = np.eye(4)
+    T[:3, 3] = centres[level]
+    i = level_index(level)
+    near = sorted((abs(level_index(nb) - i), nb) for nb in poses if nb != level and abs(level_index(nb) - i) <= 2)
+    if near:
+        d0 = near[0][0]
+        nbs = [nb for d, nb in near if d == d0]
+        turns = [poses[nb][:3, :3] @ case.models[nb].frame_ct[:3, :3].T for nb in nbs]
+        G = Rotation.from_matrix(np.array(turns)).mean().as_matrix()
+        T[:3, :3] = G @ m.frame_ct[:3, :3]
+        return T, f"orientation of {' and '.join(nbs)}"
+    win = [lv for lv in centres if abs(level_index(lv) - i) <= 2 and lv in case.models]
+    if len(win) >= 3:
+        A = np.array([case.models[lv].frame_ct[:3, 3] for lv in win])
+        B = np.array([centres[lv] for lv in win])
+        a0, b0 = A.mean(0), B.mean(0)
+        U, S, Vt = np.linalg.svd((A - a0).T @ (B - b0))
+        if S[1] > 0.05 * S[0]:
+            D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+            G = Vt.T @ D @ U.T
+        else:                             # nearly straight: align the directions only
+            ua = np.linalg.svd(A - a0)[2][0]
+            ub = np.linalg.svd(B - b0)[2][0]
+            G = _rotation_between(ua, ub if ua @ ub >= 0 else -ub)
+        T[:3, :3] = G @ m.frame_ct[:3, :3]
+        return T, "the spine's course through the picked centres"
+    T[:3, :3] = np.eye(3)
+    return T, "zero rotation"
+
+
+def _twisted(T, deg) -> np.ndarray:
+    """``T`` turned by ``deg`` about its own z axis through its origin."""
+    out = np.array(T, dtype=np.float64)
+    R = Rotation.from_rotvec(np.radians(deg) * T[:3, 2]).as_matrix()
+    out[:3, :3] = R @ T[:3, :3]
+    return out
+
+
+def _neighbours_of(level, volumes, poses, span):
+    i = level_index(level)
+    return [Neighbour(volumes[nb][0], poses[nb]) for nb in poses
+            if nb != level and nb in volumes and abs(level_index(nb) - i) <= span]
+
+
+def _centre_offset_mm(case: Case, acq: Acquisition, level: str, pose) -> float:
+    """RMS over both views of the distance (mm at the detector) from the picked body
+    centres to the projection of ``pose``'s origin."""
+    d = []
+    for v in VIEWS:
+        c = case.points[level][v].center
+        uv = acq.cameras[v].project(np.asarray(pose)[:3, 3][None])[0]
+        d.append(np.hypot((uv[0] - c[0]) * case.spacing_mm[1], (uv[1] - c[1]) * case.spacing_mm[0]))
+    return float(np.sqrt(np.mean(np.square(d))))
+
+
+def refine_with_intensity(ctx: StageContext, results: dict) -> None:
+    """Refine the contour fits and fit the centre-only levels by intensity matching, in
+    place.
+
+    Each contour level (status ``ok``) is matched from its pose with its picked points
+    in the cost (:class:`~spinereport.intensity.ClickTerm`, their noise from their own
+    fit's residuals); the match is kept unless its similarity ends below
+    ``min_similarity`` or it raises the points' χ² beyond ``click_chi2_limit`` (the
+    reason then goes to ``image_match.note``). Then every centre-only level in
+    ``ctx.case.centre_only`` gets a result: matched from its triangulated centre, its
+    neighbours' orientation (:func:`_centre_start`) and turns about its axis, with its
+    centres in the cost; ``doubtful`` with the reason when the images leave it
+    undecided (see :class:`MatchOptions`). Nearest to the fitted levels first.
+    """
+    case, acq, o = ctx.case, ctx.acq, ctx.options.match
+    io = o.intensity
+    say = ctx.say
+    views = [ViewImage(v, acq.cameras[v], case.images[v], case.spacing_mm) for v in VIEWS]
+    volumes = {}
+    vol_seconds = {}
+
+    def volume(lv):
+        if lv not in volumes:
+            t = time.process_time()
+            try:
+                volumes[lv] = level_volume(case, lv, o)
+            except Exception as exc:
+                reraise_if_stopping(exc)
+                volumes[lv] = None
+                say(f"{lv}: no DRR: {type(exc).__name__}: {exc}")
+            vol_seconds[lv] = time.process_time() - t
+        return volumes[lv]
+
+    contour = [lv for lv, r in results.items() if r.status == "ok" and r.fit_mode == "contours"]
+    for lv in contour:
+        volume(lv)
+    poses = {lv: results[lv].pose for lv in contour}
+    ready = {lv: v for lv, v in volumes.items() if v is not None}
+
+    def match_contour(lv, r):
+        t_cpu, t_wall = time.process_time(), time.perf_counter()
+        vol = volumes.get(lv)
+        base = ctx.click_poses.get(lv, r.pose) if ctx.click_poses else r.pose
+        match = r.image_match or ImageMatch(source=vol[1] if vol else "")
+        r.image_match = match
+        if vol is None:
+            match.note = "image match not used: no DRR could be made of this level"
+            return
+        pv = picked_views(case, acq, lv)
+        up = raster_factor(pv, ctx.options_for(lv).fine_raster_mm)
+        cost = PoseCost(case.models[lv], pv, up=up, active_deg=ctx.options_for(lv).active_deg, holes=False,
+                        active_cache=ctx.caches[lv] if ctx.caches else None)
+        click = ClickTerm(cost, 1.0)
+        d0, _ = click.distances(base)
+        sigma = max(o.click_sigma_floor_mm, float(np.sqrt((d0 ** 2).sum() / max(len(d0) - 6, 1))))
+        click.sigma = sigma
+        chi_start = click.chi2(base)
+        try:
+            reg = register(vol[0], views, r.pose, neighbours=_neighbours_of(lv, ready, poses, o.neighbours),
+                           terms=[click], options=io)
+        except Exception as exc:
+            reraise_if_stopping(exc)
+            match.note = f"image match not used: it failed: {type(exc).__name__}: {exc}"
+            say(f"{lv}: {match.note}")
+            return
+        rise = click.chi2(reg.pose) - chi_start
+        match.similarity, match.similarity_start = reg.similarity, reg.similarity_start
+        match.sd = tuple(float(x) for x in reg.sd)
+        match.click_chi2_rise, match.click_chi2_limit = rise, o.click_chi2_limit
+        match.click_sigma_mm, match.click_points = sigma, len(d0)
+        match.centre_offset_mm = _centre_offset_mm(case, acq, lv, reg.pose)
+        match.seconds = (time.process_time() - t_cpu) + vol_seconds.pop(lv, 0.0)
+        r.seconds += time.perf_counter() - t_wall
+        r.evaluations += reg.renders
+        if reg.similarity < o.min_similarity:
+            match.refined = False
+            match.note = (f"image match not used: the radiographs do not show this vertebra clearly "
+                          f"(similarity {reg.similarity:.2f}, least {o.min_similarity:.2f})")
+        elif rise > o.click_chi2_limit:
+            match.refined = False
+            match.note = (f"image match not used: it would move the outline away from the picked points beyond "
+                          f"their noise (their χ² would rise by {rise:.1f}, limit {o.click_chi2_limit:.1f}, "
+                          f"noise {sigma:.2f} mm over {len(d0)} points)")
+        else:
+            match.refined, match.note = True, ""
+            poses[lv] = reg.pose
+            views_pick = picked_views(case, acq, lv)
+            upr = raster_factor(views_pick, ctx.options_for(lv).report_raster_mm)
+            terms = PoseCost(case.models[lv], views_pick, up=upr, active_deg=ctx.options_for(lv).active_deg,
+                             active_cache=ctx.caches[lv] if ctx.caches else None).per_view(reg.pose)
+            if not np.isfinite(r.d_mean_picked_fit_mm):
+                r.d_mean_picked_fit_mm = r.d_mean_mm
+            r.pose, r.d_mean_mm, r.d_mean_views_mm = reg.pose, float(sum(terms)), tuple(terms)
+            r.image_refined, r.image_method = True, "intensity"
+        if match.note:
+            say(f"{lv}: {match.note}")
+        else:
+            say(f"{lv}: matched to the radiographs ({match.source} DRR): similarity {reg.similarity_start:.3f} -> "
+                f"{reg.similarity:.3f}, picked points' χ² {rise:+.1f}, D_mean {r.d_mean_mm:.3f} mm")
+
+    for rnd in range(max(1, o.passes)):
+        for lv in contour:
+            match_contour(lv, results[lv])
+
+    # centre-only levels, nearest to the fitted ones first
+    todo = [lv for lv in case.levels if lv in case.centre_only]
+    if not todo:
+        return
+    centres = {}
+    for lv in case.levels:
+        if lv in case.points and lv not in case.level_problems:
+            try:
+                tri = triangulate([acq.cameras[v] for v in VIEWS], [case.points[lv][v].center for v in VIEWS],
+                                  case.spacing_mm)
+            except ValueError:
+                continue
+            centres[lv] = (tri.point, tri.residual_mm)
+    order = []
+    remaining = list(todo)
+    known = set(poses)
+    while remaining:
+        def gap(lv):
+            return min((abs(level_index(lv) - level_index(k)) for k in known), default=99)
+        remaining.sort(key=lambda lv: (gap(lv), level_index(lv)))
+        order.append(remaining.pop(0))
+        known.add(order[-1])
+    for lv in order:
+        t_cpu, t_wall = time.process_time(), time.perf_counter()
+        vol = volume(lv)
+        match = ImageMatch(source=vol[1] if vol else "")
+        if lv not in centres:
+            results[lv] = LevelResult(lv, "failed", fit_mode="centre-only", reason="the body centres could not be triangulated")
+            continue
+        point, resid = centres[lv]
+        if vol is None:
+            results[lv] = LevelResult(lv, "failed", fit_mode="centre-only",
+                                      reason="centre-only level: no DRR could be made of its model")
+            continue
+        start, label = _centre_start(case, acq, lv, poses, {k: c[0] for k, c in centres.items()})
+        terms = [CentreTerm([(acq.cameras[v], case.points[lv][v].center, case.spacing_mm) for v in VIEWS],
+                            o.centre_sigma_mm),
+                 PriorTerm(start, (o.orientation_sd_deg,) * 3 + (np.inf,) * 3)]
+        pv = [ViewData(v, acq.cameras[v], case.points[lv][v].contour, case.spacing_mm) for v in VIEWS
+              if len(case.points[lv][v].contour)]
+        click = None
+        if pv:
+            click = ClickTerm(PoseCost(case.models[lv], pv, up=raster_factor(pv, ctx.options_for(lv).fine_raster_mm),
+                                       holes=False), o.few_points_sigma_mm)
+            terms.append(click)
+        starts = [(f"{label}, turned {a:+.0f}°" if a else label, _twisted(start, a)) for a in o.axial_starts_deg]
+        try:
+            reg = register(vol[0], views, start, neighbours=_neighbours_of(lv, ready, poses, o.neighbours),
+                           terms=terms, starts=starts, options=io)
+        except Exception as exc:
+            reraise_if_stopping(exc)
+            results[lv] = LevelResult(lv, "failed", fit_mode="centre-only",
+                                      reason=f"centre-only fit failed: {type(exc).__name__}: {exc}")
+            say(f"{lv}: {results[lv].reason}")
+            continue
+        poses[lv] = reg.pose
+        ready[lv] = vol
+        match.refined = True
+        match.similarity, match.similarity_start = reg.similarity, reg.similarity_start
+        match.sd = tuple(float(x) for x in reg.sd)
+        match.centre_offset_mm = _centre_offset_mm(case, acq, lv, reg.pose)
+        match.click_points = sum(len(v.contour) for v in pv)
+        match.click_sigma_mm = o.few_points_sigma_mm if pv else float("nan")
+        match.seconds = (time.process_time() - t_cpu)
+        reasons = []
+        if reg.similarity < o.min_similarity_centre:
+            reasons.append(f"the radiographs match it poorly (similarity {reg.similarity:.2f}, "
+                           f"least {o.min_similarity_centre:.2f})")
+        loose = [f"{n} ±{s:.1f}" for n, s, lim in zip(("rx", "ry", "rz", "tx", "ty", "tz"), reg.sd,
+                                                       (o.max_sd_deg,) * 3 + (o.max_sd_mm,) * 3) if not s <= lim]
+        if loose:
+            reasons.append(f"the images leave {', '.join(loose)} (° or mm) undecided")
+        if match.centre_offset_mm > o.max_centre_offset_mm:
+            reasons.append(f"its body centre projects {match.centre_offset_mm:.1f} mm from the picked centres "
+                           f"(limit {o.max_centre_offset_mm:.0f} mm)")
+        if np.isfinite(reg.runner_up) and reg.runner_up - reg.value < o.ambiguity * abs(reg.value):
+            reasons.append("another pose matches the radiographs about as well (a start turned differently "
+                           "ended elsewhere)")
+        d_views = (float("nan"), float("nan"))
+        if len(pv) == 2:
+            d_views = tuple(PoseCost(case.models[lv], pv, up=raster_factor(pv, ctx.options_for(lv).report_raster_mm))
+                            .per_view(reg.pose))
+        r = LevelResult(lv, "ok", pose=reg.pose, d_mean_mm=float(sum(d_views)), d_mean_views_mm=d_views,
+                        evaluations=reg.renders, seconds=time.perf_counter() - t_wall, start_pose=start,
+                        start_residual_mm=resid, fit_mode="centre-only", image_refined=True,
+                        image_method="intensity", image_match=match)
+        if reasons:
+            r.doubtful, r.doubt_reason = True, "centre-only fit: " + "; ".join(reasons)
+            match.note = r.doubt_reason
+        results[lv] = r
+        say(f"{lv}: centre-only fit from {reg.start} ({match.source} DRR): similarity {reg.similarity:.3f}"
+            + (f"; doubtful: {r.doubt_reason}" if reasons else ""))
