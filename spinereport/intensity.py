@@ -87,6 +87,9 @@ class IntensityOptions:
     image_weight: float = 1.0
     #: A level stops when a step moves less than this (degrees and mm).
     tol: float = 0.003
+    #: With several starts, the coarsest level's region is widened by this, so that the
+    #: same samples serve every start.
+    start_pad_mm: float = 5.0
     #: The volume is averaged down (by 2, 4) while its voxels, as seen at the detector,
     #: stay below this many samples.
     voxel_samples: float = 1.0
@@ -207,8 +210,9 @@ def _magnification(camera, point) -> float:
 
 
 def build_patches(volume: VolumePyramid, views, pose, *, spacing_mm: float, neighbours=(),
-                  options: IntensityOptions = IntensityOptions()) -> list[ViewPatch]:
-    """The :class:`ViewPatch` of each view at ``pose`` for one pyramid level."""
+                  options: IntensityOptions = IntensityOptions(), extra_pad_mm: float = 0.0) -> list[ViewPatch]:
+    """The :class:`ViewPatch` of each view at ``pose`` for one pyramid level (the region
+    widened by ``extra_pad_mm`` beyond ``options.pad_mm``)."""
     pose = np.asarray(pose, dtype=np.float64)
     P, _ = volume.base.points
     sub = P[:: max(1, len(P) // 4000)]
@@ -218,7 +222,7 @@ def build_patches(volume: VolumePyramid, views, pose, *, spacing_mm: float, neig
         px = min(v.spacing_mm)
         s = max(1, int(round(spacing_mm / px)))
         uv = v.camera.project(world)
-        pad = options.pad_mm / px
+        pad = (options.pad_mm + extra_pad_mm) / px
         H, W = v.image.shape
         lo = np.maximum(np.floor(uv.min(0) - pad), 0)
         hi = np.minimum(np.ceil(uv.max(0) + pad), [W - 1, H - 1])
@@ -442,8 +446,10 @@ class Registration:
     (degrees, mm) from the image term's curvature alone, its residuals' variance and one
     independent sample per smoothing area; ``curvature`` (6, 6) that curvature (per
     degree, mm, squared); ``value`` the total cost; ``start`` the label of the start
-    that won and ``runner_up`` the cost of the best other start that ended elsewhere
-    (``inf`` for none); ``iterations`` per pyramid level; ``renders``; ``seconds``.
+    that won, and with several starts ``start_similarity`` its similarity at the
+    second level and ``runner_up`` that of the best other start, where it ended more
+    than 2° or 2 mm away (NaN for none), at ``runner_up_pose``; ``iterations`` per pyramid
+    level; ``renders``; ``seconds``.
     """
 
     pose: np.ndarray
@@ -453,7 +459,8 @@ class Registration:
     curvature: np.ndarray
     value: float
     start: str = ""
-    runner_up: float = float("inf")
+    start_similarity: float = float("nan")
+    runner_up: float = float("nan")
     runner_up_pose: np.ndarray | None = None
     iterations: list = field(default_factory=list)
     renders: int = 0
@@ -477,51 +484,63 @@ def register(volume: VolumePyramid, views, pose, *, neighbours=(), terms=(), sta
     terms : sequence
         Other cost terms (:class:`ClickTerm`, :class:`CentreTerm`, :class:`PriorTerm`).
     starts : sequence of (label, (4, 4)), optional
-        Starts tried at the coarsest level (default ``pose`` alone); the lowest cost
-        goes on.
+        Starts tried at the coarsest level (default ``pose`` alone). The one of lowest
+        cost and the best of those that ended elsewhere are both taken to the next
+        level, where the lower cost wins; the loser's similarity there is the
+        ``runner_up`` (an ambiguity measure).
     """
     t0 = time.perf_counter()
     o = options
     terms = list(terms)
     starts = list(starts) if starts else [("start", np.asarray(pose, float))]
+    many = len(starts) > 1
+    pad = o.start_pad_mm if many else 0.0
     renders = 0
     iters = []
-    finest_start = None
-    best = None
-    for k, (sp, n_it) in enumerate(zip(o.spacings_mm, o.iterations)):
-        if k == 0:
-            results = []
-            for label, P in starts:
-                patches = build_patches(volume, views, P, spacing_mm=sp, neighbours=neighbours, options=o)
-                img = ImageTerm(patches, o)
-                res = levenberg_marquardt([img] + terms, P, iterations=n_it, tol=o.tol)
-                renders += img.renders
-                results.append((res.value, label, res))
-            results.sort(key=lambda x: x[0])
-            value, label, res = results[0]
-            runner, runner_pose = float("inf"), None
-            for v2, _, r2 in results[1:]:
-                dR = r2.pose[:3, :3] @ res.pose[:3, :3].T
-                turn = math.degrees(math.acos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
-                if turn > 2.0 or np.linalg.norm(r2.pose[:3, 3] - res.pose[:3, 3]) > 2.0:
-                    runner, runner_pose = v2, r2.pose
-                    break
-            best = res
-            iters.append(res.iterations)
-            continue
-        patches = build_patches(volume, views, best.pose, spacing_mm=sp, neighbours=neighbours, options=o)
-        img = ImageTerm(patches, o)
-        if k == len(o.spacings_mm) - 1:
-            finest_start = img.similarity(np.asarray(pose, float))
+    label, best_sim, runner, runner_pose = starts[0][0], float("nan"), float("nan"), None
+    # Coarsest level: every start scored on the same samples (those about the first one,
+    # widened to hold the others), so that their costs compare.
+    img = ImageTerm(build_patches(volume, views, starts[0][1], spacing_mm=o.spacings_mm[0], neighbours=neighbours,
+                                  options=o, extra_pad_mm=pad), o)
+    ends = sorted(((r.value, lbl, r) for lbl, P in starts
+                   for r in [levenberg_marquardt([img] + terms, P, iterations=o.iterations[0], tol=o.tol)]),
+                  key=lambda x: x[0])
+    renders += img.renders
+    best = ends[0][2]
+    label = ends[0][1]
+    iters.append(best.iterations)
+    levels = list(zip(o.spacings_mm, o.iterations))[1:]
+    if many:
+        # The best start and the best one that ended elsewhere go on to the next level,
+        # again on common samples; the lower cost there wins.
+        other = next((e for e in ends[1:] if _apart(e[2].pose, best.pose)), None)
+        if other is not None and levels:
+            sp, n_it = levels[0]
+            img = ImageTerm(build_patches(volume, views, best.pose, spacing_mm=sp, neighbours=neighbours,
+                                          options=o, extra_pad_mm=pad), o)
+            a = levenberg_marquardt([img] + terms, best.pose, iterations=n_it, tol=o.tol)
+            b = levenberg_marquardt([img] + terms, other[2].pose, iterations=n_it, tol=o.tol)
+            renders += img.renders
+            if b.value < a.value:
+                a, b, label = b, a, other[1]
+            best_sim = img.similarity(a.pose)
+            if _apart(a.pose, b.pose):
+                runner, runner_pose = img.similarity(b.pose), b.pose
+            best = a
+            iters.append(best.iterations)
+            levels = levels[1:]
+        else:
+            best_sim = img.similarity(best.pose)
+    for sp, n_it in levels:
+        img = ImageTerm(build_patches(volume, views, best.pose, spacing_mm=sp, neighbours=neighbours, options=o), o)
         best = levenberg_marquardt([img] + terms, best.pose, iterations=n_it, tol=o.tol)
         renders += img.renders
         iters.append(best.iterations)
-    # quality at the finest level
+    # quality, on the finest level's samples
+    finest_start = img.similarity(np.asarray(pose, float))
     sim = img.similarity(best.pose)
-    if finest_start is None:
-        finest_start = img.similarity(np.asarray(pose, float))
-    value, r, J = img.evaluate(best.pose, True)
-    renders += img.renders
+    _, r, J = img.evaluate(best.pose, True)
+    renders += 2
     Hn = (J.T @ J) / img.weight                       # the image term's curvature, unweighted
     res2 = float(r @ r) / img.weight / max(len(r), 1)
     area = 4.0 * math.pi * o.sigma ** 2               # samples per independent one
@@ -531,5 +550,12 @@ def register(volume: VolumePyramid, views, pose, *, neighbours=(), terms=(), sta
         sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
     except np.linalg.LinAlgError:
         sd = np.full(6, np.inf)
-    return Registration(best.pose, sim, finest_start, sd, Hn / cov_scale, best.value, label, runner,
+    return Registration(best.pose, sim, finest_start, sd, Hn / cov_scale, best.value, label, best_sim, runner,
                         runner_pose, iters, renders, time.perf_counter() - t0)
+
+
+def _apart(A, B, deg: float = 2.0, mm: float = 2.0) -> bool:
+    """Whether two poses differ by more than ``deg`` or ``mm``."""
+    dR = np.asarray(A)[:3, :3] @ np.asarray(B)[:3, :3].T
+    turn = math.degrees(math.acos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+    return turn > deg or float(np.linalg.norm(np.asarray(A)[:3, 3] - np.asarray(B)[:3, 3])) > mm

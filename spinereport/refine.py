@@ -265,12 +265,12 @@ class MatchOptions:
     few_points_sigma_mm: float = 0.5
     #: A centre-only level is doubtful when the images leave a component's SD above
     #: these, when its origin projects further than ``max_centre_offset_mm`` from the
-    #: picked centres, or when another start ends at another pose within
-    #: ``ambiguity`` (relative cost) of the best.
+    #: picked centres, or when another start ends at another pose whose similarity at
+    #: the coarsest level is within ``ambiguity`` of the best's.
     max_sd_deg: float = 1.5
     max_sd_mm: float = 1.5
     max_centre_offset_mm: float = 6.0
-    ambiguity: float = 0.01
+    ambiguity: float = 0.02
     #: Passes over the case: a second one re-matches every level with its neighbours'
     #: shadows at their matched poses.
     passes: int = 1
@@ -539,9 +539,9 @@ def refine_with_intensity(ctx: StageContext, results: dict) -> None:
         if match.centre_offset_mm > o.max_centre_offset_mm:
             reasons.append(f"its body centre projects {match.centre_offset_mm:.1f} mm from the picked centres "
                            f"(limit {o.max_centre_offset_mm:.0f} mm)")
-        if np.isfinite(reg.runner_up) and reg.runner_up - reg.value < o.ambiguity * abs(reg.value):
-            reasons.append("another pose matches the radiographs about as well (a start turned differently "
-                           "ended elsewhere)")
+        if np.isfinite(reg.runner_up) and reg.runner_up > reg.start_similarity - o.ambiguity:
+            reasons.append(f"another pose matches the radiographs about as well (a start turned differently "
+                           f"ended elsewhere: coarse similarity {reg.runner_up:.3f} against {reg.start_similarity:.3f})")
         d_views = (float("nan"), float("nan"))
         if len(pv) == 2:
             d_views = tuple(PoseCost(case.models[lv], pv, up=raster_factor(pv, ctx.options_for(lv).report_raster_mm))

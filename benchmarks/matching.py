@@ -1,0 +1,194 @@
+#!/usr/bin/env python3
+"""Image matching (issue 17) on simulated cases, pooled over click draws.
+
+For each system (EOS, the rotating table), spine (normal, scoliotic: Cobb 40°, apical
+axial rotation 20°) and patient (seed), a case is simulated once (with its CT), then
+picked again by ``--draws`` operators (:mod:`_draws`: noise, a per-operator bias, slips;
+centre-only draws keep the body centres alone), and each draw is fitted by each method:
+
+* ``paper`` — the picked points alone (``--no-image-contours``);
+* ``edges`` — the edge-contour stage (``--image-method edges``);
+* ``intensity`` — the intensity match (the default);
+* ``intensity-ct`` — the intensity match with the case's CT in ``[ct]``.
+
+The per-level errors of the relative poses (rx, ry, rz in degrees; tx, ty, tz in mm) are
+pooled over patients and draws per region, and printed as RMSE, mean and SD, with the
+spread of the per-draw RMSE (min-max), the share of levels the image stage refined,
+the doubtful ones, and the image stage's CPU seconds per level. ``--clutter S`` draws
+ribs, a diaphragm, a heart, scatter and noise on the radiographs (:mod:`spinereport.sim.clutter`,
+strength ``S``).
+
+usage: benchmarks/matching.py [--systems eos,conventional] [--spines normal,scoliotic]
+       [--patients 1] [--first-seed 2000] [--draws 5] [--levels T1-L5]
+       [--modes clicks,centres] [--methods paper,edges,intensity,intensity-ct]
+       [--clutter 0] [--work out/matching] [--json OUT] [--quick]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+for p in (ROOT, ROOT / "benchmarks"):
+    if str(p) not in sys.path:
+        sys.path.insert(0, str(p))
+
+from _draws import redraw_case  # noqa: E402
+
+REGIONS = ("cervical", "thoracic", "lumbar")
+COMPONENTS = ("rx", "ry", "rz", "tx", "ty", "tz")
+SPINES = {"normal": dict(mode="phantom"),
+          "scoliotic": dict(mode="posture", scoliosis_deg=40.0, axial_rotation_deg=20.0)}
+
+
+def _case(work: Path, system: str, spine: str, seed: int, levels: str, clutter: float, log) -> Path:
+    from spinereport.sim.clutter import clutter_case
+    from spinereport.sim.simulate import simulate_case
+
+    base = work / f"{system}-{spine}-{seed}"
+    if not (base / "case.toml").is_file():
+        t = time.perf_counter()
+        simulate_case(base, modality=system, levels=levels, seed=seed, write_ct=True, overwrite=True,
+                      **SPINES[spine])
+        log(f"simulated {base.name} in {time.perf_counter() - t:.0f} s")
+    if clutter > 0:
+        cl = work / f"{base.name}-clutter{clutter:g}"
+        if not (cl / "case.toml").is_file():
+            clutter_case(base, cl, seed=seed, strength=clutter)
+        return cl
+    return base
+
+
+def _with_ct(case_dir: Path) -> None:
+    toml = (case_dir / "case.toml").read_text()
+    if "[ct]" not in toml:
+        (case_dir / "case.toml").write_text(toml + '\n[ct]\nvolume = "ct/ct.nii.gz"\nlabels = "ct/labels.nii.gz"\n')
+
+
+def _options(method: str):
+    from spinereport.pipeline import RunOptions
+
+    if method == "paper":
+        return RunOptions(report=False, image_contours=False)
+    if method == "edges":
+        return RunOptions(report=False, image_method="edges")
+    return RunOptions(report=False, image_method="intensity")
+
+
+def run_benchmark(args, log=print) -> dict:
+    from spinereport.pipeline import run_case
+
+    work = args.work
+    work.mkdir(parents=True, exist_ok=True)
+    rows = {}
+    for system in args.systems:
+        for spine in args.spines:
+            for seed in range(args.first_seed, args.first_seed + args.patients):
+                base = _case(work, system, spine, seed, args.levels, args.clutter, log)
+                for mode in args.modes:
+                    for draw in range(args.draws):
+                        d = redraw_case(base, work / "draws" / f"{base.name}-{mode}-{draw}", draw=draw,
+                                        centres_only=mode == "centres")
+                        for method in args.methods:
+                            if mode == "centres" and method in ("paper", "edges"):
+                                continue
+                            if method == "intensity-ct":
+                                _with_ct(d)
+                            t = time.perf_counter()
+                            res = run_case(d, options=_options(method)).result
+                            dt = time.perf_counter() - t
+                            key = (system, spine, mode, method)
+                            row = rows.setdefault(key, {"errors": {r: [] for r in REGIONS}, "per_draw": [],
+                                                        "levels": 0, "refined": 0, "doubtful": 0, "failed": 0,
+                                                        "match_cpu": [], "wall": []})
+                            draw_err = {r: [] for r in REGIONS}
+                            for region, st in res.regions.items():
+                                for lv in st.levels:
+                                    e = res.errors.get(lv)
+                                    if e is not None and np.all(np.isfinite(e)):
+                                        row["errors"][region].append(np.asarray(e, float))
+                                        draw_err[region].append(np.asarray(e, float))
+                            row["per_draw"].append({r: _rmse(v) for r, v in draw_err.items() if v})
+                            for lv, lr in res.levels.items():
+                                row["levels"] += 1
+                                row["failed"] += lr.status != "ok"
+                                row["refined"] += bool(lr.image_refined)
+                                row["doubtful"] += bool(lr.doubtful)
+                                if lr.image_match is not None and np.isfinite(lr.image_match.seconds):
+                                    row["match_cpu"].append(lr.image_match.seconds)
+                            row["wall"].append(dt / max(len(res.levels), 1))
+                            if method == "intensity-ct":
+                                toml = (d / "case.toml").read_text()
+                                (d / "case.toml").write_text(toml.split("\n[ct]")[0] + "\n")
+                            log(f"{d.name} {method}: {dt:.0f} s")
+    return rows
+
+
+def _rmse(E):
+    E = np.asarray(E, float).reshape(-1, 6)
+    return np.sqrt((E ** 2).mean(0)) if len(E) else np.full(6, np.nan)
+
+
+def format_rows(rows) -> str:
+    out = []
+    head = f"{'system':13s}{'spine':10s}{'mode':8s}{'method':13s}{'region':9s}{'':6s}" + "".join(
+        f"{c:>7s}" for c in COMPONENTS) + "     n"
+    out.append(head)
+    for key, row in rows.items():
+        system, spine, mode, method = key
+        first = True
+        for region in REGIONS:
+            E = np.asarray(row["errors"][region], float).reshape(-1, 6)
+            if not len(E):
+                continue
+            per = np.array([d[region] for d in row["per_draw"] if region in d])
+            for name, vals in (("RMSE", _rmse(E)), ("mean", E.mean(0)), ("SD", E.std(0, ddof=1) if len(E) > 1 else
+                                                                          np.full(6, np.nan)),
+                               ("min", per.min(0)), ("max", per.max(0))):
+                lead = (f"{system:13s}{spine:10s}{mode:8s}{method:13s}" if first else " " * 44)
+                out.append(f"{lead}{region if name == 'RMSE' else '':9s}{name:6s}" + "".join(
+                    f"{v:7.2f}" for v in vals) + (f"{len(E):6d}" if name == "RMSE" else ""))
+                first = False
+        cpu = np.asarray(row["match_cpu"], float)
+        out.append(" " * 44 + f"levels {row['levels']}, refined {row['refined']}, doubtful {row['doubtful']}, "
+                   f"failed {row['failed']}; image stage CPU per level median {np.median(cpu) if len(cpu) else float('nan'):.2f} s "
+                   f"(max {cpu.max() if len(cpu) else float('nan'):.2f}); run wall per level {np.mean(row['wall']):.2f} s")
+    return "\n".join(out)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--systems", default="eos,conventional")
+    ap.add_argument("--spines", default="normal,scoliotic")
+    ap.add_argument("--patients", type=int, default=1)
+    ap.add_argument("--first-seed", type=int, default=2000)
+    ap.add_argument("--draws", type=int, default=5)
+    ap.add_argument("--levels", default="T1-L5")
+    ap.add_argument("--modes", default="clicks,centres")
+    ap.add_argument("--methods", default="paper,edges,intensity,intensity-ct")
+    ap.add_argument("--clutter", type=float, default=0.0, help="clutter strength (0: none)")
+    ap.add_argument("--work", type=Path, default=ROOT / "out" / "matching")
+    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--quick", action="store_true", help="EOS, normal spine, T9-L2, 2 draws (development)")
+    a = ap.parse_args(argv)
+    for k in ("systems", "spines", "modes", "methods"):
+        setattr(a, k, [x for x in getattr(a, k).split(",") if x])
+    if a.quick:
+        a.systems, a.spines, a.levels, a.draws = ["eos"], ["normal"], "T9-L2", 2
+    rows = run_benchmark(a, log=lambda m: print(m, file=sys.stderr, flush=True))
+    print(format_rows(rows))
+    if a.json:
+        a.json.write_text(json.dumps({" ".join(k): {"errors": {r: np.asarray(v).tolist() for r, v in row["errors"].items()},
+                                                    **{x: row[x] for x in ("levels", "refined", "doubtful", "failed")},
+                                                    "match_cpu": row["match_cpu"]}
+                                      for k, row in rows.items()}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
