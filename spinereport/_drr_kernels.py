@@ -205,19 +205,38 @@ def partial_volume(counts, offsets, zs, sub, z0, dz, out):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _cell(lo, hi, inv, c):
-    """Overlap of ``[lo, hi]`` with the cell ``[c - 1/2, c + 1/2]`` as a fraction of the
-    interval (``inv = 1 / (hi - lo)``), and its derivative with respect to moving the
-    interval."""
-    a = max(lo, c - 0.5)
-    b = min(hi, c + 0.5)
-    wgt = (b - a) * inv if b > a else 0.0
-    d = 0.0
-    if c - 0.5 < hi <= c + 0.5:
-        d += inv
-    if c - 0.5 <= lo < c + 0.5:
-        d -= inv
-    return wgt, d
+def _cells(x, b, w, d):
+    """Overlaps of the interval ``[x - b, x + b]`` (``b`` at most 1.5) with the unit
+    cells ``[j - 1/2, j + 1/2]``, as fractions of its length, into ``w[0..3]`` for cells
+    ``j0..j0+3``, and their derivatives with respect to ``x`` into ``d``; returns
+    ``(j0, number of cells)``."""
+    lo = x - b
+    hi = x + b
+    inv = 0.5 / b
+    j0 = int(np.floor(lo + 0.5))
+    n = int(np.floor(hi + 0.5)) - j0 + 1
+    e = j0 + 0.5 - lo                     # the first cell's part
+    if n <= 1:
+        w[0] = 1.0
+        d[0] = 0.0
+        return j0, 1
+    w[0] = e * inv
+    d[0] = -inv
+    if n == 2:
+        w[1] = 1.0 - w[0]
+        d[1] = inv
+        return j0, 2
+    w[1] = inv
+    d[1] = 0.0
+    if n == 3:
+        w[2] = 1.0 - w[0] - inv
+        d[2] = inv
+        return j0, 3
+    w[2] = inv
+    d[2] = 0.0
+    w[3] = max(1.0 - w[0] - 2.0 * inv, 0.0)
+    d[3] = inv
+    return j0, 4
 
 
 @njit(cache=True, nogil=True)
@@ -237,7 +256,7 @@ def splat(P, m, R, t0, lattice, A, B, c0, r0, dc, h, w, jac_on, out, jac):
     and the footprints of an axis-aligned lattice tile the detector (no aliasing).
     ``jac (h, w, 6)``: derivatives with respect to turns about the world axes through
     ``t0`` (per radian) and translations (per mm), the footprints and ``f`` held fixed.
-    A footprint is at most two samples wide (the volume is averaged down for coarser
+    A footprint is at most three samples wide (the volume is averaged down for coarser
     grids).
     """
     inv = 1.0 / (dc * dc)
@@ -246,6 +265,10 @@ def splat(P, m, R, t0, lattice, A, B, c0, r0, dc, h, w, jac_on, out, jac):
     for a in range(3):
         for b in range(3):
             E[a, b] = R[a, 0] * lattice[0, b] + R[a, 1] * lattice[1, b] + R[a, 2] * lattice[2, b]
+    wu = np.zeros(4)
+    du = np.zeros(4)
+    wv = np.zeros(4)
+    dv = np.zeros(4)
     for k in range(P.shape[0]):
         lx, ly, lz = P[k, 0], P[k, 1], P[k, 2]
         x = R[0, 0] * lx + R[0, 1] * ly + R[0, 2] * lz + t0[0]
@@ -275,19 +298,11 @@ def splat(P, m, R, t0, lattice, A, B, c0, r0, dc, h, w, jac_on, out, jac):
         for e in range(3):
             hu += abs(ax * E[0, e] + ay * E[1, e] + az * E[2, e])
             hv += abs(bx * E[0, e] + by * E[1, e] + bz * E[2, e])
-        # half-footprints in samples, at most one sample (three cells)
-        bu = min(max(0.5 * hu / dc, 1e-3), 1.0)
-        bv = min(max(0.5 * hv / dc, 1e-3), 1.0)
-        ju = int(np.floor(gx - bu + 0.5))
-        iv = int(np.floor(gy - bv + 0.5))
-        iu = 0.5 / bu
-        ivv = 0.5 / bv
-        wu0, du0_ = _cell(gx - bu, gx + bu, iu, ju)
-        wu1, du1_ = _cell(gx - bu, gx + bu, iu, ju + 1)
-        wu2, du2_ = _cell(gx - bu, gx + bu, iu, ju + 2)
-        wv0, dv0_ = _cell(gy - bv, gy + bv, ivv, iv)
-        wv1, dv1_ = _cell(gy - bv, gy + bv, ivv, iv + 1)
-        wv2, dv2_ = _cell(gy - bv, gy + bv, ivv, iv + 2)
+        # half-footprints in samples, at most 1.5 (four cells)
+        bu = min(max(0.5 * hu / dc, 1e-3), 1.5)
+        bv = min(max(0.5 * hv / dc, 1e-3), 1.5)
+        ju, nu = _cells(gx, bu, wu, du)
+        iv, nv = _cells(gy, bv, wv, dv)
         if jac_on:
             px, py, pz = x - t0[0], y - t0[1], z - t0[2]
             # d(u, v)/dω for turns about x, y, z: δx = e × p
@@ -299,34 +314,18 @@ def splat(P, m, R, t0, lattice, A, B, c0, r0, dc, h, w, jac_on, out, jac):
             dv2 = (by * px - bx * py) / dc
             ux, uy, uz = ax / dc, ay / dc, az / dc
             vx, vy, vz = bx / dc, by / dc, bz / dc
-        for a in range(3):
+        for a in range(nv):
             ii = iv + a
             if ii < 0 or ii >= h:
                 continue
-            if a == 0:
-                wv, dv = wv0, dv0_
-            elif a == 1:
-                wv, dv = wv1, dv1_
-            else:
-                wv, dv = wv2, dv2_
-            if wv == 0.0 and dv == 0.0:
-                continue
-            for b in range(3):
+            for b in range(nu):
                 jj = ju + b
                 if jj < 0 or jj >= w:
                     continue
-                if b == 0:
-                    wu, du = wu0, du0_
-                elif b == 1:
-                    wu, du = wu1, du1_
-                else:
-                    wu, du = wu2, du2_
-                if wu == 0.0 and du == 0.0:
-                    continue
-                out[ii, jj] += mass * wu * wv
+                out[ii, jj] += mass * wu[b] * wv[a]
                 if jac_on:
-                    gu = mass * du * wv        # d(weight)/d(sample column)
-                    gv = mass * wu * dv        # d(weight)/d(sample row)
+                    gu = mass * du[b] * wv[a]        # d(weight)/d(sample column)
+                    gv = mass * wu[b] * dv[a]        # d(weight)/d(sample row)
                     jac[ii, jj, 0] += gu * du0 + gv * dv0
                     jac[ii, jj, 1] += gu * du1 + gv * dv1
                     jac[ii, jj, 2] += gu * du2 + gv * dv2

@@ -127,24 +127,25 @@ class BoneVolume:
         """The smallest voxel side, mm."""
         return float(np.linalg.norm(self.local_from_index[:3, :3], axis=0).min())
 
-    def downsampled(self, factor: int = 2) -> "BoneVolume":
-        """The volume averaged over ``factor``³ blocks (line integrals kept), border zero."""
-        f = int(factor)
-        if f < 1:
+    def downsampled(self, factor=2) -> "BoneVolume":
+        """The volume averaged over blocks of ``factor`` voxels along each axis (an int,
+        or one per axis), line integrals kept, border zero."""
+        f = np.broadcast_to(np.asarray(factor, dtype=np.int64), (3,))
+        if (f < 1).any():
             raise ValueError("factor must be at least 1")
-        if f == 1:
+        if (f == 1).all():
             return self
         core = self.mu[1:-1, 1:-1, 1:-1]
         n = -(-np.array(core.shape) // f)
         pad = np.zeros(tuple(n * f), np.float32)
         pad[:core.shape[0], :core.shape[1], :core.shape[2]] = core
-        small = pad.reshape(n[0], f, n[1], f, n[2], f).mean(axis=(1, 3, 5))
+        small = pad.reshape(n[0], f[0], n[1], f[1], n[2], f[2]).mean(axis=(1, 3, 5))
         out = np.zeros(tuple(n + 2), np.float32)
         out[1:-1, 1:-1, 1:-1] = small
         # new index p covers old core indices f (p - 1) .. f (p - 1) + f - 1, i.e. old
         # index 1 + f (p - 1) + (f - 1) / 2
         S = np.eye(4)
-        S[:3, :3] *= f
+        S[:3, :3] = np.diag(f.astype(float))
         S[:3, 3] = 1.0 - f + (f - 1) / 2.0
         return BoneVolume(out, self.local_from_index @ S, self.source)
 
@@ -197,7 +198,7 @@ class BoneVolume:
 
     @staticmethod
     def from_ct(hu, affine, mask, frame, *, margin_vox: int = 2, mu_water: float = MU_WATER_PER_MM,
-                soft_hu: float | None = None) -> "BoneVolume":
+                soft_hu: float | None = None, voxel_mm: float | None = None) -> "BoneVolume":
         """One level's attenuation excess from its CT and label.
 
         Parameters
@@ -211,8 +212,11 @@ class BoneVolume:
         frame : (4, 4)
             The level's local frame: local -> model space (RAS).
         soft_hu : float, optional
-            The soft tissue the bone displaces; default the median CT value in a shell
-            of 2 voxels around the label, clipped to -100..100 HU.
+            The soft tissue the bone displaces; default the median CT value in the box
+            about the label outside it (dilated by a voxel), clipped to -100..100 HU.
+        voxel_mm : float, optional
+            Average the CT's voxels in blocks of about this size along each axis (a
+            whole number of voxels per axis).
         """
         m = np.asarray(mask, dtype=bool)
         if m.shape != np.shape(hu):
@@ -226,15 +230,19 @@ class BoneVolume:
         sub = np.asarray(hu[sl], dtype=np.float32)
         msk = ndimage.binary_dilation(m[sl], iterations=1)
         if soft_hu is None:
-            shell = ndimage.binary_dilation(msk, iterations=2) & ~msk
-            soft_hu = float(np.clip(np.median(sub[shell]), -100.0, 100.0)) if shell.any() else 0.0
+            around = sub[~msk]
+            soft_hu = float(np.clip(np.median(around), -100.0, 100.0)) if around.size else 0.0
         mu = np.where(msk, np.maximum(sub - np.float32(soft_hu), 0.0) * np.float32(mu_water / 1000.0), 0.0)
         out = np.zeros(tuple(np.array(mu.shape) + 2), np.float32)
         out[1:-1, 1:-1, 1:-1] = mu
         S = np.eye(4)
         S[:3, 3] = lo - 1.0
         A = np.linalg.inv(np.asarray(frame, float)) @ np.asarray(affine, float) @ S
-        return BoneVolume(out, A, "ct")
+        vol = BoneVolume(out, A, "ct")
+        if voxel_mm:
+            spacing = np.linalg.norm(np.asarray(affine, float)[:3, :3], axis=0)
+            vol = vol.downsampled(np.maximum(1, np.rint(voxel_mm / spacing)).astype(np.int64))
+        return vol
 
 
 def render(volume: BoneVolume, camera, pose, grid: Grid, *, jacobian: bool = False,

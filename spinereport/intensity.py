@@ -279,32 +279,50 @@ class ImageTerm:
         c = self.options.cauchy
         total = 0.0
         rs, Js = [], []
+        parts = {}
         for p in self.patches:
             gh, Jh = self._predicted(p, pose, jacobian)
             s = self._scaled(p, gh)
             r = p.g_image - s * gh
             r2 = (r ** 2).sum(axis=0)
             total += float((p.weight * 0.5 * c * c * np.log1p(r2 / (c * c))).sum())
+            parts[p.name] = self._parts(p, gh, r2)
             if jacobian:
                 sw = np.sqrt(self.weight * p.weight / (1.0 + r2 / (c * c)))
                 rs.append((sw[None] * r).reshape(-1))
                 Js.append((sw[None, None] * (-s * Jh)).reshape(6, -1).T)
+        self._last = (np.array(pose, dtype=np.float64), parts)
         if not jacobian:
             return self.weight * total, None, None
         return self.weight * total, np.concatenate(rs), np.vstack(Js)
 
-    def similarity(self, pose) -> float:
-        """The robustly weighted correlation of the normalised gradient fields."""
+    def _parts(self, p, gh, r2):
         c = self.options.cauchy
-        num = den_i = den_p = 0.0
+        w = p.weight / (1.0 + r2 / (c * c))
+        return (float((w * (p.g_image * gh).sum(axis=0)).sum()), float((w * (p.g_image ** 2).sum(axis=0)).sum()),
+                float((w * (gh ** 2).sum(axis=0)).sum()))
+
+    def similarity(self, pose) -> float:
+        """The robustly weighted correlation of the normalised gradient fields over all
+        views (1: the same fields)."""
+        parts = self._similarity_parts(pose)
+        num, den_i, den_p = (sum(p[k] for p in parts.values()) for k in range(3))
+        return num / math.sqrt(max(den_i * den_p, 1e-24))
+
+    def similarities(self, pose) -> dict:
+        """:meth:`similarity` of each view alone: view name -> value."""
+        return {v: num / math.sqrt(max(di * dp, 1e-24)) for v, (num, di, dp) in self._similarity_parts(pose).items()}
+
+    def _similarity_parts(self, pose) -> dict:
+        last = getattr(self, "_last", None)
+        if last is not None and np.array_equal(last[0], np.asarray(pose, dtype=np.float64)):
+            return last[1]
+        out = {}
         for p in self.patches:
             gh, _ = self._predicted(p, pose, False)
             r = p.g_image - self._scaled(p, gh) * gh
-            w = p.weight / (1.0 + (r ** 2).sum(axis=0) / (c * c))
-            num += float((w * (p.g_image * gh).sum(axis=0)).sum())
-            den_i += float((w * (p.g_image ** 2).sum(axis=0)).sum())
-            den_p += float((w * (gh ** 2).sum(axis=0)).sum())
-        return num / math.sqrt(max(den_i * den_p, 1e-24))
+            out[p.name] = self._parts(p, gh, (r ** 2).sum(axis=0))
+        return out
 
 
 class ClickTerm:
@@ -385,12 +403,14 @@ class PriorTerm:
 @dataclass
 class LMResult:
     """Where :func:`levenberg_marquardt` ended: pose, cost, steps taken, the
-    Gauss–Newton curvature ``JᵀJ`` of each term at the end (in the order given)."""
+    Gauss–Newton curvature ``JᵀJ`` of each term at the end (in the order given), and
+    each term's ``(value, r, J)`` there."""
 
     pose: np.ndarray
     value: float
     iterations: int
     curvatures: list = field(default_factory=list)
+    evaluations: list = field(default_factory=list)
 
 
 def levenberg_marquardt(terms, pose, *, iterations: int = 10, tol: float = 0.003, mu: float = 1e-3) -> LMResult:
@@ -434,7 +454,7 @@ def levenberg_marquardt(terms, pose, *, iterations: int = 10, tol: float = 0.003
         if np.abs(delta).max() < tol:
             break
     curv = [e[2].T @ e[2] for e in evals]
-    return LMResult(pose, f, it, curv)
+    return LMResult(pose, f, it, curv, evals)
 
 
 @dataclass
@@ -449,7 +469,8 @@ class Registration:
     that won, and with several starts ``start_similarity`` its similarity at the
     second level and ``runner_up`` that of the best other start, where it ended more
     than 2° or 2 mm away (NaN for none), at ``runner_up_pose``; ``iterations`` per pyramid
-    level; ``renders``; ``seconds``.
+    level; ``renders``; ``seconds``; ``view_similarity`` each view's similarity at the
+    end.
     """
 
     pose: np.ndarray
@@ -465,6 +486,7 @@ class Registration:
     iterations: list = field(default_factory=list)
     renders: int = 0
     seconds: float = float("nan")
+    view_similarity: dict = field(default_factory=dict)
 
 
 def register(volume: VolumePyramid, views, pose, *, neighbours=(), terms=(), starts=None,
@@ -537,10 +559,11 @@ def register(volume: VolumePyramid, views, pose, *, neighbours=(), terms=(), sta
         renders += img.renders
         iters.append(best.iterations)
     # quality, on the finest level's samples
+    _, r, J = best.evaluations[0] if best.evaluations else img.evaluate(best.pose, True)
+    sim = img.similarity(best.pose)                   # from the last evaluation's parts
+    per_view = img.similarities(best.pose)
     finest_start = img.similarity(np.asarray(pose, float))
-    sim = img.similarity(best.pose)
-    _, r, J = img.evaluate(best.pose, True)
-    renders += 2
+    renders += len(views)
     Hn = (J.T @ J) / img.weight                       # the image term's curvature, unweighted
     res2 = float(r @ r) / img.weight / max(len(r), 1)
     area = 4.0 * math.pi * o.sigma ** 2               # samples per independent one
@@ -551,7 +574,7 @@ def register(volume: VolumePyramid, views, pose, *, neighbours=(), terms=(), sta
     except np.linalg.LinAlgError:
         sd = np.full(6, np.inf)
     return Registration(best.pose, sim, finest_start, sd, Hn / cov_scale, best.value, label, best_sim, runner,
-                        runner_pose, iters, renders, time.perf_counter() - t0)
+                        runner_pose, iters, renders, time.perf_counter() - t0, per_view)
 
 
 def _apart(A, B, deg: float = 2.0, mm: float = 2.0) -> bool:

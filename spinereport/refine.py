@@ -245,14 +245,16 @@ class MatchOptions:
     mesh_voxel_mm: float = 1.0
     mesh_cortex_mm: float = 1.0
     mesh_cortex_ratio: float = 5.0
+    #: The CT's DRR: its voxels averaged in blocks of about this size (None: as they are).
+    ct_voxel_mm: float | None = 1.0
     #: The picked points' noise is their RMS distance to the outline at their own fit
     #: (``n - 6`` degrees of freedom), at least this (mm).
     click_sigma_floor_mm: float = 0.2
     #: A match may raise the picked points' χ² by at most this (χ² of 6 degrees of
     #: freedom at 0.999: the clicks' noise allows the pose no further).
     click_chi2_limit: float = 22.5
-    #: A match whose similarity ends below this is not used (contour levels), or makes a
-    #: centre-only level doubtful (``min_similarity_centre``).
+    #: A match whose similarity ends below this in either view is not used (contour
+    #: levels), or makes a centre-only level doubtful (``min_similarity_centre``).
     min_similarity: float = 0.3
     min_similarity_centre: float = 0.4
     #: Centre-only levels: the picked body centres' SD per image axis (mm), the
@@ -282,7 +284,8 @@ def level_volume(case: Case, level: str, options: MatchOptions) -> tuple[VolumeP
     m = case.models[level]
     ct = case.ct.get(level)
     if ct is not None:
-        return VolumePyramid(BoneVolume.from_ct(ct.hu, ct.affine, ct.mask, m.frame_ct)), "ct"
+        return VolumePyramid(BoneVolume.from_ct(ct.hu, ct.affine, ct.mask, m.frame_ct,
+                                                voxel_mm=options.ct_voxel_mm)), "ct"
     return VolumePyramid(BoneVolume.from_mesh(m.vertices, m.faces, voxel_mm=options.mesh_voxel_mm,
                                               cortex_mm=options.mesh_cortex_mm,
                                               cortex_ratio=options.mesh_cortex_ratio)), "mesh"
@@ -403,8 +406,10 @@ def refine_with_intensity(ctx: StageContext, results: dict) -> None:
         t_cpu, t_wall = time.process_time(), time.perf_counter()
         vol = volumes.get(lv)
         base = ctx.click_poses.get(lv, r.pose) if ctx.click_poses else r.pose
-        match = r.image_match or ImageMatch(source=vol[1] if vol else "")
-        r.image_match = match
+        earlier = r.image_match if (r.image_match is not None and r.image_match.refined) else None
+        match = ImageMatch(source=vol[1] if vol else "")
+        # a later pass that does not take keeps the earlier pass's match
+        r.image_match = earlier or match
         if vol is None:
             match.note = "image match not used: no DRR could be made of this level"
             return
@@ -425,19 +430,23 @@ def refine_with_intensity(ctx: StageContext, results: dict) -> None:
             match.note = f"image match not used: it failed: {type(exc).__name__}: {exc}"
             say(f"{lv}: {match.note}")
             return
+        match.seconds = (time.process_time() - t_cpu) + vol_seconds.pop(lv, 0.0) + (
+            earlier.seconds if earlier is not None else 0.0)
         rise = click.chi2(reg.pose) - chi_start
         match.similarity, match.similarity_start = reg.similarity, reg.similarity_start
+        match.view_similarity = dict(reg.view_similarity)
         match.sd = tuple(float(x) for x in reg.sd)
         match.click_chi2_rise, match.click_chi2_limit = rise, o.click_chi2_limit
         match.click_sigma_mm, match.click_points = sigma, len(d0)
         match.centre_offset_mm = _centre_offset_mm(case, acq, lv, reg.pose)
-        match.seconds = (time.process_time() - t_cpu) + vol_seconds.pop(lv, 0.0)
         r.seconds += time.perf_counter() - t_wall
         r.evaluations += reg.renders
-        if reg.similarity < o.min_similarity:
+        weak = [(v, x) for v, x in reg.view_similarity.items() if x < o.min_similarity]
+        if weak:
+            v, x = min(weak, key=lambda p: p[1])
             match.refined = False
-            match.note = (f"image match not used: the radiographs do not show this vertebra clearly "
-                          f"(similarity {reg.similarity:.2f}, least {o.min_similarity:.2f})")
+            match.note = (f"image match not used: the {v} radiograph does not show this vertebra clearly "
+                          f"(similarity {x:.2f}, least {o.min_similarity:.2f})")
         elif rise > o.click_chi2_limit:
             match.refined = False
             match.note = (f"image match not used: it would move the outline away from the picked points beyond "
@@ -445,6 +454,7 @@ def refine_with_intensity(ctx: StageContext, results: dict) -> None:
                           f"noise {sigma:.2f} mm over {len(d0)} points)")
         else:
             match.refined, match.note = True, ""
+            r.image_match = match
             poses[lv] = reg.pose
             views_pick = picked_views(case, acq, lv)
             upr = raster_factor(views_pick, ctx.options_for(lv).report_raster_mm)
@@ -455,6 +465,8 @@ def refine_with_intensity(ctx: StageContext, results: dict) -> None:
             r.pose, r.d_mean_mm, r.d_mean_views_mm = reg.pose, float(sum(terms)), tuple(terms)
             r.image_refined, r.image_method = True, "intensity"
         if match.note:
+            if earlier is not None:
+                earlier.seconds = match.seconds
             say(f"{lv}: {match.note}")
         else:
             say(f"{lv}: matched to the radiographs ({match.source} DRR): similarity {reg.similarity_start:.3f} -> "
@@ -523,15 +535,17 @@ def refine_with_intensity(ctx: StageContext, results: dict) -> None:
         ready[lv] = vol
         match.refined = True
         match.similarity, match.similarity_start = reg.similarity, reg.similarity_start
+        match.view_similarity = dict(reg.view_similarity)
         match.sd = tuple(float(x) for x in reg.sd)
         match.centre_offset_mm = _centre_offset_mm(case, acq, lv, reg.pose)
         match.click_points = sum(len(v.contour) for v in pv)
         match.click_sigma_mm = o.few_points_sigma_mm if pv else float("nan")
         match.seconds = (time.process_time() - t_cpu)
         reasons = []
-        if reg.similarity < o.min_similarity_centre:
-            reasons.append(f"the radiographs match it poorly (similarity {reg.similarity:.2f}, "
-                           f"least {o.min_similarity_centre:.2f})")
+        for v, x in reg.view_similarity.items():
+            if x < o.min_similarity_centre:
+                reasons.append(f"the {v} radiograph matches it poorly (similarity {x:.2f}, "
+                               f"least {o.min_similarity_centre:.2f})")
         loose = [f"{n} ±{s:.1f}" for n, s, lim in zip(("rx", "ry", "rz", "tx", "ty", "tz"), reg.sd,
                                                        (o.max_sd_deg,) * 3 + (o.max_sd_mm,) * 3) if not s <= lim]
         if loose:

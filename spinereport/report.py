@@ -259,11 +259,20 @@ def _euler(pose) -> list[float]:
 
 
 def _image_note(r) -> str:
-    """What the image contour stage did for a level, in a few words."""
-    if r.image_refined:
+    """What the image stage did for a level, in a few words."""
+    m = r.image_match
+    if r.fit_mode == "centre-only":
+        return (f"centre-only: fitted from its body centres and the radiographs ({m.source} DRR, "
+                f"similarity {m.similarity:.2f})" if m is not None else "centre-only")
+    if r.image_refined and r.image_method == "edges":
         n = r.image_points
         return (f"refined with {n.get('frontal', 0)} + {n.get('lateral', 0)} image contour points "
                 f"(picked points' D_mean {r.d_mean_picked_fit_mm:.3f} mm at their own optimum)")
+    if r.image_refined and m is not None:
+        return (f"refined by matching its {m.source} DRR to the radiographs (similarity {m.similarity:.2f}; "
+                f"picked points' D_mean {r.d_mean_picked_fit_mm:.3f} mm at their own optimum)")
+    if m is not None and m.note:
+        return m.note
     return r.image_note
 
 
@@ -280,8 +289,9 @@ def _context(case, acquisition, result, figs: FigureSet) -> dict:
             "d_mean": r.d_mean_mm, "d_views": list(r.d_mean_views_mm),
             "evaluations": r.evaluations, "seconds": r.seconds,
             "doubtful": bool(r.doubtful),
-            "note": r.reason if not ok else "; ".join(x for x in (r.doubt_reason if r.doubtful else "",
-                                                                _image_note(r)) if x),
+            "centre_only": r.fit_mode == "centre-only",
+            "note": r.reason if not ok else "; ".join(dict.fromkeys(
+                x for x in (r.doubt_reason if r.doubtful else "", _image_note(r)) if x)),
         })
     regions = []
     for region in REGIONS:

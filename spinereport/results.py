@@ -60,6 +60,7 @@ class ImageMatch:
     refined: bool = False
     similarity: float = NAN
     similarity_start: float = NAN
+    view_similarity: dict = field(default_factory=dict)
     sd: tuple = (NAN,) * 6
     click_chi2_rise: float = NAN
     click_chi2_limit: float = NAN
@@ -72,6 +73,7 @@ class ImageMatch:
     def to_json(self) -> dict:
         return {"source": self.source, "refined": bool(self.refined), "similarity": _num(self.similarity),
                 "similarity_start": _num(self.similarity_start),
+                "view_similarity": {v: _num(x) for v, x in self.view_similarity.items()},
                 "sd": {"rotation_deg": _vec(self.sd[:3]), "translation_mm": _vec(self.sd[3:])},
                 "click_chi2_rise": _num(self.click_chi2_rise), "click_chi2_limit": _num(self.click_chi2_limit),
                 "click_sigma_mm": _num(self.click_sigma_mm), "click_points": int(self.click_points),

@@ -2,8 +2,9 @@
 
 ``make setup`` runs ``python -m spinereport.warm`` after installing, so that the first case
 a fresh install fits does not pay the ~3 s of compilation. It fits a sphere seen by an EOS
-pair and by a pinhole pair, and runs the image contour stage on a float32 radiograph
-(every kernel, with the argument types the pipeline uses), and prints how long that took.
+pair and by a pinhole pair, runs the image contour stage on a float32 radiograph and the
+intensity match's DRR kernels (every kernel, with the argument types the pipeline uses),
+and prints how long that took.
 """
 from __future__ import annotations
 
@@ -31,6 +32,7 @@ def warm_up() -> list[float]:
     """Fit the test ellipsoid in both geometries; returns the position errors, mm."""
     import trimesh
 
+    from .drr import BoneVolume, Grid, render
     from .edges import detect_view
     from .fitting import fit_vertebra
     from .geometry import EOSView, PinholeView
@@ -59,6 +61,13 @@ def warm_up() -> list[float]:
         image = np.zeros((2000, 1024), np.float32)
         for cam in cams.values():
             detect_view(image, cam, {"L3": model}, {"L3": fit.pose}, spacing)
+        # the intensity match's: a mesh's volume, its DRR with and without derivatives
+        vol = BoneVolume.from_mesh(model.vertices, model.faces, voxel_mm=1.0, cortex_mm=1.0, cortex_ratio=5.0)
+        for cam in cams.values():
+            c = cam.project(fit.pose[:3, 3][None])[0]
+            grid = Grid.around(c - 40, c + 40, 4.0, image.shape)
+            for jac in (False, True):
+                render(vol, cam, fit.pose, grid, jacobian=jac)
     print(f"spinereport: numba kernels compiled and cached in {time.perf_counter() - t0:.1f} s "
           f"(test fits within {max(errors):.2f} mm)")
     return errors

@@ -23,6 +23,12 @@ def lumbar_conv_dir(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def lumbar_eos_ct_dir(tmp_path_factory):
+    """A simulated EOS case (L3-L5) with its CT and labels in ct/ (not named in case.toml)."""
+    return simulated_case(tmp_path_factory, "lumbar-eos-ct")
+
+
+@pytest.fixture(scope="session")
 def lumbar_eos_case(lumbar_eos_dir):
     """The simulated EOS lumbar case, read once: (Case, Acquisition)."""
     from spinereport.calibration import build_cameras

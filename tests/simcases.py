@@ -19,6 +19,9 @@ RECIPES = {
                        pixel_mm=0.35),
     "lumbar-conv": dict(modality="conventional", levels="L2-L5", seed=23, mode="posture",
                         anatomy="mean-lumbar", pixel_mm=0.4),
+    # with the simulated CT and its labels in ct/ (for case.toml [ct])
+    "lumbar-eos-ct": dict(modality="eos", levels="L3-L5", seed=25, mode="phantom", anatomy="mean-lumbar",
+                          pixel_mm=0.4, write_ct=True),
 }
 
 

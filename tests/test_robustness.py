@@ -321,7 +321,7 @@ def test_specific_garbage_is_a_level_problem(base_cases, tmp_path):
                      ("center", {"c": 1}), ("center", [True, 5]),
                      ("contour", bad_values["contour"]), ("contour", [[10 ** 400, 1]] * 8),
                      ("contour", [[1, 2, 3]] * 8), ("contour", [[math.nan, 3]] * 8),
-                     ("contour", [[5, 5]] * 5), ("contour", 7), ("contour", [[5, {"a": 1}]] * 8)]:
+                     ("contour", 7), ("contour", [[5, {"a": 1}]] * 8)]:
         case_dir = tmp_path / f"c{len(list(tmp_path.iterdir()))}"
         shutil.copytree(base_cases["eos"], case_dir)
         pts = json.loads((case_dir / "points.json").read_text())
@@ -331,6 +331,14 @@ def test_specific_garbage_is_a_level_problem(base_cases, tmp_path):
         assert "L4" in case.level_problems, (key, bad)
         assert "L4" in case.level_problems["L4"] and "lateral" in case.level_problems["L4"]
         assert case.fittable == ["L5"], (key, bad, case.level_problems)
+    # too few contour points, but both centres: a centre-only level, fitted from the images
+    case_dir = tmp_path / "few"
+    shutil.copytree(base_cases["eos"], case_dir)
+    pts = json.loads((case_dir / "points.json").read_text())
+    pts["L4"]["lateral"]["contour"] = [[5, 5]] * 5
+    _write_json(case_dir / "points.json", pts)
+    case = read_case(case_dir)
+    assert case.centre_only == {"L4"} and case.fittable == ["L4", "L5"]
 
 
 def test_deeply_nested_json_is_a_case_error(base_cases, tmp_path):

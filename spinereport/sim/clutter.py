@@ -47,24 +47,33 @@ def _tube_profile(rho, outer_mm=4.5, wall_mm=1.0):
     return MU_CORTICAL * (a - b) + MU_CANCELLOUS * b
 
 
-def _band(out, cols_mm, rows_mm, path_mm, profile, step_mm):
-    """Add ``profile(distance to the polyline path)`` within its reach to ``out``."""
-    reach = 6.0
-    lo = path_mm.min(0) - reach
-    hi = path_mm.max(0) + reach
-    c0 = max(int(np.searchsorted(cols_mm, lo[0])), 0)
-    c1 = min(int(np.searchsorted(cols_mm, hi[0])) + 1, len(cols_mm))
-    r0 = max(int(np.searchsorted(rows_mm, lo[1])), 0)
-    r1 = min(int(np.searchsorted(rows_mm, hi[1])) + 1, len(rows_mm))
+def _band(out, spacing_mm, path_mm, profile, reach_mm=6.0):
+    """Add ``profile(distance to the polyline path, mm)`` within ``reach_mm`` of it to
+    ``out`` (its distance map drawn by OpenCV over the path's box only)."""
+    import cv2
+
+    s_row, s_col = spacing_mm
+    H, W = out.shape
+    px = np.c_[path_mm[:, 0] / s_col, path_mm[:, 1] / s_row]
+    lo = np.floor(px.min(0) - reach_mm / min(spacing_mm)).astype(int)
+    hi = np.ceil(px.max(0) + reach_mm / min(spacing_mm)).astype(int)
+    c0, r0 = max(lo[0], 0), max(lo[1], 0)
+    c1, r1 = min(hi[0], W - 1), min(hi[1], H - 1)
     if c1 <= c0 or r1 <= r0:
         return
-    X, Y = np.meshgrid(cols_mm[c0:c1], rows_mm[r0:r1])
-    d = np.full(X.shape, np.inf)
-    for a, b in zip(path_mm[:-1], path_mm[1:]):
-        ab = b - a
-        t = np.clip(((X - a[0]) * ab[0] + (Y - a[1]) * ab[1]) / max(ab @ ab, 1e-12), 0.0, 1.0)
-        d = np.minimum(d, np.hypot(X - a[0] - t * ab[0], Y - a[1] - t * ab[1]))
-    out[r0:r1, c0:c1] += profile(d)
+    # distances in isotropic units of the finer pixel side
+    u = min(spacing_mm)
+    fx, fy = s_col / u, s_row / u
+    w, h = int((c1 - c0) * fx) + 2, int((r1 - r0) * fy) + 2
+    canvas = np.full((h, w), 255, np.uint8)
+    pts = np.round(np.c_[(px[:, 0] - c0) * fx, (px[:, 1] - r0) * fy]).astype(np.int32)
+    cv2.polylines(canvas, [pts], False, 0, 1)
+    dist = cv2.distanceTransform(canvas, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) * u
+    if (fx, fy) != (1.0, 1.0):
+        dist = cv2.resize(dist, (c1 - c0 + 1, r1 - r0 + 1), interpolation=cv2.INTER_LINEAR)
+    else:
+        dist = dist[:r1 - r0 + 1, :c1 - c0 + 1]
+    out[r0:r1 + 1, c0:c1 + 1] += profile(dist)
 
 
 def clutter_image(image, spacing_mm, centres: dict, view: str, *, rng, strength: float = 1.0,
@@ -78,9 +87,7 @@ def clutter_image(image, spacing_mm, centres: dict, view: str, *, rng, strength:
     img = np.asarray(image, dtype=np.float64)
     H, W = img.shape
     s_row, s_col = spacing_mm
-    cols = np.arange(W) * s_col
-    rows = np.arange(H) * s_row
-    L = np.zeros((H, W))
+    L = np.zeros((H, W), np.float32)
     thoracic = sorted((lv for lv in centres if lv.startswith("T")), key=lambda lv: int(lv[1:]))
     pos = {lv: np.array([centres[lv][0] * s_col, centres[lv][1] * s_row]) for lv in centres}
     t = np.linspace(0.0, 1.0, 24)[:, None]
@@ -94,26 +101,35 @@ def clutter_image(image, spacing_mm, centres: dict, view: str, *, rng, strength:
             else:
                 start = c + [-38.0 + 2 * jit[0], -8.0 + 4.0 * side + jit[1]]
                 path = start + np.hstack([175.0 * t - 20.0 * t ** 2, 30.0 * t + (45.0 + 5 * jit[2]) * t ** 2])
-            _band(L, cols, rows, path, lambda d: strength * _tube_profile(d), 0.0)
+            _band(L, spacing_mm, path, lambda d: strength * _tube_profile(d))
     if thoracic:
+        # smooth parts on a grid of about 1 mm, then brought to the image's pixels
+        k = max(1, int(round(1.0 / min(s_row, s_col))))
+        Xs, Ys = np.meshgrid(np.arange(0, W, k) * s_col, np.arange(0, H, k) * s_row)
+        from scipy.special import erf
+
         # the diaphragm's dome at the lowest thoracic picks, soft tissue below it
         low = pos[thoracic[-1]]
         top = low[1] - 25.0 + rng.normal(0.0, 5.0)
-        X, Y = np.meshgrid(cols, rows)
-        dome = top + (X - low[0] - 20.0) ** 2 / 600.0
-        from scipy.special import erf
-
-        L += strength * 0.22 * 0.5 * (1.0 + erf((Y - dome) / (np.sqrt(2.0) * 2.5)))
+        dome = top + (Xs - low[0] - 20.0) ** 2 / 600.0
+        S = 0.22 * 0.5 * (1.0 + erf((Ys - dome) / (np.sqrt(2.0) * 2.5)))
+        # the heart
         mid = pos[thoracic[len(thoracic) // 2]]
         centre = mid + ([35.0, 30.0] if view == "frontal" else [70.0, 35.0])
-        rad = np.array([60.0, 55.0])
-        q = np.hypot((X - centre[0]) / rad[0], (Y - centre[1]) / rad[1])
-        L += strength * 0.12 * np.clip((1.0 - q) / 0.15, 0.0, 1.0)
+        q = np.hypot((Xs - centre[0]) / 60.0, (Ys - centre[1]) / 55.0)
+        S += 0.12 * np.clip((1.0 - q) / 0.15, 0.0, 1.0)
+        import cv2
+
+        L += strength * cv2.resize(S.astype(np.float32), (W, H), interpolation=cv2.INTER_LINEAR)
     out = img + scale * L
     # scatter: a broad blurred copy; exposure: a smooth ramp
     import cv2
 
-    broad = cv2.GaussianBlur(out.astype(np.float32), (0, 0), sigmaX=40.0 / s_col, sigmaY=40.0 / s_row)
+    k = max(1, int(5.0 / min(s_row, s_col)))                    # blur a 5 mm-pixel copy
+    small = cv2.resize(out.astype(np.float32), (max(1, W // k), max(1, H // k)), interpolation=cv2.INTER_AREA)
+    small = cv2.GaussianBlur(small, (0, 0), sigmaX=40.0 / (s_col * W / small.shape[1]),
+                             sigmaY=40.0 / (s_row * H / small.shape[0]))
+    broad = cv2.resize(small, (W, H), interpolation=cv2.INTER_LINEAR)
     ramp = (np.linspace(-1.0, 1.0, W)[None, :] * 0.6 + np.linspace(-1.0, 1.0, H)[:, None] * 0.3) * scale * 0.05
     out = out + 0.3 * broad + ramp
     out = out + rng.normal(0.0, noise * scale, out.shape)
