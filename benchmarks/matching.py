@@ -174,12 +174,12 @@ def main(argv=None) -> int:
     ap.add_argument("--clutter", type=float, default=0.0, help="clutter strength (0: none)")
     ap.add_argument("--work", type=Path, default=ROOT / "out" / "matching")
     ap.add_argument("--json", type=Path, default=None)
-    ap.add_argument("--quick", action="store_true", help="EOS, normal spine, T9-L2, 2 draws (development)")
+    ap.add_argument("--quick", action="store_true", help="EOS, normal spine, T8-L5, 2 draws (development)")
     a = ap.parse_args(argv)
     for k in ("systems", "spines", "modes", "methods"):
         setattr(a, k, [x for x in getattr(a, k).split(",") if x])
     if a.quick:
-        a.systems, a.spines, a.levels, a.draws = ["eos"], ["normal"], "T9-L2", 2
+        a.systems, a.spines, a.levels, a.draws = ["eos"], ["normal"], "T8-L5", 2
     rows = run_benchmark(a, log=lambda m: print(m, file=sys.stderr, flush=True))
     print(format_rows(rows))
     if a.json:

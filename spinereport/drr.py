@@ -10,20 +10,33 @@ It comes from one of two sources:
 
 * **the CT** (:meth:`BoneVolume.from_ct`): the case's CT cropped to the level's label,
   ``mu = mu_water (HU - HU_soft) / 1000`` inside the label (dilated by one voxel) and
-  zero outside, ``HU_soft`` the median of the CT in a shell around the label;
+  zero outside, ``HU_soft`` the median of the CT about the label;
 * **the mesh** (:meth:`BoneVolume.from_mesh`): the model voxelised with exact partial
   volumes (the inside length of ``sub × sub`` vertical lines per voxel), times a nominal
   bone attenuation, so that its line integral is the ray length inside the mesh times
-  that attenuation (the thickness that :mod:`spinereport.edges` rasterises).
+  that attenuation (the thickness that :mod:`spinereport.edges` rasterises), optionally
+  denser in a cortical shell.
 
-:func:`render` casts one ray per sample of a :class:`Grid` — the samples of a region of
-interest at some stride, never the whole radiograph — through the camera's own model
-(EOS: each row its own horizontal fan; pinhole: from the source through the pixel), and
-integrates the volume (trilinear) every ``step_mm`` along the ray. With
-``jacobian=True`` it also returns the derivatives of each line integral with respect to
-the pose parameters of :func:`spinereport.fitting.pose_from_params` at zero (turns about
-the world axes through the vertebra's origin, in degrees, then translations in mm),
-computed in the same pass from the trilinear gradient (no finite differences).
+:func:`render` gives the line integrals over the samples of a :class:`Grid` — a region
+of interest at some stride, never the whole radiograph — through the camera's own model
+(EOS: each row its own horizontal fan, parallel vertically; pinhole: from the source
+through the pixel). Two methods:
+
+* ``"splat"`` (the default, for registration): each voxel is projected by the camera's
+  rational form and its mass spread over the grid's cells in proportion to their
+  overlap with its projected footprint, times the density of rays across it (the
+  pixels per mm² across its ray, from the projection's own derivatives), so that a
+  sample holds the line integral of its cell. An axis-aligned lattice's footprints tile
+  the detector, so the result has no aliasing at any stride, and its cost is the number
+  of bone voxels, not rays × steps. With ``jacobian=True`` it also returns the
+  derivatives of every sample with respect to the pose parameters of
+  :func:`spinereport.fitting.pose_from_params` at zero (turns about the world axes
+  through the vertebra's origin, in degrees, then translations in mm), in the same pass
+  (the footprints and the ray density held fixed: along the beam the DRR mostly scales,
+  which the similarity ignores).
+* ``"rays"`` (the reference): one ray per sample, the volume trilinear every
+  ``step_mm`` along it, at positions fixed in the world; its derivatives come from the
+  trilinear gradient.
 
 Frames: a pose is local → world (4×4, column vectors, translation in ``M[:3, 3]``);
 ``BoneVolume.local_from_index`` maps the array index ``(i, j, k)`` (voxel centres at
@@ -41,7 +54,7 @@ from scipy import ndimage
 from . import _drr_kernels as K
 from .geometry import EOSView, PinholeView
 
-__all__ = ["MU_WATER_PER_MM", "MU_BONE_PER_MM", "Grid", "BoneVolume", "ray_table", "render", "ray_lengths"]
+__all__ = ["MU_WATER_PER_MM", "MU_BONE_PER_MM", "Grid", "BoneVolume", "ray_table", "render"]
 
 #: Linear attenuation of water at an effective energy of about 60 keV, 1/mm.
 MU_WATER_PER_MM = 0.0206
@@ -287,13 +300,3 @@ def render(volume: BoneVolume, camera, pose, grid: Grid, *, jacobian: bool = Fal
         return out, None
     jac[:3] *= math.pi / 180.0
     return out, jac
-
-
-def ray_lengths(camera, grid: Grid) -> np.ndarray:
-    """Unit ray directions of every sample, ``(h, w, 3)`` (source to detector)."""
-    mode, par = ray_table(camera)
-    cc, rr = grid.pixels()
-    out = np.zeros(cc.shape + (3,))
-    for idx in np.ndindex(cc.shape):
-        out[idx] = K.ray(mode, par, float(cc[idx]), float(rr[idx]))[3:]
-    return out

@@ -238,13 +238,18 @@ class MatchOptions:
     """Settings of the intensity-matching stage (:func:`refine_with_intensity`)."""
 
     intensity: IntensityOptions = field(default_factory=IntensityOptions)
+    #: The reference vertebrae (C7, T12, L5) go one level finer: their orientation error
+    #: is multiplied by the distance to every level of their region.
+    reference_intensity: IntensityOptions | None = field(default_factory=lambda: IntensityOptions(
+        spacings_mm=(2.8, 1.4, 0.7, 0.5), iterations=(6, 4, 3, 3)))
     #: Levels either side whose predicted shadows join a level's prediction.
     neighbours: int = 2
     #: The mesh's DRR: voxels of this size, a cortical shell this thick whose attenuation
-    #: is ``mesh_cortex_ratio`` times the core's (real vertebrae are brightest at their rim).
+    #: is ``mesh_cortex_ratio`` times the core's (real vertebrae are brightest at their rim:
+    #: cortex some 700 HU over soft tissue, cancellous bone some 150-200).
     mesh_voxel_mm: float = 1.0
     mesh_cortex_mm: float = 1.0
-    mesh_cortex_ratio: float = 5.0
+    mesh_cortex_ratio: float = 4.0
     #: The CT's DRR: its voxels averaged in blocks of about this size (None: as they are).
     ct_voxel_mm: float | None = 1.0
     #: The picked points' noise is their RMS distance to the outline at their own fit
@@ -396,6 +401,7 @@ def refine_with_intensity(ctx: StageContext, results: dict) -> None:
             vol_seconds[lv] = time.process_time() - t
         return volumes[lv]
 
+    refs = set(case.references.values())
     contour = [lv for lv, r in results.items() if r.status == "ok" and r.fit_mode == "contours"]
     for lv in contour:
         volume(lv)
@@ -424,7 +430,7 @@ def refine_with_intensity(ctx: StageContext, results: dict) -> None:
         chi_start = click.chi2(base)
         try:
             reg = register(vol[0], views, r.pose, neighbours=_neighbours_of(lv, ready, poses, o.neighbours),
-                           terms=[click], options=io)
+                           terms=[click], options=(o.reference_intensity or io) if lv in refs else io)
         except Exception as exc:
             reraise_if_stopping(exc)
             match.note = f"image match not used: it failed: {type(exc).__name__}: {exc}"
@@ -524,7 +530,8 @@ def refine_with_intensity(ctx: StageContext, results: dict) -> None:
         starts = [(f"{label}, turned {a:+.0f}°" if a else label, _twisted(start, a)) for a in o.axial_starts_deg]
         try:
             reg = register(vol[0], views, start, neighbours=_neighbours_of(lv, ready, poses, o.neighbours),
-                           terms=terms, starts=starts, options=io)
+                           terms=terms, starts=starts,
+                           options=(o.reference_intensity or io) if lv in refs else io)
         except Exception as exc:
             reraise_if_stopping(exc)
             results[lv] = LevelResult(lv, "failed", fit_mode="centre-only",
