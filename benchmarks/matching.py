@@ -64,10 +64,18 @@ def _case(work: Path, system: str, spine: str, seed: int, levels: str, clutter: 
     return base
 
 
-def _with_ct(case_dir: Path) -> None:
-    toml = (case_dir / "case.toml").read_text()
-    if "[ct]" not in toml:
-        (case_dir / "case.toml").write_text(toml + '\n[ct]\nvolume = "ct/ct.nii.gz"\nlabels = "ct/labels.nii.gz"\n')
+def _set_toml(case_dir: Path, text: str) -> None:
+    """Replace the draw's case.toml by a new file (it is a hard link to the case's own)."""
+    tmp = case_dir / ".case.toml.tmp"
+    tmp.write_text(text)
+    tmp.replace(case_dir / "case.toml")
+
+
+def _with_ct(case_dir: Path, on: bool) -> None:
+    toml = (case_dir / "case.toml").read_text().split("\n[ct]")[0].rstrip("\n") + "\n"
+    if on:
+        toml += '\n[ct]\nvolume = "ct/ct.nii.gz"\nlabels = "ct/labels.nii.gz"\n'
+    _set_toml(case_dir, toml)
 
 
 def _options(method: str):
@@ -97,8 +105,7 @@ def run_benchmark(args, log=print) -> dict:
                         for method in args.methods:
                             if mode == "centres" and method in ("paper", "edges"):
                                 continue
-                            if method == "intensity-ct":
-                                _with_ct(d)
+                            _with_ct(d, method == "intensity-ct")
                             t = time.perf_counter()
                             res = run_case(d, options=_options(method)).result
                             dt = time.perf_counter() - t
@@ -122,9 +129,6 @@ def run_benchmark(args, log=print) -> dict:
                                 if lr.image_match is not None and np.isfinite(lr.image_match.seconds):
                                     row["match_cpu"].append(lr.image_match.seconds)
                             row["wall"].append(dt / max(len(res.levels), 1))
-                            if method == "intensity-ct":
-                                toml = (d / "case.toml").read_text()
-                                (d / "case.toml").write_text(toml.split("\n[ct]")[0] + "\n")
                             log(f"{d.name} {method}: {dt:.0f} s")
     return rows
 

@@ -49,6 +49,7 @@ Pixels ``[column, row]``; mm at the detector; poses local → world 4×4.
 """
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -60,7 +61,7 @@ from .drr import BoneVolume, Grid, render
 from .fitting import pose_from_params
 
 __all__ = ["IntensityOptions", "VolumePyramid", "ViewImage", "Neighbour", "ViewPatch", "ImageTerm",
-           "ClickTerm", "CentreTerm", "PriorTerm", "Registration", "levenberg_marquardt", "register",
+           "ClickTerm", "LinearisedTerm", "CentreTerm", "PriorTerm", "Registration", "levenberg_marquardt", "register",
            "build_patches", "block_means", "gradient_field", "normalised_gradients"]
 
 
@@ -111,12 +112,29 @@ def block_means(image: np.ndarray, grid: Grid) -> np.ndarray:
     return block.reshape(h, s, w, s).mean(axis=(1, 3))
 
 
+@functools.lru_cache(maxsize=16)
+def _gauss_kernels(sigma: float):
+    """The Gaussian of ``sigma`` samples and its derivative, truncated at 3 SD (as
+    ``scipy.ndimage.gaussian_filter(..., truncate=3.0)`` makes them), reversed for
+    ``correlate1d``."""
+    r = int(3.0 * sigma + 0.5)
+    x = np.arange(-r, r + 1, dtype=np.float64)
+    g = np.exp(-0.5 * x * x / (sigma * sigma))
+    g /= g.sum()
+    dg = -x / (sigma * sigma) * g
+    return g[::-1].copy(), dg[::-1].copy()
+
+
 def gradient_field(img: np.ndarray, sigma: float) -> np.ndarray:
     """Gaussian-derivative gradient (d/dcolumn, d/drow) of the last two axes of ``img``,
-    stacked first: ``(2, ...)``, per sample."""
-    ax = (img.ndim - 2, img.ndim - 1)
-    gx = ndimage.gaussian_filter(img, sigma, order=(0, 1), mode="nearest", axes=ax, truncate=3.0)
-    gy = ndimage.gaussian_filter(img, sigma, order=(1, 0), mode="nearest", axes=ax, truncate=3.0)
+    stacked first: ``(2, ...)``, per sample (``scipy.ndimage.gaussian_filter`` with
+    ``order`` (0, 1) and (1, 0), edges repeated, truncated at 3 SD)."""
+    g, dg = _gauss_kernels(float(sigma))
+    rows, cols = img.ndim - 2, img.ndim - 1
+    sr = ndimage.correlate1d(img, g, axis=rows, mode="nearest")
+    sc = ndimage.correlate1d(img, g, axis=cols, mode="nearest")
+    gx = ndimage.correlate1d(sr, dg, axis=cols, mode="nearest")
+    gy = ndimage.correlate1d(sc, dg, axis=rows, mode="nearest")
     return np.stack([gx, gy])
 
 
@@ -353,6 +371,32 @@ class ClickTerm:
         """``Σ (d / sigma)²`` at ``pose``."""
         return float(((self.distances(pose)[0] / self.sigma) ** 2).sum())
 
+    def frozen(self, pose) -> "LinearisedTerm":
+        """This term linearised at ``pose`` (its residuals' first-order model: a pyramid
+        level moves the pose little, and the outline's distances are smooth there)."""
+        _, r, J = self.evaluate(pose, True)
+        return LinearisedTerm(pose, r, J)
+
+
+class LinearisedTerm:
+    """``½ |r0 + J0 δ|²``, ``δ`` the parameters of a pose about ``pose0`` (the rotation
+    vector in degrees and the translation in mm: :func:`pose_from_params`'s to first
+    order)."""
+
+    def __init__(self, pose0, r0, J0):
+        self.pose0 = np.array(pose0, dtype=np.float64)
+        self.r0 = np.asarray(r0, dtype=np.float64)
+        self.J0 = np.asarray(J0, dtype=np.float64)
+
+    def evaluate(self, pose, jacobian: bool = True):
+        from scipy.spatial.transform import Rotation
+
+        P = np.asarray(pose, dtype=np.float64)
+        dR = P[:3, :3] @ self.pose0[:3, :3].T
+        delta = np.r_[Rotation.from_matrix(dR).as_rotvec(degrees=True), P[:3, 3] - self.pose0[:3, 3]]
+        r = self.r0 + self.J0 @ delta
+        return 0.5 * float(r @ r), (r if jacobian else None), (self.J0 if jacobian else None)
+
 
 class CentreTerm:
     """Picked body centres: the projection of the vertebra's origin against the centre
@@ -520,12 +564,17 @@ def register(volume: VolumePyramid, views, pose, *, neighbours=(), terms=(), sta
     renders = 0
     iters = []
     label, best_sim, runner, runner_pose = starts[0][0], float("nan"), float("nan"), None
+    # Terms that can be linearised are, once per level, at the pose the level starts from.
+    def level_terms(P):
+        return [t.frozen(P) if hasattr(t, "frozen") else t for t in terms]
+
     # Coarsest level: every start scored on the same samples (those about the first one,
     # widened to hold the others), so that their costs compare.
     img = ImageTerm(build_patches(volume, views, starts[0][1], spacing_mm=o.spacings_mm[0], neighbours=neighbours,
                                   options=o, extra_pad_mm=pad), o)
     ends = sorted(((r.value, lbl, r) for lbl, P in starts
-                   for r in [levenberg_marquardt([img] + terms, P, iterations=o.iterations[0], tol=o.tol)]),
+                   for r in [levenberg_marquardt([img] + level_terms(P), P, iterations=o.iterations[0],
+                                                 tol=o.tol)]),
                   key=lambda x: x[0])
     renders += img.renders
     best = ends[0][2]
@@ -540,8 +589,8 @@ def register(volume: VolumePyramid, views, pose, *, neighbours=(), terms=(), sta
             sp, n_it = levels[0]
             img = ImageTerm(build_patches(volume, views, best.pose, spacing_mm=sp, neighbours=neighbours,
                                           options=o, extra_pad_mm=pad), o)
-            a = levenberg_marquardt([img] + terms, best.pose, iterations=n_it, tol=o.tol)
-            b = levenberg_marquardt([img] + terms, other[2].pose, iterations=n_it, tol=o.tol)
+            a = levenberg_marquardt([img] + level_terms(best.pose), best.pose, iterations=n_it, tol=o.tol)
+            b = levenberg_marquardt([img] + level_terms(other[2].pose), other[2].pose, iterations=n_it, tol=o.tol)
             renders += img.renders
             if b.value < a.value:
                 a, b, label = b, a, other[1]
@@ -555,7 +604,7 @@ def register(volume: VolumePyramid, views, pose, *, neighbours=(), terms=(), sta
             best_sim = img.similarity(best.pose)
     for sp, n_it in levels:
         img = ImageTerm(build_patches(volume, views, best.pose, spacing_mm=sp, neighbours=neighbours, options=o), o)
-        best = levenberg_marquardt([img] + terms, best.pose, iterations=n_it, tol=o.tol)
+        best = levenberg_marquardt([img] + level_terms(best.pose), best.pose, iterations=n_it, tol=o.tol)
         renders += img.renders
         iters.append(best.iterations)
     # quality, on the finest level's samples
