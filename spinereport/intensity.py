@@ -378,6 +378,16 @@ class ClickTerm:
         return LinearisedTerm(pose, r, J)
 
 
+def _rotvec_deg(R) -> np.ndarray:
+    """The rotation vector of ``R`` (3×3) in degrees (angles below 179°)."""
+    c = min(max((np.trace(R) - 1.0) / 2.0, -1.0), 1.0)
+    angle = math.acos(c)
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    s = math.sin(angle)
+    k = 0.5 if angle < 1e-6 else angle / (2.0 * s)
+    return np.degrees(v * k)
+
+
 class LinearisedTerm:
     """``½ |r0 + J0 δ|²``, ``δ`` the parameters of a pose about ``pose0`` (the rotation
     vector in degrees and the translation in mm: :func:`pose_from_params`'s to first
@@ -389,11 +399,8 @@ class LinearisedTerm:
         self.J0 = np.asarray(J0, dtype=np.float64)
 
     def evaluate(self, pose, jacobian: bool = True):
-        from scipy.spatial.transform import Rotation
-
         P = np.asarray(pose, dtype=np.float64)
-        dR = P[:3, :3] @ self.pose0[:3, :3].T
-        delta = np.r_[Rotation.from_matrix(dR).as_rotvec(degrees=True), P[:3, 3] - self.pose0[:3, 3]]
+        delta = np.r_[_rotvec_deg(P[:3, :3] @ self.pose0[:3, :3].T), P[:3, 3] - self.pose0[:3, 3]]
         r = self.r0 + self.J0 @ delta
         return 0.5 * float(r @ r), (r if jacobian else None), (self.J0 if jacobian else None)
 
@@ -404,22 +411,26 @@ class CentreTerm:
     per image axis."""
 
     def __init__(self, picks, sigma_mm: float):
-        self.picks = [(cam, np.asarray(c, float), np.array([sp[1], sp[0]], float)) for cam, c, sp in picks]
+        from .geometry import posed_rational
+
+        self.picks = [(posed_rational(cam, np.eye(4)), np.asarray(c, float), np.array([sp[1], sp[0]], float))
+                      for cam, c, sp in picks]
         self.sigma = float(sigma_mm)
 
-    def _residuals(self, t):
-        return np.concatenate([(cam.project(t[None])[0] - c) * mm / self.sigma for cam, c, mm in self.picks])
-
     def evaluate(self, pose, jacobian: bool = True):
-        t = np.asarray(pose, float)[:3, 3]
-        r = self._residuals(t)
+        x = np.r_[np.asarray(pose, float)[:3, 3], 1.0]
+        rs, Js = [], []
+        for (A, B), c, mm in self.picks:
+            w = B @ x
+            uv = (A @ x) / w
+            rs.append((uv - c) * mm / self.sigma)
+            # the camera's rational form differentiated: d(pixel)/d(origin)
+            Js.append(((A[:, :3] - uv[:, None] * B[:, :3]) / w[:, None]) * (mm / self.sigma)[:, None])
+        r = np.concatenate(rs)
         if not jacobian:
             return 0.5 * float(r @ r), None, None
         J = np.zeros((len(r), 6))
-        for k in range(3):
-            e = np.zeros(3)
-            e[k] = 1e-3
-            J[:, 3 + k] = (self._residuals(t + e) - self._residuals(t - e)) / 2e-3
+        J[:, 3:] = np.vstack(Js)
         return 0.5 * float(r @ r), r, J
 
 
@@ -432,10 +443,8 @@ class PriorTerm:
         self.sd = np.asarray(sd, dtype=np.float64)
 
     def _params(self, pose):
-        from scipy.spatial.transform import Rotation
-
-        dR = np.asarray(pose)[:3, :3] @ self.centre[:3, :3].T
-        return np.r_[Rotation.from_matrix(dR).as_rotvec(degrees=True), np.asarray(pose)[:3, 3] - self.centre[:3, 3]]
+        P = np.asarray(pose, dtype=np.float64)
+        return np.r_[_rotvec_deg(P[:3, :3] @ self.centre[:3, :3].T), P[:3, 3] - self.centre[:3, 3]]
 
     def evaluate(self, pose, jacobian: bool = True):
         r = self._params(pose) / self.sd

@@ -1,4 +1,4 @@
-"""The case runner: read → cameras → fit every level → image contours → relative poses → results (→ report).
+"""The case runner: read → cameras → fit every level → image refinement → relative poses → results (→ report).
 
 :func:`fit_case` is the numerical pipeline on a read case (no I/O); :func:`run_case`
 reads a case directory and fits it; :func:`run_to_dir` also writes ``results.json`` and
@@ -18,8 +18,7 @@ import numpy as np
 from . import __version__
 from .alignment import pose_errors, region_stats, relative_poses
 from .calibration import Acquisition, build_cameras
-from .case import VIEWS, Case, read_case
-from .case import MIN_CONTOUR_POINTS
+from .case import MIN_CONTOUR_POINTS, VIEWS, Case, read_case
 from .edges import EdgeOptions
 from .fitting import FitOptions, fit_vertebra
 from .geometry import triangulate

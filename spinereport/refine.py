@@ -308,22 +308,25 @@ def _rotation_between(a, b) -> np.ndarray:
     return np.eye(3) + vx + vx @ vx / (1.0 + c)
 
 
-def _centre_start(case: Case, acq: Acquisition, level: str, poses: dict, centres: dict) -> tuple[np.ndarray, str]:
-    """A centre-only level's start: at its triangulated body centre, turned as its
-    fitted neighbours are (their turn from the CT, applied to this level's frame), or
-    else as a rigid fit of the CT's body centres nearby to the triangulated ones."""
+def _centre_starts(case: Case, acq: Acquisition, level: str, poses: dict, centres: dict) -> list:
+    """A centre-only level's starting orientations, at its triangulated body centre:
+    turned as its nearest fitted neighbours are (their turn from the CT, applied to this
+    level's frame), and as a rigid fit of the CT's body centres of the levels about it
+    (two either side) to their triangulated ones; the paper's zero rotation when there
+    is neither. ``[(pose, label), ...]``, the neighbours' first."""
     m = case.models[level]
-    T = np.eye(4)
-    T[:3, 3] = centres[level]
+    T0 = np.eye(4)
+    T0[:3, 3] = centres[level]
     i = level_index(level)
+    out = []
     near = sorted((abs(level_index(nb) - i), nb) for nb in poses if nb != level and abs(level_index(nb) - i) <= 2)
     if near:
         d0 = near[0][0]
         nbs = [nb for d, nb in near if d == d0]
         turns = [poses[nb][:3, :3] @ case.models[nb].frame_ct[:3, :3].T for nb in nbs]
-        G = Rotation.from_matrix(np.array(turns)).mean().as_matrix()
-        T[:3, :3] = G @ m.frame_ct[:3, :3]
-        return T, f"orientation of {' and '.join(nbs)}"
+        T = T0.copy()
+        T[:3, :3] = Rotation.from_matrix(np.array(turns)).mean().as_matrix() @ m.frame_ct[:3, :3]
+        out.append((T, f"orientation of {' and '.join(nbs)}"))
     win = [lv for lv in centres if abs(level_index(lv) - i) <= 2 and lv in case.models]
     if len(win) >= 3:
         A = np.array([case.models[lv].frame_ct[:3, 3] for lv in win])
@@ -337,10 +340,16 @@ def _centre_start(case: Case, acq: Acquisition, level: str, poses: dict, centres
             ua = np.linalg.svd(A - a0)[2][0]
             ub = np.linalg.svd(B - b0)[2][0]
             G = _rotation_between(ua, ub if ua @ ub >= 0 else -ub)
+        T = T0.copy()
         T[:3, :3] = G @ m.frame_ct[:3, :3]
-        return T, "the spine's course through the picked centres"
-    T[:3, :3] = np.eye(3)
-    return T, "zero rotation"
+        if not out or _turn_deg(T, out[0][0]) > 2.0:
+            out.append((T, "the spine's course through the picked centres"))
+    return out or [(T0, "zero rotation")]
+
+
+def _turn_deg(A, B) -> float:
+    dR = np.asarray(A)[:3, :3] @ np.asarray(B)[:3, :3].T
+    return float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 def _twisted(T, deg) -> np.ndarray:
@@ -378,7 +387,7 @@ def refine_with_intensity(ctx: StageContext, results: dict) -> None:
     ``min_similarity`` or it raises the points' χ² beyond ``click_chi2_limit`` (the
     reason then goes to ``image_match.note``). Then every centre-only level in
     ``ctx.case.centre_only`` gets a result: matched from its triangulated centre, its
-    neighbours' orientation (:func:`_centre_start`) and turns about its axis, with its
+    neighbours' orientation and the spine's course (:func:`_centre_starts`), turned about its axis, with its
     centres in the cost; ``doubtful`` with the reason when the images leave it
     undecided (see :class:`MatchOptions`). Nearest to the fitted levels first.
     """
@@ -516,7 +525,8 @@ def refine_with_intensity(ctx: StageContext, results: dict) -> None:
             results[lv] = LevelResult(lv, "failed", fit_mode="centre-only",
                                       reason="centre-only level: no DRR could be made of its model")
             continue
-        start, label = _centre_start(case, acq, lv, poses, {k: c[0] for k, c in centres.items()})
+        first = _centre_starts(case, acq, lv, poses, {k: c[0] for k, c in centres.items()})
+        start, label = first[0]
         terms = [CentreTerm([(acq.cameras[v], case.points[lv][v].center, case.spacing_mm) for v in VIEWS],
                             o.centre_sigma_mm),
                  PriorTerm(start, (o.orientation_sd_deg,) * 3 + (np.inf,) * 3)]
@@ -528,6 +538,7 @@ def refine_with_intensity(ctx: StageContext, results: dict) -> None:
                                        holes=False), o.few_points_sigma_mm)
             terms.append(click)
         starts = [(f"{label}, turned {a:+.0f}°" if a else label, _twisted(start, a)) for a in o.axial_starts_deg]
+        starts += [(lbl, T) for T, lbl in first[1:]]
         try:
             reg = register(vol[0], views, start, neighbours=_neighbours_of(lv, ready, poses, o.neighbours),
                            terms=terms, starts=starts,
