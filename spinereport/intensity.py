@@ -91,6 +91,9 @@ class IntensityOptions:
     #: With several starts, the coarsest level's region is widened by this, so that the
     #: same samples serve every start.
     start_pad_mm: float = 5.0
+    #: The match's quality (similarity, curvature) is taken on the finest level whose
+    #: samples are at least this far apart, so that it compares between pyramids.
+    quality_mm: float = 0.7
     #: The volume is averaged down (by 2, 4) while its voxels, as seen at the detector,
     #: stay below this many samples.
     voxel_samples: float = 1.0
@@ -514,8 +517,8 @@ def levenberg_marquardt(terms, pose, *, iterations: int = 10, tol: float = 0.003
 class Registration:
     """The outcome of :func:`register`.
 
-    ``pose`` (4×4); ``similarity`` and ``similarity_start`` at the finest level, at the
-    end and at the start; ``sd`` (6,) the standard deviations of the pose parameters
+    ``pose`` (4×4); ``similarity`` and ``similarity_start`` at the end and at the
+    start, on the finest level whose samples are ``quality_mm`` apart or more; ``sd`` (6,) the standard deviations of the pose parameters
     (degrees, mm) from the image term's curvature alone, its residuals' variance and one
     independent sample per smoothing area; ``curvature`` (6, 6) that curvature (per
     degree, mm, squared); ``value`` the total cost; ``start`` the label of the start
@@ -611,19 +614,28 @@ def register(volume: VolumePyramid, views, pose, *, neighbours=(), terms=(), sta
             levels = levels[1:]
         else:
             best_sim = img.similarity(best.pose)
+    quality = None
     for sp, n_it in levels:
         img = ImageTerm(build_patches(volume, views, best.pose, spacing_mm=sp, neighbours=neighbours, options=o), o)
         best = levenberg_marquardt([img] + level_terms(best.pose), best.pose, iterations=n_it, tol=o.tol)
         renders += img.renders
         iters.append(best.iterations)
-    # quality, on the finest level's samples
-    _, r, J = best.evaluations[0] if best.evaluations else img.evaluate(best.pose, True)
-    sim = img.similarity(best.pose)                   # from the last evaluation's parts
-    per_view = img.similarities(best.pose)
-    finest_start = img.similarity(np.asarray(pose, float))
+        if sp >= o.quality_mm - 1e-9:
+            quality = img
+    # quality, on the samples of the finest level at least quality_mm apart (finer
+    # samples hold more of the radiograph's noise: their similarity is not comparable)
+    if quality is None or quality is img:
+        quality = img
+        _, r, J = best.evaluations[0] if best.evaluations else img.evaluate(best.pose, True)
+    else:
+        _, r, J = quality.evaluate(best.pose, True)
     renders += len(views)
-    Hn = (J.T @ J) / img.weight                       # the image term's curvature, unweighted
-    res2 = float(r @ r) / img.weight / max(len(r), 1)
+    sim = quality.similarity(best.pose)               # from the last evaluation's parts
+    per_view = quality.similarities(best.pose)
+    finest_start = quality.similarity(np.asarray(pose, float))
+    renders += len(views)
+    Hn = (J.T @ J) / quality.weight                   # the image term's curvature, unweighted
+    res2 = float(r @ r) / quality.weight / max(len(r), 1)
     area = 4.0 * math.pi * o.sigma ** 2               # samples per independent one
     cov_scale = res2 * area
     try:
