@@ -39,7 +39,7 @@ from .interrupt import reraise_if_stopping
 from .levels import level_index
 from .results import ImageMatch, LevelResult
 
-__all__ = ["StageContext", "MatchOptions", "picked_views", "level_volume", "refine_with_edges",
+__all__ = ["StageContext", "MatchOptions", "IntensityStage", "picked_views", "level_volume", "refine_with_edges",
            "refine_with_intensity", "polish_unrefined"]
 
 
@@ -360,12 +360,6 @@ def _twisted(T, deg) -> np.ndarray:
     return out
 
 
-def _neighbours_of(level, volumes, poses, span):
-    i = level_index(level)
-    return [Neighbour(volumes[nb][0], poses[nb]) for nb in poses
-            if nb != level and nb in volumes and abs(level_index(nb) - i) <= span]
-
-
 def _centre_offset_mm(case: Case, acq: Acquisition, level: str, pose) -> float:
     """RMS over both views of the distance (mm at the detector) from the picked body
     centres to the projection of ``pose``'s origin."""
@@ -379,212 +373,241 @@ def _centre_offset_mm(case: Case, acq: Acquisition, level: str, pose) -> float:
 
 def refine_with_intensity(ctx: StageContext, results: dict) -> None:
     """Refine the contour fits and fit the centre-only levels by intensity matching, in
-    place.
+    place (:class:`IntensityStage`)."""
+    IntensityStage(ctx).run(results)
 
-    Each contour level (status ``ok``) is matched from its pose with its picked points
-    in the cost (:class:`~spinereport.intensity.ClickTerm`, their noise from their own
-    fit's residuals); the match is kept unless its similarity ends below
-    ``min_similarity`` or it raises the points' χ² beyond ``click_chi2_limit`` (the
-    reason then goes to ``image_match.note``). Then every centre-only level in
-    ``ctx.case.centre_only`` gets a result: matched from its triangulated centre, its
-    neighbours' orientation and the spine's course (:func:`_centre_starts`), turned about its axis, with its
-    centres in the cost; ``doubtful`` with the reason when the images leave it
-    undecided (see :class:`MatchOptions`). Nearest to the fitted levels first.
+
+class IntensityStage:
+    """The intensity-matching stage of one case.
+
+    :meth:`run` first matches each contour level (status ``ok``) from its pose, with its
+    picked points in the cost (:class:`~spinereport.intensity.ClickTerm`, their noise
+    from their own fit's residuals); a match is kept unless a view's similarity ends
+    below ``min_similarity`` or it raises the points' χ² beyond ``click_chi2_limit`` (the
+    reason then goes to ``image_match.note``). Then every centre-only level of
+    ``ctx.case.centre_only`` gets a result, nearest to the posed levels first: matched
+    from its triangulated centre and the starts of :func:`_centre_starts` (the first
+    turned about its axis), with its centres in the cost, ``doubtful`` with the reason
+    when the images leave it undecided (:meth:`_doubts`). Each level's prediction
+    holds its posed neighbours' shadows (``neighbours`` either side).
     """
-    case, acq, o = ctx.case, ctx.acq, ctx.options.match
-    io = o.intensity
-    say = ctx.say
-    views = [ViewImage(v, acq.cameras[v], case.images[v], case.spacing_mm) for v in VIEWS]
-    volumes = {}
-    vol_seconds = {}
 
-    def volume(lv):
-        if lv not in volumes:
+    def __init__(self, ctx: StageContext):
+        self.ctx = ctx
+        self.case, self.acq, self.o = ctx.case, ctx.acq, ctx.options.match
+        self.views = [ViewImage(v, self.acq.cameras[v], self.case.images[v], self.case.spacing_mm) for v in VIEWS]
+        self.refs = set(self.case.references.values())
+        self._volumes = {}            # level -> (VolumePyramid, source), or None
+        self._volume_cpu = {}         # level -> CPU seconds its volume took, until charged
+        self.poses = {}               # level -> pose of every posed level (the neighbours' shadows)
+
+    def volume(self, level):
+        """The level's ``(VolumePyramid, source)`` (made once), or None when it cannot be made."""
+        if level not in self._volumes:
             t = time.process_time()
             try:
-                volumes[lv] = level_volume(case, lv, o)
+                self._volumes[level] = level_volume(self.case, level, self.o)
             except Exception as exc:
                 reraise_if_stopping(exc)
-                volumes[lv] = None
-                say(f"{lv}: no DRR: {type(exc).__name__}: {exc}")
-            vol_seconds[lv] = time.process_time() - t
-        return volumes[lv]
+                self._volumes[level] = None
+                self.ctx.say(f"{level}: no DRR: {type(exc).__name__}: {exc}")
+            self._volume_cpu[level] = time.process_time() - t
+        return self._volumes[level]
 
-    refs = set(case.references.values())
-    contour = [lv for lv, r in results.items() if r.status == "ok" and r.fit_mode == "contours"]
-    for lv in contour:
-        volume(lv)
-    poses = {lv: results[lv].pose for lv in contour}
-    ready = {lv: v for lv, v in volumes.items() if v is not None}
+    def intensity_options(self, level):
+        return (self.o.reference_intensity or self.o.intensity) if level in self.refs else self.o.intensity
 
-    def match_contour(lv, r):
+    def neighbours(self, level):
+        i = level_index(level)
+        return [Neighbour(self._volumes[nb][0], P) for nb, P in self.poses.items()
+                if nb != level and self._volumes.get(nb) is not None and abs(level_index(nb) - i) <= self.o.neighbours]
+
+    def run(self, results: dict) -> None:
+        contour = [lv for lv, r in results.items() if r.status == "ok" and r.fit_mode == "contours"]
+        for lv in contour:
+            self.volume(lv)
+            self.poses[lv] = results[lv].pose
+        for _ in range(max(1, self.o.passes)):
+            for lv in contour:
+                self.match_contour(lv, results[lv])
+        todo = [lv for lv in self.case.levels if lv in self.case.centre_only]
+        if todo:
+            centres = self._triangulated_centres()
+            for lv in self._nearest_first(todo):
+                results[lv] = self.fit_centre_only(lv, centres)
+
+    # ------------------------------------------------------------ contour levels
+
+    def _click_term(self, level, base):
+        """The picked points' term, its noise from their residuals at ``base``."""
+        pv = picked_views(self.case, self.acq, level)
+        fo = self.ctx.options_for(level)
+        cost = PoseCost(self.case.models[level], pv, up=raster_factor(pv, fo.fine_raster_mm),
+                        active_deg=fo.active_deg, holes=False,
+                        active_cache=self.ctx.caches[level] if self.ctx.caches else None)
+        click = ClickTerm(cost, 1.0)
+        d0, _ = click.distances(base)
+        click.sigma = max(self.o.click_sigma_floor_mm, float(np.sqrt((d0 ** 2).sum() / max(len(d0) - 6, 1))))
+        return click, len(d0)
+
+    def match_contour(self, level, r) -> None:
+        """Match a contour level from its pose; keep the match if it passes the gates."""
+        o, ctx = self.o, self.ctx
         t_cpu, t_wall = time.process_time(), time.perf_counter()
-        vol = volumes.get(lv)
-        base = ctx.click_poses.get(lv, r.pose) if ctx.click_poses else r.pose
+        vol = self._volumes.get(level)
+        base = ctx.click_poses.get(level, r.pose) if ctx.click_poses else r.pose
         earlier = r.image_match if (r.image_match is not None and r.image_match.refined) else None
         match = ImageMatch(source=vol[1] if vol else "")
-        # a later pass that does not take keeps the earlier pass's match
-        r.image_match = earlier or match
+        r.image_match = earlier or match         # a later pass that does not take keeps the earlier one
         if vol is None:
             match.note = "image match not used: no DRR could be made of this level"
             return
-        pv = picked_views(case, acq, lv)
-        up = raster_factor(pv, ctx.options_for(lv).fine_raster_mm)
-        cost = PoseCost(case.models[lv], pv, up=up, active_deg=ctx.options_for(lv).active_deg, holes=False,
-                        active_cache=ctx.caches[lv] if ctx.caches else None)
-        click = ClickTerm(cost, 1.0)
-        d0, _ = click.distances(base)
-        sigma = max(o.click_sigma_floor_mm, float(np.sqrt((d0 ** 2).sum() / max(len(d0) - 6, 1))))
-        click.sigma = sigma
+        click, n_points = self._click_term(level, base)
         chi_start = click.chi2(base)
         try:
-            reg = register(vol[0], views, r.pose, neighbours=_neighbours_of(lv, ready, poses, o.neighbours),
-                           terms=[click], options=(o.reference_intensity or io) if lv in refs else io)
+            reg = register(vol[0], self.views, r.pose, neighbours=self.neighbours(level), terms=[click],
+                           options=self.intensity_options(level))
         except Exception as exc:
             reraise_if_stopping(exc)
             match.note = f"image match not used: it failed: {type(exc).__name__}: {exc}"
-            say(f"{lv}: {match.note}")
+            ctx.say(f"{level}: {match.note}")
             return
-        match.seconds = (time.process_time() - t_cpu) + vol_seconds.pop(lv, 0.0) + (
-            earlier.seconds if earlier is not None else 0.0)
         rise = click.chi2(reg.pose) - chi_start
-        match.similarity, match.similarity_start = reg.similarity, reg.similarity_start
-        match.view_similarity = dict(reg.view_similarity)
-        match.sd = tuple(float(x) for x in reg.sd)
+        self._fill(match, level, reg, t_cpu, earlier)
         match.click_chi2_rise, match.click_chi2_limit = rise, o.click_chi2_limit
-        match.click_sigma_mm, match.click_points = sigma, len(d0)
-        match.centre_offset_mm = _centre_offset_mm(case, acq, lv, reg.pose)
+        match.click_sigma_mm, match.click_points = click.sigma, n_points
         r.seconds += time.perf_counter() - t_wall
         r.evaluations += reg.renders
         weak = [(v, x) for v, x in reg.view_similarity.items() if x < o.min_similarity]
         if weak:
             v, x = min(weak, key=lambda p: p[1])
-            match.refined = False
             match.note = (f"image match not used: the {v} radiograph does not show this vertebra clearly "
                           f"(similarity {x:.2f}, least {o.min_similarity:.2f})")
         elif rise > o.click_chi2_limit:
-            match.refined = False
             match.note = (f"image match not used: it would move the outline away from the picked points beyond "
                           f"their noise (their χ² would rise by {rise:.1f}, limit {o.click_chi2_limit:.1f}, "
-                          f"noise {sigma:.2f} mm over {len(d0)} points)")
-        else:
-            match.refined, match.note = True, ""
-            r.image_match = match
-            poses[lv] = reg.pose
-            views_pick = picked_views(case, acq, lv)
-            upr = raster_factor(views_pick, ctx.options_for(lv).report_raster_mm)
-            terms = PoseCost(case.models[lv], views_pick, up=upr, active_deg=ctx.options_for(lv).active_deg,
-                             active_cache=ctx.caches[lv] if ctx.caches else None).per_view(reg.pose)
-            if not np.isfinite(r.d_mean_picked_fit_mm):
-                r.d_mean_picked_fit_mm = r.d_mean_mm
-            r.pose, r.d_mean_mm, r.d_mean_views_mm = reg.pose, float(sum(terms)), tuple(terms)
-            r.image_refined, r.image_method = True, "intensity"
+                          f"noise {click.sigma:.2f} mm over {n_points} points)")
         if match.note:
             if earlier is not None:
                 earlier.seconds = match.seconds
-            say(f"{lv}: {match.note}")
-        else:
-            say(f"{lv}: matched to the radiographs ({match.source} DRR): similarity {reg.similarity_start:.3f} -> "
-                f"{reg.similarity:.3f}, picked points' χ² {rise:+.1f}, D_mean {r.d_mean_mm:.3f} mm")
-
-    for rnd in range(max(1, o.passes)):
-        for lv in contour:
-            match_contour(lv, results[lv])
-
-    # centre-only levels, nearest to the fitted ones first
-    todo = [lv for lv in case.levels if lv in case.centre_only]
-    if not todo:
-        return
-    centres = {}
-    for lv in case.levels:
-        if lv in case.points and lv not in case.level_problems:
-            try:
-                tri = triangulate([acq.cameras[v] for v in VIEWS], [case.points[lv][v].center for v in VIEWS],
-                                  case.spacing_mm)
-            except ValueError:
-                continue
-            centres[lv] = (tri.point, tri.residual_mm)
-    order = []
-    remaining = list(todo)
-    known = set(poses)
-    while remaining:
-        def gap(lv):
-            return min((abs(level_index(lv) - level_index(k)) for k in known), default=99)
-        remaining.sort(key=lambda lv: (gap(lv), level_index(lv)))
-        order.append(remaining.pop(0))
-        known.add(order[-1])
-    for lv in order:
-        t_cpu, t_wall = time.process_time(), time.perf_counter()
-        vol = volume(lv)
-        match = ImageMatch(source=vol[1] if vol else "")
-        if lv not in centres:
-            results[lv] = LevelResult(lv, "failed", fit_mode="centre-only", reason="the body centres could not be triangulated")
-            continue
-        point, resid = centres[lv]
-        if vol is None:
-            results[lv] = LevelResult(lv, "failed", fit_mode="centre-only",
-                                      reason="centre-only level: no DRR could be made of its model")
-            continue
-        first = _centre_starts(case, acq, lv, poses, {k: c[0] for k, c in centres.items()})
-        start, label = first[0]
-        terms = [CentreTerm([(acq.cameras[v], case.points[lv][v].center, case.spacing_mm) for v in VIEWS],
-                            o.centre_sigma_mm),
-                 PriorTerm(start, (o.orientation_sd_deg,) * 3 + (np.inf,) * 3)]
-        pv = [ViewData(v, acq.cameras[v], case.points[lv][v].contour, case.spacing_mm) for v in VIEWS
-              if len(case.points[lv][v].contour)]
-        click = None
-        if pv:
-            click = ClickTerm(PoseCost(case.models[lv], pv, up=raster_factor(pv, ctx.options_for(lv).fine_raster_mm),
-                                       holes=False), o.few_points_sigma_mm)
-            terms.append(click)
-        starts = [(f"{label}, turned {a:+.0f}°" if a else label, _twisted(start, a)) for a in o.axial_starts_deg]
-        starts += [(lbl, T) for T, lbl in first[1:]]
-        try:
-            reg = register(vol[0], views, start, neighbours=_neighbours_of(lv, ready, poses, o.neighbours),
-                           terms=terms, starts=starts,
-                           options=(o.reference_intensity or io) if lv in refs else io)
-        except Exception as exc:
-            reraise_if_stopping(exc)
-            results[lv] = LevelResult(lv, "failed", fit_mode="centre-only",
-                                      reason=f"centre-only fit failed: {type(exc).__name__}: {exc}")
-            say(f"{lv}: {results[lv].reason}")
-            continue
-        poses[lv] = reg.pose
-        ready[lv] = vol
+            ctx.say(f"{level}: {match.note}")
+            return
         match.refined = True
+        r.image_match = match
+        self.poses[level] = reg.pose
+        pv = picked_views(self.case, self.acq, level)
+        fo = ctx.options_for(level)
+        terms = PoseCost(self.case.models[level], pv, up=raster_factor(pv, fo.report_raster_mm),
+                         active_deg=fo.active_deg,
+                         active_cache=ctx.caches[level] if ctx.caches else None).per_view(reg.pose)
+        if not np.isfinite(r.d_mean_picked_fit_mm):
+            r.d_mean_picked_fit_mm = r.d_mean_mm
+        r.pose, r.d_mean_mm, r.d_mean_views_mm = reg.pose, float(sum(terms)), tuple(terms)
+        r.image_refined, r.image_method = True, "intensity"
+        ctx.say(f"{level}: matched to the radiographs ({match.source} DRR): similarity {reg.similarity_start:.3f} "
+                f"-> {reg.similarity:.3f}, picked points' χ² {rise:+.1f}, D_mean {r.d_mean_mm:.3f} mm")
+
+    def _fill(self, match, level, reg, t_cpu, earlier=None) -> None:
+        """The match's quality from a :class:`~spinereport.intensity.Registration`, and
+        its CPU time (with the volume's and an earlier pass's)."""
         match.similarity, match.similarity_start = reg.similarity, reg.similarity_start
         match.view_similarity = dict(reg.view_similarity)
         match.sd = tuple(float(x) for x in reg.sd)
-        match.centre_offset_mm = _centre_offset_mm(case, acq, lv, reg.pose)
+        match.centre_offset_mm = _centre_offset_mm(self.case, self.acq, level, reg.pose)
+        match.seconds = (time.process_time() - t_cpu) + self._volume_cpu.pop(level, 0.0) + (
+            earlier.seconds if earlier is not None else 0.0)
+
+    # ------------------------------------------------------------ centre-only levels
+
+    def _triangulated_centres(self) -> dict:
+        out = {}
+        for lv in self.case.levels:
+            if lv in self.case.points and lv not in self.case.level_problems:
+                try:
+                    tri = triangulate([self.acq.cameras[v] for v in VIEWS],
+                                      [self.case.points[lv][v].center for v in VIEWS], self.case.spacing_mm)
+                except ValueError:
+                    continue
+                out[lv] = (tri.point, tri.residual_mm)
+        return out
+
+    def _nearest_first(self, todo) -> list:
+        """``todo`` ordered so that each level is as near as can be to those posed before it."""
+        order, remaining, known = [], list(todo), set(self.poses)
+        while remaining:
+            remaining.sort(key=lambda lv: (min((abs(level_index(lv) - level_index(k)) for k in known), default=99),
+                                           level_index(lv)))
+            order.append(remaining.pop(0))
+            known.add(order[-1])
+        return order
+
+    def fit_centre_only(self, level, centres) -> LevelResult:
+        """A centre-only level's result (see the class docstring)."""
+        case, acq, o, ctx = self.case, self.acq, self.o, self.ctx
+        t_cpu, t_wall = time.process_time(), time.perf_counter()
+        vol = self.volume(level)
+        if level not in centres:
+            return LevelResult(level, "failed", fit_mode="centre-only",
+                               reason="the body centres could not be triangulated")
+        if vol is None:
+            return LevelResult(level, "failed", fit_mode="centre-only",
+                               reason="centre-only level: no DRR could be made of its model")
+        first = _centre_starts(case, acq, level, self.poses, {k: c[0] for k, c in centres.items()})
+        start, label = first[0]
+        terms = [CentreTerm([(acq.cameras[v], case.points[level][v].center, case.spacing_mm) for v in VIEWS],
+                            o.centre_sigma_mm),
+                 PriorTerm(start, (o.orientation_sd_deg,) * 3 + (np.inf,) * 3)]
+        pv = [ViewData(v, acq.cameras[v], case.points[level][v].contour, case.spacing_mm) for v in VIEWS
+              if len(case.points[level][v].contour)]
+        if pv:                         # a few contour points: the operator's statement too
+            terms.append(ClickTerm(PoseCost(case.models[level], pv,
+                                            up=raster_factor(pv, ctx.options_for(level).fine_raster_mm),
+                                            holes=False), o.few_points_sigma_mm))
+        starts = [(f"{label}, turned {a:+.0f}°" if a else label, _twisted(start, a)) for a in o.axial_starts_deg]
+        starts += [(lbl, T) for T, lbl in first[1:]]
+        try:
+            reg = register(vol[0], self.views, start, neighbours=self.neighbours(level), terms=terms, starts=starts,
+                           options=self.intensity_options(level))
+        except Exception as exc:
+            reraise_if_stopping(exc)
+            r = LevelResult(level, "failed", fit_mode="centre-only",
+                            reason=f"centre-only fit failed: {type(exc).__name__}: {exc}")
+            ctx.say(f"{level}: {r.reason}")
+            return r
+        self.poses[level] = reg.pose
+        match = ImageMatch(source=vol[1], refined=True)
+        self._fill(match, level, reg, t_cpu)
         match.click_points = sum(len(v.contour) for v in pv)
         match.click_sigma_mm = o.few_points_sigma_mm if pv else float("nan")
-        match.seconds = (time.process_time() - t_cpu)
-        reasons = []
-        for v, x in reg.view_similarity.items():
-            if x < o.min_similarity_centre:
-                reasons.append(f"the {v} radiograph matches it poorly (similarity {x:.2f}, "
-                               f"least {o.min_similarity_centre:.2f})")
-        loose = [f"{n} ±{s:.1f}" for n, s, lim in zip(("rx", "ry", "rz", "tx", "ty", "tz"), reg.sd,
-                                                       (o.max_sd_deg,) * 3 + (o.max_sd_mm,) * 3) if not s <= lim]
-        if loose:
-            reasons.append(f"the images leave {', '.join(loose)} (° or mm) undecided")
-        if match.centre_offset_mm > o.max_centre_offset_mm:
-            reasons.append(f"its body centre projects {match.centre_offset_mm:.1f} mm from the picked centres "
-                           f"(limit {o.max_centre_offset_mm:.0f} mm)")
-        if np.isfinite(reg.runner_up) and reg.runner_up > reg.start_similarity - o.ambiguity:
-            reasons.append(f"another pose matches the radiographs about as well (a start turned differently "
-                           f"ended elsewhere: coarse similarity {reg.runner_up:.3f} against {reg.start_similarity:.3f})")
         d_views = (float("nan"), float("nan"))
         if len(pv) == 2:
-            d_views = tuple(PoseCost(case.models[lv], pv, up=raster_factor(pv, ctx.options_for(lv).report_raster_mm))
-                            .per_view(reg.pose))
-        r = LevelResult(lv, "ok", pose=reg.pose, d_mean_mm=float(sum(d_views)), d_mean_views_mm=d_views,
+            d_views = tuple(PoseCost(case.models[level], pv,
+                                     up=raster_factor(pv, ctx.options_for(level).report_raster_mm)).per_view(reg.pose))
+        r = LevelResult(level, "ok", pose=reg.pose, d_mean_mm=float(sum(d_views)), d_mean_views_mm=d_views,
                         evaluations=reg.renders, seconds=time.perf_counter() - t_wall, start_pose=start,
-                        start_residual_mm=resid, fit_mode="centre-only", image_refined=True,
+                        start_residual_mm=centres[level][1], fit_mode="centre-only", image_refined=True,
                         image_method="intensity", image_match=match)
+        reasons = self._doubts(reg, match)
         if reasons:
             r.doubtful, r.doubt_reason = True, "centre-only fit: " + "; ".join(reasons)
             match.note = r.doubt_reason
-        results[lv] = r
-        say(f"{lv}: centre-only fit from {reg.start} ({match.source} DRR): similarity {reg.similarity:.3f}"
-            + (f"; doubtful: {r.doubt_reason}" if reasons else ""))
+        ctx.say(f"{level}: centre-only fit from {reg.start} ({match.source} DRR): similarity {reg.similarity:.3f}"
+                + (f"; doubtful: {r.doubt_reason}" if reasons else ""))
+        return r
+
+    def _doubts(self, reg, match) -> list:
+        """Why the images leave a centre-only fit undecided (empty: they decide it)."""
+        o = self.o
+        out = [f"the {v} radiograph matches it poorly (similarity {x:.2f}, least {o.min_similarity_centre:.2f})"
+               for v, x in reg.view_similarity.items() if x < o.min_similarity_centre]
+        loose = [f"{n} ±{s:.1f}" for n, s, lim in zip(("rx", "ry", "rz", "tx", "ty", "tz"), reg.sd,
+                                                       (o.max_sd_deg,) * 3 + (o.max_sd_mm,) * 3) if not s <= lim]
+        if loose:
+            out.append(f"the images leave {', '.join(loose)} (° or mm) undecided")
+        if match.centre_offset_mm > o.max_centre_offset_mm:
+            out.append(f"its body centre projects {match.centre_offset_mm:.1f} mm from the picked centres "
+                       f"(limit {o.max_centre_offset_mm:.0f} mm)")
+        if np.isfinite(reg.runner_up) and reg.runner_up > reg.start_similarity - o.ambiguity:
+            out.append(f"another pose matches the radiographs about as well (a start turned differently ended "
+                       f"elsewhere: similarity {reg.runner_up:.3f} against {reg.start_similarity:.3f})")
+        return out
