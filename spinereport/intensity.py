@@ -40,10 +40,13 @@ whitened residuals with their Jacobian with respect to the six parameters of
   neighbours').
 
 :func:`register` runs the levels of the pyramid (``spacings_mm``), each from the last
-one's optimum with its own region and samples, from one or more starts (the best of
-them, after the coarsest level, goes on), and returns a :class:`Registration` with the
-quality of the match: the similarity before and after, the image term's curvature (as
-standard deviations of each pose component from the image alone) and the clicks' χ².
+one's optimum with its own region and samples; terms that can (the clicks') are
+linearised once per level (:class:`LinearisedTerm`). With several starts, all are
+optimised at the coarsest level on common samples, and the best and the best that ended
+elsewhere go on to the second, where the lower cost wins. It returns a
+:class:`Registration` with the quality of the match: the similarity before and after
+(overall and per view), the image term's curvature (as standard deviations of each pose
+component from the image alone) and the runner-up's similarity (an ambiguity measure).
 
 Pixels ``[column, row]``; mm at the detector; poses local → world 4×4.
 """
