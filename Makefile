@@ -3,13 +3,20 @@
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
-APT_PACKAGES := libosmesa6 libgl1 libglu1-mesa libpango-1.0-0 libpangoft2-1.0-0 \
-                libharfbuzz0b fonts-dejavu-core poppler-utils chromium openssl
+# What the product needs (off-screen rendering, WeasyPrint's PDF), and what only the
+# tests add (PDF pages to images, a browser for the HTML report, TLS for the mail tests).
+APT_RUN  := libosmesa6 libgl1 libglu1-mesa libpango-1.0-0 libpangoft2-1.0-0 \
+            libharfbuzz0b fonts-dejavu-core
+APT_TEST := poppler-utils chromium openssl
+APT_PACKAGES ?= $(APT_RUN)
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup system-packages demo test bench clean
+.PHONY: setup system-packages test-packages demo test bench clean
 
 setup: system-packages $(STAMP)
+
+test-packages:
+	@$(MAKE) --no-print-directory system-packages APT_PACKAGES="$(APT_RUN) $(APT_TEST)"
 
 system-packages:
 	@missing=""; for p in $(APT_PACKAGES); do \
@@ -37,7 +44,7 @@ $(STAMP): requirements.lock pyproject.toml
 demo: setup
 	PYOPENGL_PLATFORM=osmesa $(VENV)/bin/spinereport demo --cases cases --out out/demo
 
-test: setup
+test: test-packages setup
 	PYOPENGL_PLATFORM=osmesa $(PY) -m pytest -q -n 2 --durations=15 tests
 
 # Accuracy and speed on the demo cases (made by `make demo`); see benchmarks/README.md.

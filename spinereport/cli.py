@@ -69,7 +69,7 @@ def _demo(args) -> int:
 
     cases = Path(args.cases or default_demo_cases())
     print(f"spinereport demo: demo cases in {cases}/ (simulated on first use)", file=sys.stderr)
-    ensure_demo_cases(cases, verbose=True)
+    ensure_demo_cases(cases, verbose=True, jobs=args.jobs)
     bargs = build_parser().parse_args(["batch", str(cases), "--out", args.out] +
                                       (["--jobs", str(args.jobs)] if args.jobs else []))
     status = batch.run(bargs)

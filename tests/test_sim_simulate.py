@@ -120,6 +120,17 @@ def test_ensure_demo_cases(tmp_path):
     assert json.loads((first[0] / "simulation.json").read_text())["recipe"]["seed"] == 1
 
 
+def test_ensure_demo_cases_in_parallel_writes_what_one_process_writes(tmp_path):
+    recipe = tmp_path / "recipe.toml"
+    recipe.write_text("".join(f'[[case]]\nname = "t{i}"\nmodality = "eos"\nlevels = "C7"\nseed = {i}\n'
+                              f'pixel_mm = 1.5\n' for i in (1, 2)))
+    two = ensure_demo_cases(tmp_path / "two", recipe_file=recipe, jobs=2)
+    one = ensure_demo_cases(tmp_path / "one", recipe_file=recipe, jobs=1)
+    assert [p.name for p in two] == [p.name for p in one] == ["t1", "t2"]
+    for a, b in zip(two, one):
+        assert _digest(a) == _digest(b)
+
+
 def test_the_packaged_demo_recipes_are_valid():
     """The recipes shipped in the package name three cases whose keys simulate_case takes."""
     import inspect

@@ -330,7 +330,7 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
 
     def log(msg):
         if verbose:
-            print(f"[{time.perf_counter() - t_start:6.1f} s] {msg}", file=sys.stderr)
+            print(f"[{time.perf_counter() - t_start:6.1f} s] {out.name}: {msg}", file=sys.stderr)
 
     # 1. anatomy --------------------------------------------------------------
     t = time.perf_counter()
@@ -600,7 +600,7 @@ _DEMO_KEYS = {"modality", "levels", "seed", "mode", "scoliosis_deg", "axial_rota
               "n_contour", "pixel_mm"}
 
 
-def ensure_demo_cases(cases_dir, *, recipe_file=None, verbose: bool = False) -> list[Path]:
+def ensure_demo_cases(cases_dir, *, recipe_file=None, verbose: bool = False, jobs: int | None = None) -> list[Path]:
     """Generate every demo case of the recipes that is missing or stale (another recipe,
     or written by another :data:`SIM_VERSION`).
 
@@ -612,6 +612,9 @@ def ensure_demo_cases(cases_dir, *, recipe_file=None, verbose: bool = False) -> 
         A TOML file of ``[[case]]`` tables (the keyword arguments of :func:`simulate_case`
         and a ``name``); default the recipes shipped in the package
         (``spinereport/data/demo.toml``).
+    jobs : int, optional
+        Cases simulated at once, each in its own process (default: the number of CPUs;
+        1 simulates them here, one after another).
 
     Returns
     -------
@@ -628,7 +631,7 @@ def ensure_demo_cases(cases_dir, *, recipe_file=None, verbose: bool = False) -> 
         rf = Path(recipe_file)
         with open(rf, "rb") as fh:
             cfg = tomllib.load(fh)
-    out = []
+    out, todo = [], []
     for entry in cfg.get("case", []):
         entry = dict(entry)
         name = entry.pop("name", None)
@@ -639,11 +642,23 @@ def ensure_demo_cases(cases_dir, *, recipe_file=None, verbose: bool = False) -> 
             raise ValueError(f"{rf}: case {name}: unknown keys {sorted(unknown)}")
         path = cdir / name
         if not _up_to_date(path, entry):
-            if verbose:
-                print(f"generating demo case {path}", file=sys.stderr)
-            cdir.mkdir(parents=True, exist_ok=True)
-            simulate_case(path, name=name, overwrite=True, verbose=verbose, **entry)
+            todo.append((path, dict(entry, name=name, overwrite=True, verbose=verbose)))
         out.append(path)
+    if todo:
+        cdir.mkdir(parents=True, exist_ok=True)
+        if verbose:
+            print(f"simulating demo cases: {', '.join(p.name for p, _ in todo)}", file=sys.stderr)
+        workers = min(len(todo), jobs or os.cpu_count() or 1)
+        if workers <= 1:
+            for path, kw in todo:
+                simulate_case(path, **kw)
+        else:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
+                for f in [ex.submit(simulate_case, path, **kw) for path, kw in todo]:
+                    f.result()
     return out
 
 
