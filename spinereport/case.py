@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .interrupt import reraise_if_stopping
-from .levels import DEFAULT_REFERENCES, LEVELS, REGIONS, level_index, sort_levels
+from .levels import DEFAULT_REFERENCES, LEVELS, REGIONS, sort_levels
 from .models import LPS_TO_RAS, MeshError, VertebraModel, body_frame, load_mesh, scale_problem
 
 __all__ = ["VIEWS", "MIN_CONTOUR_POINTS", "CaseError", "Picks", "Case", "read_case", "read_image"]
@@ -378,7 +378,7 @@ def read_case(root, *, compute_frame=body_frame) -> Case:
     if val.get("truth"):
         if not isinstance(val["truth"], str):
             _fail("case.toml: validation.truth", f"must be a file name, got {val['truth']!r}")
-        truth_raw = _load_json(root / val["truth"], f"case.toml: validation.truth")
+        truth_raw = _load_json(root / val["truth"], "case.toml: validation.truth")
         if not isinstance(truth_raw, dict):
             _fail(str(val["truth"]), "must be an object keyed by level name")
     case.ct_is_truth = _bool(val.get("ct_is_truth", False), "case.toml: validation.ct_is_truth")

@@ -12,7 +12,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 import trimesh
 
@@ -20,22 +19,16 @@ from spinereport import batch
 from spinereport.case import read_case
 from spinereport.outputs import OutputError, check_output_dir
 from report_helpers import fake_run_to_dir
+from procs import cli_env, wait_for
 from synthetic import write_case
 
 REPO = Path(__file__).resolve().parents[1]
 LEVELS2 = ("L4", "L5")
 
 
-def _env(**extra):
-    env = dict(os.environ, PYOPENGL_PLATFORM="osmesa")
-    env["PYTHONPATH"] = os.pathsep.join([str(REPO)] + [p for p in [env.get("PYTHONPATH")] if p])
-    env.update(extra)
-    return env
-
-
 def _cli(*args, cwd=None, timeout=300, env=None):
     return subprocess.run([sys.executable, "-m", "spinereport.cli", *map(str, args)], cwd=cwd or REPO,
-                          env=env or _env(), capture_output=True, text=True, timeout=timeout)
+                          env=env or cli_env(), capture_output=True, text=True, timeout=timeout)
 
 
 def _snapshot(root: Path) -> dict:
@@ -130,7 +123,7 @@ def test_a_read_only_output_is_refused_before_the_fit(small, tmp_path):
     else:
         ro.chmod(0o555)
     t0 = time.monotonic()
-    r = subprocess.run(args, cwd=REPO, env=_env(), capture_output=True, text=True, timeout=120)
+    r = subprocess.run(args, cwd=REPO, env=cli_env(), capture_output=True, text=True, timeout=120)
     took = time.monotonic() - t0
     ro.chmod(0o755)
     assert r.returncode == 2, r.stderr
@@ -146,7 +139,7 @@ def test_a_failed_report_spares_the_results(small, tmp_path):
     """The report fails (no usable OpenGL platform here): results.json is written and says
     why, the run says so in one line and exits 1."""
     out = tmp_path / "out"
-    r = _cli("run", small, "--out", out, env=_env(PYOPENGL_PLATFORM="no-such-platform"))
+    r = _cli("run", small, "--out", out, env=cli_env(PYOPENGL_PLATFORM="no-such-platform"))
     assert r.returncode == 1, r.stderr
     lines = [ln for ln in r.stderr.strip().splitlines() if ln]
     assert len(lines) == 1 and "report could not be written" in lines[0] and "Traceback" not in r.stderr
@@ -228,19 +221,6 @@ def test_case_dir_names_are_distinct_and_safe():
     assert batch.case_dir_name("ok name #1") == "ok name #1"
 
 
-def _wait_for(cond, proc, timeout=120.0, what=""):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        got = cond()
-        if got:
-            return got
-        if proc.poll() is not None:
-            _, err = proc.communicate()
-            pytest.fail(f"the batch ended (status {proc.returncode}) before {what}:\n{err.decode()[-3000:]}")
-        time.sleep(0.05)
-    pytest.fail(f"timed out waiting for {what}")
-
-
 def _fitting(out: Path):
     """Staging directories of cases whose first level has been fitted."""
     def cond():
@@ -280,10 +260,10 @@ def test_workers_die_with_a_killed_batch(small, tmp_path):
         (root / name / "case.toml").write_text((root / name / "case.toml").read_text().replace(
             'name = "case"', f'name = "{name}"'))
     proc = subprocess.Popen([sys.executable, "-m", "spinereport.cli", "batch", str(root), "--out", str(out),
-                             "--jobs", "2", "--no-progress"], cwd=REPO, env=_env(),
+                             "--jobs", "2", "--no-progress"], cwd=REPO, env=cli_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     try:
-        _wait_for(_fitting(out), proc, what="two workers fitting")
+        wait_for(_fitting(out), proc, what="two workers fitting")
         workers = _children(proc.pid)
         assert len(workers) >= 2, workers
         os.kill(proc.pid, signal.SIGKILL)
@@ -309,10 +289,10 @@ def test_a_second_batch_into_the_same_output_is_refused(small, tmp_path):
     root, out = tmp_path / "cases", tmp_path / "out"
     _copy(small, root / "a")
     first = subprocess.Popen([sys.executable, "-m", "spinereport.cli", "batch", str(root), "--out", str(out),
-                              "--jobs", "1", "--no-progress"], cwd=REPO, env=_env(),
+                              "--jobs", "1", "--no-progress"], cwd=REPO, env=cli_env(),
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     try:
-        _wait_for(lambda: any(out.glob(".spinereport-staging-*/case.log")), first, what="the first case")
+        wait_for(lambda: any(out.glob(".spinereport-staging-*/case.log")), first, what="the first case")
         second = _cli("batch", root, "--out", out, "--no-progress", "--force")
         assert second.returncode == 2, second.stderr
         assert f"another batch (PID {first.pid})" in second.stderr

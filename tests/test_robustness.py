@@ -36,6 +36,7 @@ from hypothesis import strategies as st
 from spinereport.case import MIN_CONTOUR_POINTS, VIEWS, Case, CaseError, read_case
 from spinereport.cli import main
 from spinereport.levels import LEVELS
+from procs import cli_env, wait_for
 from synthetic import write_case
 
 REPO = Path(__file__).resolve().parents[1]
@@ -392,12 +393,6 @@ def _snapshot(root: Path) -> dict:
     return snap
 
 
-def _env():
-    env = dict(os.environ, PYOPENGL_PLATFORM="osmesa")
-    env["PYTHONPATH"] = os.pathsep.join([str(REPO)] + [p for p in [env.get("PYTHONPATH")] if p])
-    return env
-
-
 def _cli(*args):
     return [sys.executable, "-m", "spinereport.cli", *map(str, args)]
 
@@ -426,19 +421,6 @@ def _assert_no_half_case(out: Path):
         if d.is_dir() and not d.name.startswith("."):
             missing = [f for f in OUTPUTS if not (d / f).is_file()]
             assert not missing, f"{d.name}/ is half-written: no {missing}"
-
-
-def _wait_for(cond, proc, timeout=90.0, what=""):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        got = cond()
-        if got:
-            return got
-        if proc.poll() is not None:
-            out, err = proc.communicate()
-            pytest.fail(f"the batch ended (status {proc.returncode}) before {what}:\n{err.decode()[-3000:]}")
-        time.sleep(0.02)
-    pytest.fail(f"timed out waiting for {what}")
 
 
 def _mid_case(out: Path, moment: str):
@@ -479,10 +461,10 @@ def test_interrupted_batch(batch_root, tmp_path, sig, moment, group):
     completes every case and leaves no temporary directory."""
     out = tmp_path / "out"
     before = _snapshot(batch_root)
-    proc = subprocess.Popen(_batch(batch_root, out), cwd=REPO, env=_env(), stdout=subprocess.PIPE,
+    proc = subprocess.Popen(_batch(batch_root, out), cwd=REPO, env=cli_env(), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, start_new_session=True, preexec_fn=_as_in_a_terminal)
     try:
-        work = _wait_for(_mid_case(out, moment), proc, what=f"a case's {moment}")
+        work = wait_for(_mid_case(out, moment), proc, what=f"a case's {moment}")
         t0 = time.monotonic()
         (os.killpg if group else os.kill)(proc.pid, sig)
         _, err = proc.communicate(timeout=20)
@@ -514,7 +496,7 @@ def test_interrupted_batch(batch_root, tmp_path, sig, moment, group):
         assert work.exists()        # killed mid-case: its temp directory is left
     if not group:
         return                      # the rerun is the same as after SIGTERM to the group
-    rerun = subprocess.run(_batch(batch_root, out), cwd=REPO, env=_env(), capture_output=True, timeout=240)
+    rerun = subprocess.run(_batch(batch_root, out), cwd=REPO, env=cli_env(), capture_output=True, timeout=240)
     assert rerun.returncode == 0, rerun.stderr.decode()[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     assert [c["status"] for c in summary["cases"]] == ["ok", "ok"]
@@ -549,7 +531,7 @@ def test_batch_results_do_not_depend_on_jobs(batch_root, tmp_path):
     results = {}
     for jobs in (1, 2):
         out = tmp_path / f"out-j{jobs}"
-        proc = subprocess.run(_batch(batch_root, out, jobs=jobs), cwd=REPO, env=_env(),
+        proc = subprocess.run(_batch(batch_root, out, jobs=jobs), cwd=REPO, env=cli_env(),
                               capture_output=True, timeout=240)
         assert proc.returncode == 0, proc.stderr.decode()[-3000:]
         assert _hidden(out) == []
@@ -585,10 +567,10 @@ def test_run_interrupted_leaves_no_partial(batch_root, tmp_path, sig):
     already out, whole; no report file is half-written; run_to_dir's staging directory is
     removed at once (SIGTERM) or by the next run into the same directory (SIGKILL)."""
     out = tmp_path / "out"
-    proc = subprocess.Popen(_cli("run", batch_root / "beta", "--out", out), cwd=REPO, env=_env(),
+    proc = subprocess.Popen(_cli("run", batch_root / "beta", "--out", out), cwd=REPO, env=cli_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     try:
-        _wait_for(lambda: (out / "results.json").is_file() and any(out.glob(".spinereport-staging-*")),
+        wait_for(lambda: (out / "results.json").is_file() and any(out.glob(".spinereport-staging-*")),
                   proc, what="the report")
         os.killpg(proc.pid, sig)
         _, err = proc.communicate(timeout=20)
