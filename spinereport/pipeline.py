@@ -279,6 +279,7 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
         return own.get(lv, {}).get(v, offsets[v])
 
     extra = {lv: [0, 0.0] for lv in ok}
+    used = {}                                         # level -> view -> the points of its last refit
     refs = set(case.references.values())
     own_offsets = _own_offsets(options.image_reference_own_offsets, case.modality)
 
@@ -359,6 +360,7 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
                 notes[lv] = f"refinement failed: {type(exc).__name__}: {exc}"
                 continue
             poses[lv] = fit.pose
+            used[lv] = points[lv]
             extra[lv][0] += fit.evaluations
             extra[lv][1] += fit.seconds
     for lv, r in ok.items():
@@ -383,6 +385,7 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
             say(f"{lv}: {r.image_note}")
             continue
         r.pose, r.d_mean_mm, r.d_mean_views_mm, r.image_refined = poses[lv], d, tuple(terms), True
+        r.image_contour_px = used[lv]
         say(f"{lv}: refined with {r.image_points['frontal']} + {r.image_points['lateral']} image contour points: "
             f"D_mean of the picked points {r.d_mean_picked_fit_mm:.3f} -> {d:.3f} mm")
 

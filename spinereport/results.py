@@ -65,6 +65,9 @@ class LevelResult:
     image_offsets_mm: dict = field(default_factory=dict)
     d_mean_picked_fit_mm: float = NAN
     image_note: str = ""
+    #: view -> ``(n, 2)`` pixels: the image contour points of the refit that gave the
+    #: pose (refined levels only; not written to results.json).
+    image_contour_px: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
         d = {"status": self.status}

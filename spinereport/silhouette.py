@@ -37,7 +37,7 @@ import numpy as np
 from . import _kernels as K
 
 __all__ = ["silhouette_edges", "outer_segments", "outline_distances", "outline_nearest", "projected_outline_distances",
-           "point_segment_distances", "d_mean_view"]
+           "outline_signed_distances", "point_segment_distances", "d_mean_view"]
 
 #: Length of the pieces classified, raster pixels.
 PIECE_PX = 2.0
@@ -184,6 +184,31 @@ def outline_nearest(uv, faces, edges, edge_faces, points, scale=(1.0, 1.0), *, u
                                    PIECE_PX, img, PROBE_STEPS, ratio, float(margin_px))
     vert = np.where(near[:, None] >= 0, edges[eid[np.maximum(near, 0)]], -1)
     return d, vert, t
+
+
+def outline_signed_distances(uv, faces, edges, edge_faces, points, scale=(1.0, 1.0), *, up: int = 4,
+                             margin_px: int = MARGIN_PX, holes: bool = True) -> np.ndarray:
+    """:func:`outline_distances` with a sign: positive where the point lies outside the
+    shadow, beyond its nearest outline piece, negative where inside it.
+
+    The side is read from the nearest silhouette edge: both of its faces fold to the
+    shadow's side, so a point on the side of their third vertex is inside. mm, ``nan``
+    when nothing projects.
+    """
+    P = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
+    prep = _prepare(uv, faces, edges, edge_faces, up, margin_px, None, holes)
+    if prep is None:
+        return np.full(len(P), np.nan)
+    seg, q, qt, lo, img, ratio, _ = prep
+    pr = (P - lo) * up + margin_px
+    d, near, _t = K.outer_distances(q, qt, pr, float(scale[0]) / up, float(scale[1]) / up,
+                                    PIECE_PX, img, PROBE_STEPS, ratio, float(margin_px))
+    k = np.maximum(near, 0)
+    a, e = q[k, 0], q[k, 1] - q[k, 0]
+    third = (e[:, 0] * (qt[k, 1] - a[:, 1]) - e[:, 1] * (qt[k, 0] - a[:, 0]))
+    here = (e[:, 0] * (pr[:, 1] - a[:, 1]) - e[:, 1] * (pr[:, 0] - a[:, 0]))
+    out = np.where(here * third > 0, -d, d)
+    return np.where(near >= 0, out, np.nan)
 
 
 def point_segment_distances(points, segments, scale=(1.0, 1.0)) -> np.ndarray:

@@ -1,0 +1,301 @@
+"""Uncertainty of the fitted poses, and its propagation to what is computed from them.
+
+Stage: after the fits (:mod:`spinereport.fitting`) and the image contours
+(:mod:`spinereport.edges`), before the relative poses and the clinical parameters, which
+take the covariances made here through :func:`propagate`.
+
+**A fit's covariance** (:func:`fit_covariance`). D_mean is a weighted sum of distances,
+``Σ w_i |r_i(p)|`` (``w_i`` one over the number of points of the view, ``r_i`` the
+signed distance of point ``i`` to the outline): the estimate is a weighted least
+absolute deviations (L1) fit, an M-estimator whose sandwich covariance is
+
+    ``Cov = A⁻¹ B A⁻¹``,  ``A = Σ_i w_i 2 f_i(0) J_i J_iᵀ``,  ``B = Σ_g D_g Σ_{i∈g} w_i² J_i J_iᵀ``,
+
+with ``J_i`` the derivative of ``|r_i|`` with respect to the pose parameters (from
+:meth:`spinereport.fitting.PoseCost.linearised`, at the fitted pose), ``f_i(0)`` the
+density of the point's error at zero and ``D_g`` the design effect of the point's
+group (1 for independent errors). For Gaussian errors of SD ``σ``, ``2 f(0) =
+sqrt(2/π) / σ``; with equal weights the sandwich is ``(π/2) σ² (JᵀJ)⁻¹``, the L1 fit's
+asymptotic covariance. The points fall into groups of one kind of error each:
+
+* ``picked``: the operator's contour points of both views; independent (``D = 1``);
+* ``image frontal`` / ``image lateral``: the image contour points of each view.
+
+``σ_g`` is robust, from the residuals of the group at the fit: 1.4826 × the median of
+``|r_i|``, leaving out the ``h_g`` smallest, where ``h_g = trace(A⁻¹ A_g)`` is the
+number of parameters the group carries (an L1 fit passes exactly through as many points
+as it has parameters, so their residuals are zero and say nothing of the noise; leaving
+them out makes the estimate unbiased: on a linear L1 problem with 40 points and 6
+parameters, 1.4826 × median gives 0.83 σ, without the 6 smallest 1.03 σ, and 94.5 %
+coverage of ±1.96 SD).
+
+Image contour points are 0.5–1 mm apart along the outline and their errors are not
+independent: the radiograph's edge and the model's surface disagree smoothly over
+several millimetres. The L1 fit's score is ``Σ w_i sign(r_i) ∇r_i``, so what matters is
+the correlation of the residuals' *signs*: ``D_g = 1 + Σ_b N_b ρ_b``, where ``ρ_b`` is
+the mean product of the signs of two points of the group whose distance (mm at the
+detector) falls in bin ``b`` (1 mm wide) and ``N_b`` the mean number of such neighbours
+per point, summed over the bins up to the first whose ``ρ_b`` is not positive (the
+initial positive sequence, Geyer 1992, Statistical Science 7:473, doi:10.1214/ss/1177011137).
+It is the ratio of the points to the independent ones they are worth, estimated from
+the residuals themselves (:func:`sign_design_effect`); no factor is tuned.
+
+What is not in the covariance: the models' own shape error, the calibration's error
+(conventional system), and the errors all levels share (the image contours' offsets per
+view).
+
+**Propagation** (:func:`propagate`): linearised. A function of several levels' poses is
+differentiated by central differences, each level's pose moved along its own fit
+parameters (turns about the world axes through its local origin, then translations),
+and the levels' covariances (independent fits) summed through the Jacobian.
+
+Parameters and units throughout: ``(rx, ry, rz, tx, ty, tz)``, degrees and mm, the
+parameterisation of :func:`spinereport.fitting.pose_from_params` about the pose.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .fitting import PoseCost, pose_from_params
+from .silhouette import outline_signed_distances
+
+__all__ = ["PoseUncertainty", "fit_covariance", "robust_sd", "sign_design_effect", "propagate",
+           "sd_of", "GAUSS_DENSITY"]
+
+#: ``2 f(0) σ`` for Gaussian errors: ``sqrt(2 / π)``.
+GAUSS_DENSITY = math.sqrt(2.0 / math.pi)
+NAN = float("nan")
+
+
+@dataclass
+class PoseUncertainty:
+    """A fitted pose's covariance and how it was estimated.
+
+    Attributes
+    ----------
+    cov : (6, 6) float64
+        Covariance of ``(rx, ry, rz, tx, ty, tz)`` (deg, mm) about the fitted pose.
+    residual_sd_mm : dict group -> float
+        Robust SD of the group's residuals, mm at the detector.
+    points : dict group -> int
+    design_effect : dict group -> float
+        How many correlated points count as one independent point (1: independent).
+    parameters : dict group -> float
+        ``h_g``: the share of the six parameters the group determines.
+    """
+
+    cov: np.ndarray
+    residual_sd_mm: dict = field(default_factory=dict)
+    points: dict = field(default_factory=dict)
+    design_effect: dict = field(default_factory=dict)
+    parameters: dict = field(default_factory=dict)
+
+    @property
+    def sd(self) -> np.ndarray:
+        """``(6,)`` standard deviations (deg, mm)."""
+        return np.sqrt(np.clip(np.diag(self.cov), 0.0, None))
+
+    @staticmethod
+    def unknown() -> "PoseUncertainty":
+        return PoseUncertainty(np.full((6, 6), NAN))
+
+
+def robust_sd(distances, *, drop: int = 0) -> float:
+    """Robust SD of zero-centred errors from their absolute values: 1.4826 × the median
+    of ``distances`` after leaving out the ``drop`` smallest. NaN for none."""
+    d = np.sort(np.abs(np.asarray(distances, dtype=np.float64)))
+    d = d[np.isfinite(d)][max(0, int(drop)):]
+    return float(1.4826 * np.median(d)) if len(d) else NAN
+
+
+def sign_design_effect(points_mm, signs, *, bin_mm: float = 1.0, max_mm: float = 30.0) -> float:
+    """Design effect of errors whose signs correlate over distance (module docstring).
+
+    Parameters
+    ----------
+    points_mm : (n, 2) array
+        Where the points are, mm (at the detector).
+    signs : (n,) array
+        Sign (or any value; only its sign is used) of each point's residual.
+    bin_mm : float
+        Width of the distance bins.
+    max_mm : float
+        Largest distance considered.
+
+    Returns
+    -------
+    float
+        ``1 + Σ_b N_b ρ_b`` over the initial positive sequence of bins, at least 1.
+    """
+    P = np.asarray(points_mm, dtype=np.float64).reshape(-1, 2)
+    s = np.sign(np.asarray(signs, dtype=np.float64).reshape(-1))
+    ok = np.isfinite(P).all(axis=1) & np.isfinite(s) & (s != 0)
+    P, s = P[ok], s[ok]
+    n = len(s)
+    if n < 3:
+        return 1.0
+    dist = np.sqrt(((P[:, None, :] - P[None, :, :]) ** 2).sum(-1))
+    prod = s[:, None] * s[None, :]
+    iu = np.triu_indices(n, 1)
+    dist, prod = dist[iu], prod[iu]
+    near = dist < max_mm
+    b = (dist[near] / bin_mm).astype(np.int64)
+    nb = int(np.ceil(max_mm / bin_mm))
+    count = np.bincount(b, minlength=nb)[:nb]
+    total = np.bincount(b, weights=prod[near], minlength=nb)[:nb]
+    effect = 1.0
+    for k in range(nb):
+        if count[k] == 0:
+            continue
+        rho = total[k] / count[k]
+        if rho <= 0:
+            break
+        effect += 2.0 * count[k] / n * rho        # both points of each pair
+    return float(max(effect, 1.0))
+
+
+def fit_covariance(model, views, pose, *, picked, up: int, active_deg: float | None = None,
+                   active_cache: dict | None = None) -> PoseUncertainty:
+    """Covariance of a fitted pose from its residuals (see the module docstring).
+
+    Parameters
+    ----------
+    model : spinereport.models.VertebraModel
+    views : sequence of spinereport.fitting.ViewData
+        The views as fitted; each view's ``contour`` holds its picked points first and
+        the image contour points, if any, after them.
+    pose : (4, 4)
+        The fitted pose (local → world).
+    picked : sequence of int
+        How many of each view's points are picked (the rest are image contour points).
+    up : int
+        Raster factor of the outline (:func:`spinereport.fitting.raster_factor`).
+    active_deg, active_cache
+        As :class:`spinereport.fitting.PoseCost`'s (the values do not depend on them).
+
+    Returns
+    -------
+    PoseUncertainty
+    """
+    views = list(views)
+    picked = [int(k) for k in picked]
+    if len(picked) != len(views):
+        raise ValueError(f"picked must give a count per view ({len(views)}), got {picked}")
+    pose = np.asarray(pose, dtype=np.float64)
+    cost = PoseCost(model, views, up=up, active_deg=active_deg, active_cache=active_cache)
+    cost.set_base(pose)
+    d, J, w = cost.linearised(np.zeros(6))
+    group = np.empty(len(d), dtype=object)
+    start, image_pts = 0, {}
+    for v, k in zip(views, picked):
+        n = len(v.contour)
+        group[start:start + k] = "picked"
+        if n > k:
+            group[start + k:start + n] = f"image {v.name}"
+            image_pts[f"image {v.name}"] = (v, k)
+        start += n
+    ok = np.isfinite(d) & np.isfinite(J).all(axis=1)
+    names = [g for g in ("picked", *image_pts) if (ok & (group == g)).sum() >= 3]
+    if not names:
+        return PoseUncertainty.unknown()
+
+    def curvature(g, sd):
+        m = ok & (group == g)
+        return (w[m] * GAUSS_DENSITY / sd)[:, None, None] * (J[m, :, None] * J[m, None, :])
+
+    sd = {g: robust_sd(d[ok & (group == g)]) for g in names}
+    parts = {g: curvature(g, sd[g]).sum(0) for g in names}
+    A = sum(parts.values())
+    try:
+        Ainv = np.linalg.inv(A)
+    except np.linalg.LinAlgError:
+        return PoseUncertainty.unknown()
+    h = {g: float(np.trace(Ainv @ parts[g])) for g in names}
+    sd = {g: robust_sd(d[ok & (group == g)], drop=int(round(h[g]))) for g in names}
+    A = sum(curvature(g, sd[g]).sum(0) for g in names)
+    effect = {"picked": 1.0} if "picked" in names else {}
+    for g in names:
+        if g == "picked":
+            continue
+        v, k = image_pts[g]
+        scale = np.array([v.spacing_mm[1], v.spacing_mm[0]])
+        uv = v.camera.project(model.world_vertices(pose))
+        r = outline_signed_distances(uv, model.faces, *model.edges, v.contour[k:], tuple(scale), up=up)
+        effect[g] = sign_design_effect(v.contour[k:] * scale, r)
+    B = np.zeros((6, 6))
+    for g in names:
+        m = ok & (group == g)
+        B += effect[g] * ((w[m] ** 2)[:, None, None] * (J[m, :, None] * J[m, None, :])).sum(0)
+    try:
+        Ainv = np.linalg.inv(A)
+    except np.linalg.LinAlgError:
+        return PoseUncertainty.unknown()
+    cov = Ainv @ B @ Ainv
+    cov = 0.5 * (cov + cov.T)
+    return PoseUncertainty(cov, residual_sd_mm=sd, points={g: int((ok & (group == g)).sum()) for g in names},
+                           design_effect=effect, parameters=h)
+
+
+def _wrap(x, period):
+    return np.mod(x + period / 2.0, period) - period / 2.0
+
+
+def propagate(fun, poses: dict, covariances: dict, *, levels=None, step: float = 1e-2, periods=None):
+    """Covariance of ``fun(poses)`` from the poses' covariances, linearised.
+
+    Parameters
+    ----------
+    fun : callable
+        ``dict level -> (4, 4) -> (m,)`` (or a scalar).
+    poses : dict level -> (4, 4)
+        Where to linearise.
+    covariances : dict level -> (6, 6)
+        Each level's covariance in the fit parameters about its pose; levels without one
+        (or with NaN) make the result NaN where ``fun`` depends on them.
+    levels : iterable of str, optional
+        The levels ``fun`` depends on (default: every level of ``poses``).
+    step : float
+        Central-difference step, deg and mm.
+    periods : (m,) array-like, optional
+        Period of each output (360 for an angle in degrees, 180 for an orientation, 0 or
+        None for none): differences are wrapped into half a period either way.
+
+    Returns
+    -------
+    (m, m) float64
+    """
+    levels = list(poses) if levels is None else [lv for lv in levels if lv in poses]
+    f0 = np.atleast_1d(np.asarray(fun(poses), dtype=np.float64))
+    m = len(f0)
+    per = np.zeros(m) if periods is None else np.broadcast_to(np.asarray(periods, dtype=np.float64), (m,))
+    cov = np.zeros((m, m))
+    for lv in levels:
+        C = covariances.get(lv)
+        Jl = np.empty((m, 6))
+        for k in range(6):
+            dp = np.zeros(6)
+            dp[k] = step
+            hi = dict(poses)
+            lo = dict(poses)
+            hi[lv] = pose_from_params(dp, poses[lv])
+            lo[lv] = pose_from_params(-dp, poses[lv])
+            diff = np.atleast_1d(np.asarray(fun(hi), dtype=np.float64)) - np.atleast_1d(
+                np.asarray(fun(lo), dtype=np.float64))
+            diff = np.where(per > 0, _wrap(diff, np.where(per > 0, per, 1.0)), diff)
+            Jl[:, k] = diff / (2 * step)
+        if not np.any(Jl):
+            continue
+        if C is None or not np.isfinite(C).all():
+            cov[:] = np.nan
+            continue
+        cov += Jl @ C @ Jl.T
+    return cov
+
+
+def sd_of(cov) -> np.ndarray:
+    """Square roots of a covariance's diagonal (NaN stays NaN)."""
+    c = np.diag(np.atleast_2d(cov)).copy()
+    return np.sqrt(np.where(c < 0, 0.0, c))

@@ -1,0 +1,132 @@
+"""Pose covariances of the fits and their propagation (spinereport.uncertainty)."""
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from spinereport.fitting import FitOptions, ViewData, pose_from_params, raster_factor, refine_vertebra
+from spinereport.geometry import EOSView
+from spinereport.models import VertebraModel
+from spinereport.silhouette import outer_segments, outline_distances, outline_signed_distances
+from spinereport.uncertainty import fit_covariance, propagate, robust_sd, sign_design_effect
+from synthetic import blob_mesh, pose, sample_outline
+
+SPACING = (0.5, 0.5)
+
+
+@pytest.fixture(scope="module")
+def blob():
+    V, F = blob_mesh()
+    model = VertebraModel("L3", V, F, np.eye(4))
+    H, W = 640, 400
+    cams = {v: EOSView(v, 1300.0, 987.0, (W - 1) / 2, H, SPACING) for v in ("frontal", "lateral")}
+    T = pose([3, -4, 5], [2, -3, 160])
+    segs = {v: outer_segments(c.project(model.world_vertices(T)), F, *model.edges, up=8) for v, c in cams.items()}
+    return model, cams, T, segs
+
+
+def test_robust_sd_of_half_normal_values():
+    rng = np.random.default_rng(0)
+    d = np.abs(rng.normal(0, 0.4, 20000))
+    assert robust_sd(d) == pytest.approx(0.4, rel=0.03)
+    # the smallest values left out: zeros of an exact fit do not lower it
+    assert robust_sd(np.r_[np.zeros(6), d[:34]], drop=6) == pytest.approx(robust_sd(d[:34]))
+    assert np.isnan(robust_sd([]))
+
+
+def test_sign_design_effect():
+    rng = np.random.default_rng(1)
+    pts = np.c_[np.arange(300) * 0.5, np.zeros(300)]          # a line, 0.5 mm apart
+    assert sign_design_effect(pts, rng.choice([-1.0, 1.0], 300)) == pytest.approx(1.0, abs=0.5)
+    # signs constant over 5 mm stretches (10 points), independent between them
+    blocks = np.repeat(rng.choice([-1.0, 1.0], 30), 10)
+    e = sign_design_effect(pts, blocks)
+    assert 5.0 < e < 15.0
+    assert sign_design_effect(pts[:2], [1, 1]) == 1.0
+
+
+def test_signed_distances_are_positive_outside_the_shadow(blob):
+    model, cams, T, segs = blob
+    cam = cams["frontal"]
+    uv = cam.project(model.world_vertices(T))
+    c = cam.project(T[:3, 3][None])[0]
+    seg = segs["frontal"]
+    mid = seg.mean(axis=1)
+    out_dir = mid - c
+    out_dir /= np.linalg.norm(out_dir, axis=1)[:, None]
+    k = np.linspace(0, len(mid) - 1, 30).astype(int)
+    outside, inside = mid[k] + 1.5 * out_dir[k], mid[k] - 0.3 * out_dir[k]
+    pts = np.vstack([outside, inside])
+    s = outline_signed_distances(uv, model.faces, *model.edges, pts, (0.5, 0.5))
+    d = outline_distances(uv, model.faces, *model.edges, pts, (0.5, 0.5))
+    np.testing.assert_allclose(np.abs(s), d)
+    assert (s[:30] > 0).mean() > 0.9 and (s[30:] < 0).mean() > 0.9
+
+
+def test_fit_covariance_matches_the_spread_of_refits(blob):
+    """Monte-Carlo: 60 draws of 40 picks per view with 0.15 mm noise per axis, each fitted
+    (Gauss–Newton from the truth); the predicted SD against the spread of the fits."""
+    model, cams, T, segs = blob
+    rng = np.random.default_rng(1)
+    errs, sds = [], []
+    for _ in range(60):
+        views = [ViewData(v, c, sample_outline(segs[v], 40, rng, 0.3), SPACING) for v, c in cams.items()]
+        fit = refine_vertebra(model, views, T, options=FitOptions(fine_nm=False))
+        u = fit_covariance(model, views, fit.pose, picked=[40, 40], up=raster_factor(views, 0.09))
+        e = np.r_[Rotation.from_matrix(fit.pose[:3, :3] @ T[:3, :3].T).as_euler("xyz", degrees=True),
+                  fit.pose[:3, 3] - T[:3, 3]]
+        errs.append(e)
+        sds.append(u.sd)
+        assert u.points == {"picked": 80} and u.design_effect == {"picked": 1.0}
+        assert u.parameters["picked"] == pytest.approx(6.0)
+    E, S = np.array(errs), np.array(sds)
+    ratio = E.std(axis=0, ddof=1) / np.median(S, axis=0)
+    assert ((ratio > 0.7) & (ratio < 1.3)).all(), ratio
+    assert (np.abs(E) < 1.96 * S).mean() > 0.88
+    assert u.residual_sd_mm["picked"] == pytest.approx(0.15, rel=0.35)
+
+
+def test_image_points_are_a_group_of_their_own(blob):
+    model, cams, T, segs = blob
+    rng = np.random.default_rng(2)
+    views = []
+    for v, c in cams.items():
+        picked = sample_outline(segs[v], 20, rng, 0.5)
+        # dense "image" points with errors correlated along the outline
+        dense = sample_outline(segs[v], 200, rng, 0.0)
+        wobble = np.repeat(rng.normal(0, 0.3, 20), 10)[:, None]
+        views.append(ViewData(v, c, np.vstack([picked, dense + wobble]), SPACING))
+    u = fit_covariance(model, views, T, picked=[20, 20], up=raster_factor(views, 0.09))
+    assert set(u.points) == {"picked", "image frontal", "image lateral"}
+    assert u.points["image frontal"] == 200
+    assert u.design_effect["image frontal"] > 2.0
+    assert sum(u.parameters.values()) == pytest.approx(6.0)
+    with pytest.raises(ValueError, match="count per view"):
+        fit_covariance(model, views, T, picked=[20], up=4)
+
+
+def test_propagate_a_linear_function_exactly():
+    base = {"A": pose([0, 0, 0], [0, 0, 0]), "B": pose([0, 0, 0], [10, 0, 0])}
+    cov = {"A": np.diag([1, 2, 3, 4, 5, 6.0]), "B": np.diag([6, 5, 4, 3, 2, 1.0])}
+
+    def f(ps):                                   # tx of A plus twice tz of B
+        return ps["A"][0, 3] + 2 * ps["B"][2, 3]
+
+    C = propagate(f, base, cov)
+    assert C.shape == (1, 1) and C[0, 0] == pytest.approx(4 + 4 * 1.0)
+    # a level without a covariance that the function depends on: NaN; one it ignores: fine
+    assert np.isnan(propagate(f, base, {"A": cov["A"]})[0, 0])
+    assert propagate(lambda ps: ps["A"][0, 3], base, {"A": cov["A"]})[0, 0] == pytest.approx(4.0)
+
+
+def test_propagate_wraps_periodic_outputs():
+    # an angle near 180°: central differences straddle the wrap
+    T = pose([0, 0, 179.995], [0, 0, 0])
+    cov = {"A": np.diag([0, 0, 1.0, 0, 0, 0])}
+
+    def heading(ps):
+        R = ps["A"][:3, :3]
+        return np.degrees(np.arctan2(R[1, 0], R[0, 0]))
+
+    C = propagate(heading, {"A": T}, cov, periods=360.0)
+    assert C[0, 0] == pytest.approx(1.0, rel=1e-6)
+    assert pose_from_params(np.zeros(6), T) == pytest.approx(T)
