@@ -74,6 +74,12 @@ class Case:
     references : dict region -> level
     level_problems : dict level -> str
         Why a level cannot be fitted, for levels that cannot.
+    anatomical : dict level -> (4, 4)
+        Anatomical frames (local-anatomical → model, RAS), where the case gives them;
+        empty otherwise.
+    same_ct : bool
+        Whether every model is in one CT space (``[models] same_ct``, default true), so
+        that the models' frames are the supine spine.
     warnings : list of str
     """
 
@@ -94,6 +100,8 @@ class Case:
     references: dict = field(default_factory=lambda: dict(DEFAULT_REFERENCES))
     level_problems: dict = field(default_factory=dict)
     frames_given: set = field(default_factory=set)
+    anatomical: dict = field(default_factory=dict)
+    same_ct: bool = True
     warnings: list = field(default_factory=list)
 
     @property
@@ -323,6 +331,10 @@ def read_case(root, *, compute_frame=body_frame) -> Case:
     if not isinstance(mcfg.get("dir", "models"), str):
         _fail("case.toml: models.dir", f"must be a directory name, got {mcfg['dir']!r}")
     models_dir = root / mcfg.get("dir", "models")
+    same_ct = mcfg.get("same_ct", True)
+    if not isinstance(same_ct, bool):
+        _fail("case.toml: models.same_ct", f"must be true or false, got {same_ct!r}")
+    case.same_ct = same_ct
 
     points = _load_json(root / "points.json", "points.json")
     if not isinstance(points, dict):

@@ -54,9 +54,14 @@ Definitions (degrees; ``wrap`` puts a difference into (−180°, 180°])
   Cobb, so it is never smaller.
 
 Uncertainty: with ``covariances`` (level -> 6×6, the fit's parameters about each pose,
-:mod:`spinereport.uncertainty`), each value's SD is propagated linearly through its own
-formula, the discrete choices (quarter turn, end vertebrae, apex, plane) held where the
-estimate put them. Without, SDs are NaN.
+:mod:`spinereport.uncertainty`; the levels' fits independent), the per-level angles,
+the sagittal curves and the intervertebral angles get their SD by linear propagation
+through their formulas; the parameters that depend on which levels are the ends and the
+apex (the Cobb angles, the apical axial rotation, the plane of maximum curvature) get
+theirs from :data:`CURVE_DRAWS` draws of all the poses from their covariances, each draw
+choosing its own ends and apex (a seeded stream: the same case gives the same SDs), so
+that two near-equal candidates for an end vertebra show in the SD. The quarter turn is
+held. Without covariances, SDs are NaN.
 """
 from __future__ import annotations
 
@@ -64,16 +69,16 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import minimize_scalar
 from scipy.spatial.transform import Rotation
 
-from .levels import level_index, sort_levels
-from .uncertainty import propagate, sd_of
+from .alignment import relative_pose, relative_pose_cov
+from .levels import REGIONS, level_index, region_members, sort_levels
+from .uncertainty import linear_cov, perturbed, sd_of
 
 __all__ = ["Angle", "LevelAngles", "Curve", "Intervertebral", "PlaneOfMaximumCurvature", "SpineParameters",
            "LevelChange", "ClinicalResult", "quarter_turn", "patient_rotations", "level_angles", "cobb_curve",
            "plane_of_maximum_curvature", "spine_parameters", "scalar_parameters", "posture_change",
-           "parameter_errors", "wrap",
+           "parameter_errors", "wrap", "anatomical_frames", "clinical_result", "ANATOMICAL_SOURCES",
            "MIN_SECONDARY_DEG", "HEADLINE"]
 
 NAN = float("nan")
@@ -296,75 +301,143 @@ def level_angles(R) -> np.ndarray:
                                 np.arctan2(Y[..., 0], Y[..., 1])], axis=-1))
 
 
-def _largest_pair(names, coronal, i0=0, i1=None):
-    """Indices (u, l), u < l within [i0, i1], of the largest |wrap(coronal difference)|."""
-    i1 = len(names) - 1 if i1 is None else i1
-    best, pair = -1.0, None
-    for u in range(i0, i1 + 1):
-        for lo in range(u + 1, i1 + 1):
-            c = abs(float(wrap(coronal[u] - coronal[lo])))
-            if c > best:
-                best, pair = c, (u, lo)
-    return pair
+def _pairs_best(D, allowed):
+    """Per sample, the largest ``D (S, n, n)`` over the allowed pairs ``u < l``
+    (``allowed`` broadcastable to D), the first in cranial order on a tie: ``(value,
+    u, l)``, value −1 where no pair is allowed."""
+    S, n = D.shape[:2]
+    iu = np.triu(np.ones((n, n), bool), 1)
+    M = np.where(allowed & iu, D, -1.0).reshape(S, n * n)
+    k = M.argmax(axis=1)
+    return M[np.arange(S), k], k // n, k % n
 
 
-def _apex(names, centres, u, lo):
-    """Index of the level between u and lo furthest from the line through their centres
-    (patient X–Z plane), and its side; (None, "") with none between."""
-    if lo - u < 2:
-        return None, ""
-    a, b = centres[u][[0, 2]], centres[lo][[0, 2]]
-    d = b - a
-    n = np.hypot(*d)
-    if n == 0:
-        return None, ""
-    k = np.arange(u + 1, lo)
-    p = centres[k][:, [0, 2]] - a
-    perp = (p[:, 0] * d[1] - p[:, 1] * d[0]) / n          # signed: + on the +X side when d points down
-    i = int(np.argmax(np.abs(perp)))
-    # horizontal offset from the line at the apex's height says the side
-    ap = centres[k[i]]
-    t = (ap[2] - a[1]) / d[1] if d[1] != 0 else 0.0
-    dx = ap[0] - (a[0] + t * d[0])
-    return int(k[i]), ("right" if dx > 0 else "left")
+def _curve_set(ang, cen, R):
+    """The coronal curves of ``S`` spines at once (the module docstring's definitions).
+
+    ``ang (S, n, 3)`` per-level angles, ``cen (S, n, 3)`` body centres and ``R (S, n, 3,
+    3)`` anatomical axes, all in the patient's world, levels cranial first. Returns a
+    dict of ``(S,)`` arrays: ``cobb``, ``u``, ``l``, ``apex`` (−1: none), ``side`` (+1
+    right, −1 left, 0 none), ``apical``, ``pmc_alpha``, ``pmc_cobb``, and for the curves
+    above and below the main one ``above``, ``above_u``, ``above_l``, ``below``, ...
+    (value −1 where there is none)."""
+    S, n = ang.shape[:2]
+    rows = np.arange(S)
+    cor = ang[..., 0]
+    D = np.abs(wrap(cor[:, :, None] - cor[:, None, :]))
+    cobb, u, lo = _pairs_best(D, np.ones((1, n, n), bool))
+    k = np.arange(n)
+
+    def apex_of(u, lo):
+        a, b = cen[rows, u][:, [0, 2]], cen[rows, lo][:, [0, 2]]
+        d = b - a
+        norm = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
+        p = cen[..., [0, 2]] - a[:, None, :]
+        perp = np.abs(p[..., 0] * d[:, None, 1] - p[..., 1] * d[:, None, 0]) / norm[:, None]
+        between = (k[None, :] > u[:, None]) & (k[None, :] < lo[:, None])
+        ap = np.where(between, perp, -1.0).argmax(axis=1)
+        has = between.any(axis=1)
+        c = cen[rows, ap]
+        t = np.divide(c[:, 2] - a[:, 1], d[:, 1], out=np.zeros(S), where=d[:, 1] != 0)
+        dx = c[:, 0] - (a[:, 0] + t * d[:, 0])
+        return np.where(has, ap, -1), np.where(has, np.where(dx > 0, 1, -1), 0)
+
+    apex, side = apex_of(u, lo)
+    ax = ang[..., 2]
+    am = np.maximum(apex, 0)
+    apical = 0.5 * (wrap(ax[rows, am] - ax[rows, u]) + wrap(ax[rows, am] - ax[rows, lo]))
+    apical = np.where(apex >= 0, apical, np.nan)
+    alpha, pmc = _pmc(R[rows, u], R[rows, lo])
+    out = {"cobb": cobb, "u": u, "l": lo, "apex": apex, "side": side, "apical": apical,
+           "pmc_alpha": alpha, "pmc_cobb": pmc}
+    for name, allowed in (("above", k[None, None, :] <= u[:, None, None]),
+                          ("below", k[None, :, None] >= lo[:, None, None])):
+        val, a, b = _pairs_best(D, allowed)
+        ap, sd = apex_of(a, b)
+        out.update({name: val, f"{name}_u": a, f"{name}_l": b, f"{name}_apex": ap, f"{name}_side": sd})
+    return out
 
 
 def cobb_curve(names, coronal, centres, *, i0: int = 0, i1: int | None = None):
     """The largest coronal curve among the levels ``names[i0..i1]`` (cranial first):
-    ``(deg, u, l, apex, side)`` with indices into ``names`` (apex None without a level
-    between the ends); None with fewer than two levels."""
-    i1 = len(names) - 1 if i1 is None else i1
+    ``(deg, u, l, apex, side)`` with indices into ``names`` (apex None and side ""
+    without a level between the ends); None with fewer than two levels."""
+    n = len(names)
+    i1 = n - 1 if i1 is None else i1
     if i1 - i0 < 1:
         return None
-    u, lo = _largest_pair(names, coronal, i0, i1)
-    apex, side = _apex(names, np.asarray(centres, dtype=np.float64), u, lo)
-    return abs(float(wrap(coronal[u] - coronal[lo]))), u, lo, apex, side
+    m = i1 - i0 + 1
+    ang = np.zeros((1, m, 3))
+    ang[0, :, 0] = np.asarray(coronal, dtype=np.float64)[i0:i1 + 1]
+    cen = np.asarray(centres, dtype=np.float64)[i0:i1 + 1][None]
+    c = _curve_set(ang, cen, np.broadcast_to(np.eye(3), (1, m, 3, 3)))
+    apex = int(c["apex"][0])
+    return (float(c["cobb"][0]), int(c["u"][0]) + i0, int(c["l"][0]) + i0, apex + i0 if apex >= 0 else None,
+            {1: "right", -1: "left"}.get(int(c["side"][0]), ""))
 
 
-def _plane_cobb(Ru, Rl, alpha_deg):
-    a = np.radians(np.asarray(alpha_deg, dtype=np.float64))
+#: The plane of maximum curvature is searched on this grid of orientations (deg), then
+#: refined by a parabola through the best point and its neighbours.
+PMC_GRID_DEG = 0.25
+
+
+def _tilts(R, alpha):
+    """``(S, G)`` tilt (deg) in the vertical plane at each orientation ``alpha (G,)`` of
+    the axes ``R (S, 3, 3)``."""
+    a = np.radians(alpha)
     s, c = np.sin(a), np.cos(a)
+    X, Y = R[:, :, 0], R[:, :, 1]                            # (S, 3)
+    ax = s[None, :, None] * X[:, None, :] + c[None, :, None] * Y[:, None, :]
+    return np.degrees(np.arctan2(ax[..., 2], ax[..., 0] * s[None] + ax[..., 1] * c[None]))
 
-    def tilt(R):
-        ax = s[..., None] * R[:, 0] + c[..., None] * R[:, 1]        # a = sin α X + cos α Y
-        return np.degrees(np.arctan2(ax[..., 2], ax[..., 0] * s + ax[..., 1] * c))
 
-    return np.abs(wrap(tilt(Ru) - tilt(Rl)))
+def _tilt_at(R, alpha):
+    """``(S,)`` tilt (deg) of the axes ``R (S, 3, 3)`` in the plane at ``alpha (S,)``."""
+    a = np.radians(alpha)
+    s, c = np.sin(a), np.cos(a)
+    ax = s[:, None] * R[:, :, 0] + c[:, None] * R[:, :, 1]
+    return np.degrees(np.arctan2(ax[:, 2], ax[:, 0] * s + ax[:, 1] * c))
+
+
+def _pmc(Ru, Rl):
+    """Orientation and Cobb angle of the plane of maximum curvature of ``S`` pairs of
+    end vertebrae ``Ru``, ``Rl (S, 3, 3)``: ``(alpha (S,), cobb (S,))``."""
+    grid = np.arange(0.0, 180.0, PMC_GRID_DEG)
+    v = np.abs(wrap(_tilts(Ru, grid) - _tilts(Rl, grid)))             # (S, G); alpha has period 180
+    k = v.argmax(axis=1)
+    r = np.arange(len(k))
+    y0, y1, y2 = v[r, (k - 1) % len(grid)], v[r, k], v[r, (k + 1) % len(grid)]
+    den = y0 - 2 * y1 + y2
+    off = np.clip(np.divide(0.5 * (y0 - y2), den, out=np.zeros(len(k)), where=den < 0), -0.5, 0.5)
+    alpha = np.mod(grid[k] + off * PMC_GRID_DEG, 180.0)
+    best = np.abs(wrap(_tilt_at(Ru, alpha) - _tilt_at(Rl, alpha)))
+    worse = best < y1                                      # keep the grid's point then
+    return np.where(worse, grid[k], alpha), np.where(worse, y1, best)
 
 
 def plane_of_maximum_curvature(Ru, Rl) -> tuple[float, float]:
     """``(α, Cobb)`` of the plane of maximum curvature between two end vertebrae whose
     anatomical axes ``Ru``, ``Rl`` (3, 3) are given in the patient's world."""
-    grid = np.arange(0.0, 180.0, 0.5)
-    vals = _plane_cobb(Ru, Rl, grid)
-    k = int(np.argmax(vals))
-    r = minimize_scalar(lambda x: -float(_plane_cobb(Ru, Rl, x)), bounds=(grid[k] - 0.5, grid[k] + 0.5),
-                        method="bounded", options={"xatol": 1e-6})
-    alpha, best = (float(r.x), -float(r.fun)) if -r.fun >= vals[k] else (float(grid[k]), float(vals[k]))
-    return alpha % 180.0, best
+    a, c = _pmc(np.asarray(Ru, dtype=np.float64)[None], np.asarray(Rl, dtype=np.float64)[None])
+    return float(a[0]), float(c[0])
 
 
 # ---------------------------------------------------------------- parameters
+
+#: Draws of the poses from their covariances for the SDs of the parameters that depend
+#: on the choice of end vertebrae (Cobb angles, apical rotation, plane of maximum
+#: curvature); the stream is seeded, so a case always gives the same SDs.
+CURVE_DRAWS = 400
+
+
+def _draw_rotations(R, cov, rng, draws):
+    """``(draws, 3, 3)`` rotations ``R`` turned by draws of the fit parameters' rotation
+    part (turns about the world axes, x first), and ``(draws, 3)`` translations."""
+    w, V = np.linalg.eigh(0.5 * (cov + cov.T))
+    z = rng.standard_normal((draws, 6)) @ (V * np.sqrt(np.clip(w, 0.0, None))).T
+    dR = Rotation.from_euler("xyz", z[:, :3], degrees=True).as_matrix()
+    return dR @ R, z[:, 3:]
+
 
 def spine_parameters(poses: dict, anatomical: dict | None = None, *, covariances: dict | None = None
                      ) -> SpineParameters:
@@ -382,6 +455,16 @@ def spine_parameters(poses: dict, anatomical: dict | None = None, *, covariances
     Returns
     -------
     SpineParameters
+
+    Notes
+    -----
+    SDs: the per-level angles, sagittal curves and intervertebral angles are propagated
+    linearly (central differences, :func:`spinereport.uncertainty.linear_cov`); the
+    parameters that depend on
+    which levels are the ends and the apex (Cobb angles, apical axial rotation, plane of
+    maximum curvature) from :data:`CURVE_DRAWS` draws of the poses from their
+    covariances, each draw choosing its own ends, so that two near-equal candidates for
+    an end vertebra show in the SD.
     """
     anatomical = anatomical or {}
     names = sort_levels(poses)
@@ -396,94 +479,103 @@ def spine_parameters(poses: dict, anatomical: dict | None = None, *, covariances
     def rot(ps, lv):
         return Q @ (ps[lv] @ (np.eye(4) if anatomical.get(lv) is None else anatomical[lv]))[:3, :3]
 
-    def angles_of(ps, lv):
-        return level_angles(rot(ps, lv))
-
-    ang = np.array([angles_of(poses, lv) for lv in names])
+    Rp = np.array([rot(poses, lv) for lv in names])
+    ang = level_angles(Rp)
     centres = np.array([Q @ poses[lv][:3, 3] for lv in names])
 
-    def sd(fun, lvs, period=360.0):
-        if not cov:
-            return np.full(np.size(fun(poses)), NAN)
-        return sd_of(propagate(fun, poses, cov, levels=lvs, periods=period))
+    def has_cov(lv):
+        return lv in cov and np.isfinite(cov[lv]).all()
 
+    def moved_rotations(lv):
+        """``(12, 3, 3)`` the level's anatomical axes at the moves of ``perturbed``."""
+        Ai = np.eye(3) if anatomical.get(lv) is None else np.asarray(anatomical[lv], dtype=np.float64)[:3, :3]
+        return Q @ perturbed(poses[lv])[:, :3, :3] @ Ai
+
+    # per-level angles: their covariances (3×3), linearised
+    ang_cov = {lv: linear_cov(level_angles(moved_rotations(lv)), cov[lv], periods=360.0) if has_cov(lv)
+               else np.full((3, 3), NAN) for lv in names}
     levels = {}
     for i, lv in enumerate(names):
-        s = sd(lambda ps, lv=lv: angles_of(ps, lv), [lv])
+        s = sd_of(ang_cov[lv])
         levels[lv] = LevelAngles(*(Angle(float(ang[i, k]), float(s[k])) for k in range(3)))
     idx = {lv: i for i, lv in enumerate(names)}
 
-    def curve(found):
-        if found is None:
+    # the curves: the estimate, and draws of them for their SDs
+    n = len(names)
+    est = _curve_set(ang[None], centres[None], Rp[None])
+    spread = {}
+    sampled = cov and all(lv in cov and np.isfinite(cov[lv]).all() for lv in names) and n >= 2
+    if sampled:
+        rng = np.random.default_rng(0)
+        Rs = np.empty((CURVE_DRAWS, n, 3, 3))
+        Cs = np.empty((CURVE_DRAWS, n, 3))
+        for i, lv in enumerate(names):
+            Ai = np.eye(3) if anatomical.get(lv) is None else np.asarray(anatomical[lv], dtype=np.float64)[:3, :3]
+            Rw, dt = _draw_rotations(poses[lv][:3, :3], cov[lv], rng, CURVE_DRAWS)
+            Rs[:, i] = Q @ Rw @ Ai
+            Cs[:, i] = (poses[lv][:3, 3] + dt) @ Q.T
+        draws = _curve_set(level_angles(Rs), Cs, Rs)
+
+        def spread_of(key, period=360.0):
+            x = draws[key] - est[key][0]
+            x = np.mod(x + period / 2, period) - period / 2
+            x = x[np.isfinite(x)]
+            return float(np.std(x, ddof=1)) if len(x) > 1 else NAN
+
+        spread = {k: spread_of(k) for k in ("cobb", "apical", "pmc_cobb", "above", "below")}
+        spread["pmc_alpha"] = spread_of("pmc_alpha", 180.0)
+
+    def curve(prefix, key_u, key_l, key_apex, key_side):
+        val = float(est[prefix][0])
+        if val < 0:
             return Curve()
-        deg, u, lo, apex, side = found
-        sign = 1.0 if wrap(ang[u, 0] - ang[lo, 0]) >= 0 else -1.0
-        s = sd(lambda ps: sign * wrap(angles_of(ps, names[u])[0] - angles_of(ps, names[lo])[0]),
-               [names[u], names[lo]])
-        return Curve(deg, float(s[0]), names[u], names[lo], names[apex] if apex is not None else "", side)
+        ap = int(est[key_apex][0])
+        return Curve(val, spread.get(prefix, NAN), names[int(est[key_u][0])], names[int(est[key_l][0])],
+                     names[ap] if ap >= 0 else "", {1: "right", -1: "left"}.get(int(est[key_side][0]), ""))
 
-    main = cobb_curve(names, ang[:, 0], centres)
-    cobb = curve(main)
-    curves = []
-    if main is not None:
-        for found in (cobb_curve(names, ang[:, 0], centres, i0=0, i1=main[1]),
-                      cobb_curve(names, ang[:, 0], centres, i0=main[2], i1=len(names) - 1)):
-            if found is not None and found[0] >= MIN_SECONDARY_DEG:
-                curves.append(curve(found))
+    if n < 2:
+        cobb, curves = Curve(), []
+    else:
+        cobb = curve("cobb", "u", "l", "apex", "side")
+        curves = [c for c in (curve("above", "above_u", "above_l", "above_apex", "above_side"),
+                              curve("below", "below_u", "below_l", "below_apex", "below_side"))
+                  if c.deg >= MIN_SECONDARY_DEG]
 
-    def sagittal_diff(top, bottom, sign=1.0):
+    def sagittal_diff(top, bottom):
         if top not in idx or bottom not in idx:
             return Angle()
-        f = lambda ps: sign * wrap(angles_of(ps, top)[1] - angles_of(ps, bottom)[1])  # noqa: E731
-        return Angle(float(f(poses)), float(sd(f, [top, bottom])[0]))
+        v = wrap(ang[idx[top], 1] - ang[idx[bottom], 1])
+        return Angle(float(v), float(np.sqrt(ang_cov[top][1, 1] + ang_cov[bottom][1, 1])))
 
     kyph4 = sagittal_diff("T4", "T12")
     kyph1 = sagittal_diff("T1", "T12")
     lord = sagittal_diff("L5", "L1")
-
-    apical = Angle()
-    if cobb.apex:
-        u, lo, ap = cobb.upper, cobb.lower, cobb.apex
-
-        def f_apical(ps):
-            a = angles_of(ps, ap)[2]
-            return 0.5 * (wrap(a - angles_of(ps, u)[2]) + wrap(a - angles_of(ps, lo)[2]))
-
-        apical = Angle(float(f_apical(poses)), float(sd(f_apical, [u, lo, ap])[0]))
+    apical = Angle(float(est["apical"][0]), spread.get("apical", NAN)) if cobb.apex else Angle()
 
     inter = {}
     for lv in names:
-        k = level_index(lv)
-        below = [x for x in names if level_index(x) == k + 1]
+        below = [x for x in names if level_index(x) == level_index(lv) + 1]
         if not below:
             continue
         lo = below[0]
-
-        def f_iv(ps, up=lv, lo=lo):
-            R = rot(ps, lo).T @ rot(ps, up)
-            return Rotation.from_matrix(R).as_euler("XYZ", degrees=True)
-
-        v = f_iv(poses)
-        s = sd(f_iv, [lv, lo])
+        Ru, Rl = Rp[idx[lv]], Rp[idx[lo]]
+        v = Rotation.from_matrix(Rl.T @ Ru).as_euler("XYZ", degrees=True)
+        if has_cov(lv) and has_cov(lo):
+            per = 360.0
+            C = (linear_cov(Rotation.from_matrix(Rl.T @ moved_rotations(lv)).as_euler("XYZ", degrees=True),
+                            cov[lv], periods=per)
+                 + linear_cov(Rotation.from_matrix(np.swapaxes(moved_rotations(lo), 1, 2) @ Ru).as_euler(
+                     "XYZ", degrees=True), cov[lo], periods=per))
+            s = sd_of(C)
+        else:
+            s = np.full(3, NAN)
         inter[lv] = Intervertebral(lv, lo, Angle(float(v[0]), float(s[0])), Angle(float(v[1]), float(s[1])),
                                    Angle(float(v[2]), float(s[2])))
 
     pmc = PlaneOfMaximumCurvature()
     if cobb.upper:
-        u, lo = cobb.upper, cobb.lower
-        alpha, best = plane_of_maximum_curvature(rot(poses, u), rot(poses, lo))
-
-        def f_pmc(ps):
-            a, c = plane_of_maximum_curvature(rot(ps, u), rot(ps, lo))
-            return np.array([a, c])
-
-        if cov:
-            C = propagate(f_pmc, poses, cov, levels=[u, lo], periods=[180.0, 0.0])
-            s = sd_of(C)
-        else:
-            s = np.full(2, NAN)
-        pmc = PlaneOfMaximumCurvature(Angle(alpha, float(s[0])), Angle(best, float(s[1])))
-
+        pmc = PlaneOfMaximumCurvature(Angle(float(est["pmc_alpha"][0]), spread.get("pmc_alpha", NAN)),
+                                      Angle(float(est["pmc_cobb"][0]), spread.get("pmc_cobb", NAN)))
     return SpineParameters(turn, levels, cobb, tuple(curves), kyph4, kyph1, lord, apical, inter, pmc)
 
 
@@ -539,9 +631,6 @@ def posture_change(standing: dict, supine: dict, references: dict, *, covariance
     -------
     dict level -> LevelChange, cranial first
     """
-    from .alignment import relative_pose
-    from .levels import REGIONS, region_members
-
     out = {}
     cov = covariances or {}
     for region in REGIONS:
@@ -553,11 +642,7 @@ def posture_change(standing: dict, supine: dict, references: dict, *, covariance
             su = np.r_[relative_pose(supine[ref], supine[lv])]
             ch = st - su
             ch[:3] = wrap(ch[:3])
-            if cov:
-                f = lambda ps, lv=lv, ref=ref: np.r_[relative_pose(ps[ref], ps[lv])]  # noqa: E731
-                s = sd_of(propagate(f, standing, cov, levels=[ref, lv], periods=[360, 360, 360, 0, 0, 0]))
-            else:
-                s = np.full(6, NAN)
+            s = sd_of(relative_pose_cov(standing[ref], cov.get(ref), standing[lv], cov.get(lv)))
             out[lv] = LevelChange(lv, ref, st, su, ch, s)
     if standing_parameters is not None and supine_parameters is not None:
         for lv, iv in standing_parameters.intervertebral.items():
@@ -571,3 +656,74 @@ def posture_change(standing: dict, supine: dict, references: dict, *, covariance
             out[lv] = LevelChange(base.level, base.reference, base.standing, base.supine, base.change,
                                   base.change_sd, d)
     return {lv: out[lv] for lv in sort_levels(out)}
+
+
+# ---------------------------------------------------------------- the case's parameters
+
+#: Where each level's anatomical frame came from.
+ANATOMICAL_SOURCES = ("frames.json", "computed", "local frame")
+
+
+def anatomical_frames(models: dict, given: dict, *, compute=None) -> tuple[dict, dict]:
+    """Each model's anatomical frame, local-anatomical → local, and its source.
+
+    Parameters
+    ----------
+    models : dict level -> spinereport.models.VertebraModel
+        ``frame_ct`` is each model's local → model (RAS) frame.
+    given : dict level -> (4, 4)
+        Anatomical frames given with the case, local-anatomical → model (RAS)
+        (``Case.anatomical``).
+    compute : callable, optional
+        ``VertebraModel -> (4, 4)`` local-anatomical → model (RAS): axes computed from
+        the vertebra's shape, for the levels the case gives none. **The place where a
+        shape-based frame plugs in**; without one those levels keep their local frame's
+        axes (the contract's RAS axes).
+
+    Returns
+    -------
+    frames : dict level -> (4, 4), local-anatomical → local
+    sources : dict level -> str, one of :data:`ANATOMICAL_SOURCES`
+    """
+    frames, sources = {}, {}
+    for lv, m in models.items():
+        F = np.asarray(m.frame_ct, dtype=np.float64)
+        if lv in given:
+            A, src = np.asarray(given[lv], dtype=np.float64), "frames.json"
+        elif compute is not None:
+            A, src = np.asarray(compute(m), dtype=np.float64), "computed"
+        else:
+            A, src = F, "local frame"
+        frames[lv] = np.linalg.solve(F, A)
+        sources[lv] = src
+    return frames, sources
+
+
+def clinical_result(standing: dict, anatomical: dict, references: dict, *, covariances: dict | None = None,
+                    supine: dict | None = None, truth: dict | None = None) -> ClinicalResult:
+    """The clinical parameters of a case: standing, supine, truth, errors and change.
+
+    Parameters
+    ----------
+    standing : dict level -> (4, 4)
+        The fitted local → world poses.
+    anatomical : dict level -> (4, 4)
+        Local-anatomical → local (:func:`anatomical_frames`).
+    references : dict region -> level
+    covariances : dict level -> (6, 6), optional
+        Of the standing poses.
+    supine : dict level -> (4, 4), optional
+        Local → CT frames of the same levels (when the models share one CT space).
+    truth : dict level -> (4, 4), optional
+        True standing poses (local → world).
+    """
+    st = spine_parameters(standing, anatomical, covariances=covariances)
+    su = spine_parameters(supine, anatomical) if supine else None
+    tr = spine_parameters(truth, anatomical) if truth else None
+    out = ClinicalResult(st, su, tr)
+    if tr is not None:
+        out.errors = parameter_errors(st, tr)
+    if supine:
+        out.change = posture_change(standing, supine, references, covariances=covariances,
+                                    standing_parameters=st, supine_parameters=su)
+    return out

@@ -1,4 +1,5 @@
-"""The case runner: read → cameras → fit every level → image contours → relative poses → results (→ report).
+"""The case runner: read → cameras → fit every level → image contours → uncertainty → relative poses
+→ clinical parameters → results (→ report).
 
 :func:`fit_case` is the numerical pipeline on a read case (no I/O); :func:`run_case`
 reads a case directory and fits it; :func:`run_to_dir` also writes ``results.json`` and
@@ -23,12 +24,14 @@ from . import __version__
 from .alignment import pose_errors, region_stats, relative_poses
 from .calibration import Acquisition, build_cameras
 from .case import VIEWS, Case, read_case
+from .clinical import anatomical_frames, clinical_result
 from .edges import EdgeOptions, contour_points, detect_view, spread_mm
 from .fitting import FitOptions, PoseCost, ViewData, fit_vertebra, raster_factor, refine_vertebra
 from .geometry import triangulate
 from .interrupt import reraise_if_stopping
 from .levels import level_index
 from .results import CaseResult, LevelResult, public_mode, write_json_atomic
+from .uncertainty import level_uncertainties
 
 __all__ = ["RunOptions", "RunOutput", "fit_case", "run_case", "run_to_dir", "MAX_CENTRE_RESIDUAL_MM"]
 
@@ -219,14 +222,27 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
             reason = _doubt(lv, results)
             r.doubtful, r.doubt_reason = bool(reason), reason
 
+    # Each fit's covariance, then the relative poses and the clinical parameters with theirs.
+    for lv, u in level_uncertainties(case, acq, results, options=options.fit, caches=caches).items():
+        results[lv].uncertainty = u
     poses = {lv: r.pose for lv, r in results.items() if r.status == "ok"}
-    relative = relative_poses(poses, case.references)
+    covariances = {lv: results[lv].uncertainty.cov for lv in poses if results[lv].uncertainty is not None}
+    relative = relative_poses(poses, case.references, covariances=covariances)
+    # Shape-based anatomical axes would plug in here (anatomical_frames(..., compute=...)).
+    anatomical, sources = anatomical_frames({lv: case.models[lv] for lv in poses}, case.anatomical)
+    for lv in poses:
+        results[lv].anatomical_frame = case.models[lv].frame_ct @ anatomical[lv]
+        results[lv].anatomical_source = sources[lv]
+    clinical = clinical_result(
+        poses, anatomical, case.references, covariances=covariances,
+        supine={lv: case.models[lv].frame_ct for lv in poses} if case.same_ct else None,
+        truth={lv: case.truth[lv] for lv in poses if lv in case.truth} or None)
     out = CaseResult(
         case=case.name, modality=case.modality, levels=results, relative=relative,
         calibration=acq.calibration, geometry=_geometry(case),
         software_version=__version__,
         created=_dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat(),
-        warnings=list(case.warnings))
+        warnings=list(case.warnings), clinical=clinical)
 
     truth_rel, source = None, ""
     if case.truth:

@@ -68,6 +68,17 @@ class LevelResult:
     #: view -> ``(n, 2)`` pixels: the image contour points of the refit that gave the
     #: pose (refined levels only; not written to results.json).
     image_contour_px: dict = field(default_factory=dict)
+    #: The pose's covariance (:class:`spinereport.uncertainty.PoseUncertainty`), or None.
+    uncertainty: object = None
+    #: The anatomical frame, local-anatomical → model (4×4), and where it came from
+    #: (``"frames.json"``, ``"computed"`` or ``"local frame"``).
+    anatomical_frame: np.ndarray | None = None
+    anatomical_source: str = ""
+
+    @property
+    def pose_sd(self) -> np.ndarray:
+        """``(6,)`` SD of rx, ry, rz (deg), tx, ty, tz (mm); NaN when not estimated."""
+        return self.uncertainty.sd if self.uncertainty is not None else np.full(6, NAN)
 
     def to_json(self) -> dict:
         d = {"status": self.status}
@@ -82,7 +93,18 @@ class LevelResult:
                 "start_pose": _mat(self.start_pose),
                 "centre_triangulation_residual_mm": _num(self.start_residual_mm),
                 "doubtful": bool(self.doubtful),
+                "pose_sd": _vec(self.pose_sd),
             })
+            if self.uncertainty is not None:
+                u = self.uncertainty
+                d["uncertainty"] = {"pose_covariance": [_vec(row) for row in u.cov],
+                                    "residual_sd_mm": {k: _num(x) for k, x in u.residual_sd_mm.items()},
+                                    "points": {k: int(n) for k, n in u.points.items()},
+                                    "design_effect": {k: _num(x) for k, x in u.design_effect.items()},
+                                    "parameters": {k: _num(x) for k, x in u.parameters.items()}}
+            if self.anatomical_frame is not None:
+                d["anatomical_frame"] = _mat(self.anatomical_frame)
+                d["anatomical_frame_source"] = self.anatomical_source
             if self.doubtful:
                 d["doubt_reason"] = self.doubt_reason
             if self.image_points or self.image_note:
@@ -107,6 +129,9 @@ class RelativePose:
     reference: str
     rotation_deg: np.ndarray
     translation_mm: np.ndarray
+    #: SDs of the components (NaN when not estimated).
+    rotation_sd_deg: np.ndarray = field(default_factory=lambda: np.full(3, NAN))
+    translation_sd_mm: np.ndarray = field(default_factory=lambda: np.full(3, NAN))
 
     @property
     def components(self) -> np.ndarray:
@@ -115,7 +140,13 @@ class RelativePose:
 
     def to_json(self) -> dict:
         return {"reference": self.reference, "rotation_deg": _vec(self.rotation_deg),
-                "translation_mm": _vec(self.translation_mm)}
+                "translation_mm": _vec(self.translation_mm), "rotation_sd_deg": _vec(self.rotation_sd_deg),
+                "translation_sd_mm": _vec(self.translation_sd_mm)}
+
+    @property
+    def sd(self) -> np.ndarray:
+        """``(6,)`` SDs in the order of :attr:`components`."""
+        return np.r_[self.rotation_sd_deg, self.translation_sd_mm]
 
 
 @dataclass
@@ -167,6 +198,8 @@ class CaseResult:
     created: str = ""                                 # ISO 8601, UTC
     seconds: float = NAN
     warnings: list = field(default_factory=list)
+    #: The clinical parameters (:class:`spinereport.clinical.ClinicalResult`), or None.
+    clinical: object = None
 
     @property
     def all_ok(self) -> bool:
@@ -187,6 +220,8 @@ class CaseResult:
         }
         if self.calibration:
             d["calibration"] = {v: c.to_json() for v, c in self.calibration.items()}
+        if self.clinical is not None:
+            d["clinical"] = self.clinical.to_json()
         if self.truth_source:
             d["truth"] = self.truth_source
             d["errors"] = {lv: {"rotation_deg": _vec(e[:3]), "translation_mm": _vec(e[3:])}

@@ -62,8 +62,8 @@ import numpy as np
 from .fitting import PoseCost, pose_from_params
 from .silhouette import outline_signed_distances
 
-__all__ = ["PoseUncertainty", "fit_covariance", "robust_sd", "sign_design_effect", "propagate",
-           "sd_of", "GAUSS_DENSITY"]
+__all__ = ["PoseUncertainty", "fit_covariance", "level_uncertainties", "robust_sd", "sign_design_effect",
+           "propagate", "perturbed", "linear_cov", "sd_of", "GAUSS_DENSITY"]
 
 #: ``2 f(0) σ`` for Gaussian errors: ``sqrt(2 / π)``.
 GAUSS_DENSITY = math.sqrt(2.0 / math.pi)
@@ -137,15 +137,13 @@ def sign_design_effect(points_mm, signs, *, bin_mm: float = 1.0, max_mm: float =
     n = len(s)
     if n < 3:
         return 1.0
-    dist = np.sqrt(((P[:, None, :] - P[None, :, :]) ** 2).sum(-1))
-    prod = s[:, None] * s[None, :]
-    iu = np.triu_indices(n, 1)
-    dist, prod = dist[iu], prod[iu]
-    near = dist < max_mm
-    b = (dist[near] / bin_mm).astype(np.int64)
+    d2 = (P[:, None, 0] - P[None, :, 0]) ** 2 + (P[:, None, 1] - P[None, :, 1]) ** 2
     nb = int(np.ceil(max_mm / bin_mm))
-    count = np.bincount(b, minlength=nb)[:nb]
-    total = np.bincount(b, weights=prod[near], minlength=nb)[:nb]
+    b = np.minimum(np.sqrt(d2) * (1.0 / bin_mm), nb).astype(np.int64).ravel()
+    prod = (s[:, None] * s[None, :]).ravel()
+    # every pair twice and each point with itself (bin 0): take those out
+    count = (np.bincount(b, minlength=nb + 1)[:nb] - np.r_[n, np.zeros(nb - 1, np.int64)]) / 2
+    total = (np.bincount(b, weights=prod, minlength=nb + 1)[:nb] - np.r_[n, np.zeros(nb - 1)]) / 2
     effect = 1.0
     for k in range(nb):
         if count[k] == 0:
@@ -239,6 +237,49 @@ def fit_covariance(model, views, pose, *, picked, up: int, active_deg: float | N
                            design_effect=effect, parameters=h)
 
 
+def _steps(step: float):
+    """The 12 moves of central differences in the fit parameters: ``(12, 3, 3)`` turns and
+    ``(12, 3)`` translations, ``+step`` along each parameter then ``-step``."""
+    key = float(step)
+    if key not in _STEPS:
+        dR, dt = [], []
+        for sign in (1.0, -1.0):
+            for k in range(6):
+                p = np.zeros(6)
+                p[k] = sign * step
+                T = pose_from_params(p, np.eye(4))
+                dR.append(T[:3, :3])
+                dt.append(T[:3, 3])
+        _STEPS[key] = (np.array(dR), np.array(dt))
+    return _STEPS[key]
+
+
+_STEPS: dict = {}
+
+
+def perturbed(pose, step: float = 1e-2) -> np.ndarray:
+    """``(12, 4, 4)``: ``pose`` moved by ``+step`` along each fit parameter, then by
+    ``-step`` (:func:`spinereport.fitting.pose_from_params`), for :func:`linear_cov`."""
+    dR, dt = _steps(step)
+    T = np.asarray(pose, dtype=np.float64)
+    out = np.broadcast_to(T, (12, 4, 4)).copy()
+    out[:, :3, :3] = dR @ T[:3, :3]
+    out[:, :3, 3] = T[:3, 3] + dt
+    return out
+
+
+def linear_cov(values, cov, *, step: float = 1e-2, periods=None) -> np.ndarray:
+    """Covariance ``(m, m)`` of a function of one pose from its values ``(12, m)`` at the
+    moves of :func:`perturbed` (same ``step``) and the pose's covariance ``(6, 6)``."""
+    v = np.asarray(values, dtype=np.float64).reshape(12, -1)
+    diff = v[:6] - v[6:]
+    if periods is not None:
+        per = np.broadcast_to(np.asarray(periods, dtype=np.float64), (v.shape[1],))
+        diff = np.where(per > 0, _wrap(diff, np.where(per > 0, per, 1.0)), diff)
+    J = diff.T / (2 * step)
+    return J @ np.asarray(cov, dtype=np.float64) @ J.T
+
+
 def _wrap(x, period):
     return np.mod(x + period / 2.0, period) - period / 2.0
 
@@ -299,3 +340,42 @@ def sd_of(cov) -> np.ndarray:
     """Square roots of a covariance's diagonal (NaN stays NaN)."""
     c = np.diag(np.atleast_2d(cov)).copy()
     return np.sqrt(np.where(c < 0, 0.0, c))
+
+
+def level_uncertainties(case, acquisition, results: dict, *, options, caches: dict | None = None) -> dict:
+    """The covariance of every fitted level's pose, from the points of its final fit.
+
+    Parameters
+    ----------
+    case : spinereport.case.Case
+    acquisition : spinereport.calibration.Acquisition
+    results : dict level -> spinereport.results.LevelResult
+        A refined level's image contour points are its ``image_contour_px``.
+    options : spinereport.fitting.FitOptions
+        Gives the outline's raster (``report_raster_mm``) and ``active_deg``.
+    caches : dict level -> dict, optional
+        The levels' active-set caches (:class:`spinereport.fitting.PoseCost`).
+
+    Returns
+    -------
+    dict level -> PoseUncertainty (levels that failed are left out; a level whose
+    covariance cannot be estimated gets :meth:`PoseUncertainty.unknown`)
+    """
+    from .case import VIEWS
+    from .fitting import ViewData, raster_factor
+
+    out = {}
+    for lv, r in results.items():
+        if r.status != "ok" or r.pose is None:
+            continue
+        picked = [case.points[lv][v].contour for v in VIEWS]
+        extra = [r.image_contour_px.get(v, np.zeros((0, 2))) if r.image_refined else np.zeros((0, 2)) for v in VIEWS]
+        views = [ViewData(v, acquisition.cameras[v], np.vstack([p, e]), case.spacing_mm)
+                 for v, p, e in zip(VIEWS, picked, extra)]
+        try:
+            out[lv] = fit_covariance(case.models[lv], views, r.pose, picked=[len(p) for p in picked],
+                                     up=raster_factor(views, options.report_raster_mm), active_deg=options.active_deg,
+                                     active_cache=(caches or {}).get(lv))
+        except (ValueError, np.linalg.LinAlgError):
+            out[lv] = PoseUncertainty.unknown()
+    return out

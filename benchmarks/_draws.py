@@ -1,0 +1,153 @@
+"""Click draws on simulated patients, shared by ``clinical.py`` and ``uncertainty.py``.
+
+Each patient is a case simulated once (``mode="posture"``: a supine CT, a standing
+spine with its own lordosis, kyphosis and optional scoliosis; explicit truth) under
+``--work``. Each draw redraws the operator's clicks on the same radiographs
+(:func:`spinereport.sim.redraw.redraw_points`, draw ``k`` deterministic), fits the case
+in memory (:func:`spinereport.pipeline.fit_case`, as ``spinereport run`` does without
+the report) with the true anatomical frames of the simulation (``simulation.json``; the
+simulated frames.json has the CT's axes), and keeps a compact record of the errors and
+SDs (``draws-<contours>/<k>.json`` beside the case, reused on the next run).
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))            # the package of this tree
+
+
+@dataclass(frozen=True)
+class Patient:
+    name: str
+    modality: str
+    seed: int
+    scoliosis_deg: float = 0.0
+    axial_rotation_deg: float = 0.0
+
+    @property
+    def kind(self) -> str:
+        return "scoliotic" if self.scoliosis_deg else "normal"
+
+
+#: The simulated patients: normal and scoliotic spines, both systems.
+PATIENTS = (
+    Patient("normal-eos-a", "eos", 3101),
+    Patient("scoliosis-eos-a", "eos", 3102, 25.0, 12.0),
+    Patient("scoliosis-eos-b", "eos", 3103, 40.0, 20.0),
+    Patient("normal-eos-b", "eos", 3104),
+    Patient("normal-conv-a", "conventional", 3201),
+    Patient("scoliosis-conv-a", "conventional", 3202, 30.0, 15.0),
+    Patient("scoliosis-conv-b", "conventional", 3203, 45.0, 22.0),
+    Patient("normal-conv-b", "conventional", 3204),
+)
+
+
+def add_arguments(ap):
+    ap.add_argument("--work", type=Path, default=ROOT / "out" / "clinical-bench",
+                    help="where the simulated patients and their draws are kept (reused)")
+    ap.add_argument("--patients", default="all",
+                    help="comma-separated names (or prefixes) of PATIENTS, or 'all'")
+    ap.add_argument("--levels", default="T1-L5")
+    ap.add_argument("--pixel-mm", type=float, default=None, help="detector pixel (default the systems')")
+    ap.add_argument("--no-image-contours", action="store_true", help="the picked points alone")
+    ap.add_argument("--first-draw", type=int, default=0)
+
+
+def chosen(spec: str):
+    if spec == "all":
+        return list(PATIENTS)
+    want = [s.strip() for s in spec.split(",") if s.strip()]
+    out = [p for p in PATIENTS if any(p.name.startswith(w) for w in want)]
+    if not out:
+        raise SystemExit(f"no patient matches {spec!r}; known: {', '.join(p.name for p in PATIENTS)}")
+    return out
+
+
+def case_dir(work: Path, p: Patient, levels: str, pixel_mm) -> Path:
+    from spinereport.sim.simulate import simulate_case
+
+    tag = f"{p.name}-{levels}" + (f"-px{pixel_mm:g}" if pixel_mm else "")
+    d = work / tag
+    if not (d / "case.toml").is_file():
+        t = time.perf_counter()
+        simulate_case(d, modality=p.modality, levels=levels, seed=p.seed, mode="posture",
+                      scoliosis_deg=p.scoliosis_deg, axial_rotation_deg=p.axial_rotation_deg,
+                      pixel_mm=pixel_mm, overwrite=True)
+        print(f"simulated {d.name} in {time.perf_counter() - t:.0f} s", file=sys.stderr, flush=True)
+    return d
+
+
+def pose_error(T, T_true) -> np.ndarray:
+    """``(6,)`` error of a pose in the fit's parameters: turns about the world axes (deg,
+    x first) and the translation (mm)."""
+    dR = np.asarray(T)[:3, :3] @ np.asarray(T_true)[:3, :3].T
+    return np.r_[Rotation.from_matrix(dR).as_euler("xyz", degrees=True), np.asarray(T)[:3, 3] - T_true[:3, 3]]
+
+
+def _record(case, result) -> dict:
+    from spinereport.clinical import scalar_parameters
+
+    rec = {"seconds": result.seconds, "levels": {}, "relative": {}, "clinical": {}, "ends": {}}
+    for lv, r in result.levels.items():
+        if r.status != "ok":
+            continue
+        rec["levels"][lv] = {"err": pose_error(r.pose, case.truth[lv]).tolist(), "sd": r.pose_sd.tolist(),
+                             "refined": bool(r.image_refined)}
+    for lv, rp in result.relative.items():
+        if lv in result.errors:
+            rec["relative"][lv] = {"err": np.asarray(result.errors[lv]).tolist(), "sd": rp.sd.tolist()}
+    c = result.clinical
+    if c is not None and c.truth is not None:
+        est = scalar_parameters(c.standing)
+        for k, e in c.errors.items():
+            rec["clinical"][k] = [est[k].deg, est[k].sd, e]
+        for who, sp in (("estimate", c.standing), ("truth", c.truth)):
+            rec["ends"][who] = [sp.cobb.upper, sp.cobb.lower, sp.cobb.apex, sp.cobb.side]
+    return rec
+
+
+def run_draws(work: Path, patients, *, draws: int, levels: str, pixel_mm=None, image_contours=True,
+              first_draw: int = 0, log=None):
+    """Records ``(patient, draw, record)`` of every patient and draw (computed or reused)."""
+    from spinereport.calibration import build_cameras
+    from spinereport.case import VIEWS, Picks, read_case
+    from spinereport.pipeline import RunOptions, fit_case
+    from spinereport.sim.redraw import redraw_points, true_anatomical_frames
+
+    log = log or (lambda m: print(m, file=sys.stderr, flush=True))
+    out = []
+    options = RunOptions(image_contours=image_contours, report=False)
+    for p in patients:
+        d = case_dir(work, p, levels, pixel_mm)
+        store = d.parent / f"{d.name}-draws-{'image' if image_contours else 'clicks'}"
+        store.mkdir(exist_ok=True)
+        case = acq = None
+        for k in range(first_draw, first_draw + draws):
+            f = store / f"{k}.json"
+            if f.is_file():
+                out.append((p, k, json.loads(f.read_text())))
+                continue
+            if case is None:
+                case = read_case(d)
+                acq = build_cameras(case)
+                case.anatomical = true_anatomical_frames(d)
+            pts = redraw_points(d, seed=k)
+            for lv, byv in pts.items():
+                case.points[lv] = {v: Picks(np.asarray(byv[v]["center"], float), np.asarray(byv[v]["contour"], float))
+                                   for v in VIEWS}
+            t = time.perf_counter()
+            res = fit_case(case, acq, options=options)
+            rec = _record(case, res)
+            f.write_text(json.dumps(rec))
+            log(f"{d.name} draw {k}: {time.perf_counter() - t:.1f} s")
+            out.append((p, k, rec))
+    return out
