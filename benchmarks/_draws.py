@@ -60,6 +60,8 @@ def add_arguments(ap):
     ap.add_argument("--pixel-mm", type=float, default=None, help="detector pixel (default the systems')")
     ap.add_argument("--no-image-contours", action="store_true", help="the picked points alone")
     ap.add_argument("--first-draw", type=int, default=0)
+    ap.add_argument("--recompute", action="store_true",
+                    help="recompute the SDs and parameters from the stored fits (no refitting)")
 
 
 def chosen(spec: str):
@@ -115,9 +117,39 @@ def _record(case, result) -> dict:
     return rec
 
 
+def _fits(result) -> dict:
+    """What a draw's fits were (poses, refined or not, image contour points), to redo
+    everything after the fits without fitting again."""
+    out = {}
+    for lv, r in result.levels.items():
+        out[lv] = {"status": r.status, "reason": r.reason}
+        if r.status == "ok":
+            out[lv].update({"pose": np.asarray(r.pose).tolist(), "refined": bool(r.image_refined),
+                            "image_px": {v: np.asarray(p).tolist() for v, p in r.image_contour_px.items()},
+                            "d_mean_mm": r.d_mean_mm, "seconds": r.seconds})
+    return out
+
+
+def _refit_free(case, acq, fits, options):
+    """The case result from stored fits (:func:`spinereport.pipeline.case_result`)."""
+    from spinereport.pipeline import case_result
+    from spinereport.results import LevelResult
+
+    levels = {}
+    for lv, f in fits.items():
+        if f["status"] != "ok":
+            levels[lv] = LevelResult(lv, "failed", reason=f["reason"])
+            continue
+        levels[lv] = LevelResult(lv, "ok", pose=np.asarray(f["pose"]), d_mean_mm=f["d_mean_mm"],
+                                 seconds=f["seconds"], image_refined=f["refined"],
+                                 image_contour_px={v: np.asarray(p) for v, p in f["image_px"].items()})
+    return case_result(case, acq, levels, options=options)
+
+
 def run_draws(work: Path, patients, *, draws: int, levels: str, pixel_mm=None, image_contours=True,
-              first_draw: int = 0, log=None):
-    """Records ``(patient, draw, record)`` of every patient and draw (computed or reused)."""
+              first_draw: int = 0, recompute: bool = False, log=None):
+    """Records ``(patient, draw, record)`` of every patient and draw (computed or reused;
+    with ``recompute``, what follows the fits is computed again from the stored fits)."""
     from spinereport.calibration import build_cameras
     from spinereport.case import VIEWS, Picks, read_case
     from spinereport.pipeline import RunOptions, fit_case
@@ -133,8 +165,9 @@ def run_draws(work: Path, patients, *, draws: int, levels: str, pixel_mm=None, i
         case = acq = None
         for k in range(first_draw, first_draw + draws):
             f = store / f"{k}.json"
-            if f.is_file():
-                out.append((p, k, json.loads(f.read_text())))
+            stored = json.loads(f.read_text()) if f.is_file() else None
+            if stored is not None and not (recompute and "fits" in stored):
+                out.append((p, k, stored))
                 continue
             if case is None:
                 case = read_case(d)
@@ -145,9 +178,14 @@ def run_draws(work: Path, patients, *, draws: int, levels: str, pixel_mm=None, i
                 case.points[lv] = {v: Picks(np.asarray(byv[v]["center"], float), np.asarray(byv[v]["contour"], float))
                                    for v in VIEWS}
             t = time.perf_counter()
-            res = fit_case(case, acq, options=options)
+            if stored is not None:
+                res = _refit_free(case, acq, stored["fits"], options)
+                res.seconds = stored["seconds"]
+            else:
+                res = fit_case(case, acq, options=options)
+                log(f"{d.name} draw {k}: {time.perf_counter() - t:.1f} s")
             rec = _record(case, res)
+            rec["fits"] = stored["fits"] if stored is not None else _fits(res)
             f.write_text(json.dumps(rec))
-            log(f"{d.name} draw {k}: {time.perf_counter() - t:.1f} s")
             out.append((p, k, rec))
     return out

@@ -35,7 +35,8 @@ def main(argv=None) -> int:
     ap.add_argument("--draws", type=int, default=5, help="click draws per patient (at least 5)")
     a = ap.parse_args(argv)
     recs = _draws.run_draws(a.work, _draws.chosen(a.patients), draws=a.draws, levels=a.levels,
-                            pixel_mm=a.pixel_mm, image_contours=not a.no_image_contours, first_draw=a.first_draw)
+                            pixel_mm=a.pixel_mm, image_contours=not a.no_image_contours, first_draw=a.first_draw,
+                            recompute=a.recompute)
     groups = defaultdict(lambda: defaultdict(list))
     ends = defaultdict(lambda: [0, 0, 0])
     seconds = []

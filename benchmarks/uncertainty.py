@@ -48,7 +48,8 @@ def main(argv=None) -> int:
     ap.add_argument("--draws", type=int, default=20, help="click draws per patient (at least 20)")
     a = ap.parse_args(argv)
     recs = _draws.run_draws(a.work, _draws.chosen(a.patients), draws=a.draws, levels=a.levels,
-                            pixel_mm=a.pixel_mm, image_contours=not a.no_image_contours, first_draw=a.first_draw)
+                            pixel_mm=a.pixel_mm, image_contours=not a.no_image_contours, first_draw=a.first_draw,
+                            recompute=a.recompute)
     rows = defaultdict(list)
     for p, k, rec in recs:
         for lv, r in rec["levels"].items():

@@ -16,8 +16,10 @@ is not run again (``--force`` runs it anyway); its previous outputs are kept and
 An interrupted batch (Ctrl-C, SIGTERM) stops its workers at once and removes their
 temporary directories; what a killed one (SIGKILL) left is removed by the next batch.
 
-``OUT/index.html`` has a row per case (status, levels fitted, worst D_mean, regional RMSE
-where a truth exists, links) and ``OUT/summary.json`` the same for CI.
+``OUT/index.html`` has a row per case (status, levels fitted, worst D_mean, the headline
+clinical parameters — Cobb, kyphosis T4–T12, lordosis L1–L5, apical axial rotation,
+each with its SD — regional RMSE where a truth exists, links), sortable by any column,
+and ``OUT/summary.json`` the same for CI (``rows[i].clinical``).
 
 Exit status (``CASE_FORMAT.md``): 0 when every level of every case was fitted; 1 when a
 level or a case failed or could not be read (the others are still run), or when the
@@ -289,7 +291,24 @@ def _blank_row(name: str, case_dir, *, status: str, ran: bool, exit_code: int, m
     return {"name": name, "case_dir": str(case_dir), "status": status, "ran": ran,
             "exit_code": exit_code, "message": message, "modality": "", "levels_total": 0,
             "levels_ok": 0, "failed_levels": [], "worst_d_mean_mm": None, "worst_level": "",
-            "regions": {}, "truth": "", "seconds": seconds, "links": {}}
+            "regions": {}, "truth": "", "seconds": seconds, "links": {},
+            "clinical": _headline({})}
+
+
+#: The headline clinical parameters of a row (``results.json`` ``clinical.<name>``).
+HEADLINE = ("cobb", "kyphosis_T4_T12", "lordosis_L1_L5", "apical_axial_rotation")
+
+
+def _headline(clinical: dict) -> dict:
+    """The row's headline parameters from ``results.json`` ``clinical``: ``{"deg", "sd"}``
+    each, and the Cobb angle's end vertebrae and apex."""
+    out = {}
+    for k in HEADLINE:
+        v = clinical.get(k) or {}
+        out[k] = {"deg": v.get("deg"), "sd": v.get("sd")}
+    cobb = clinical.get("cobb") or {}
+    out["cobb"].update({key: cobb.get(key, "") for key in ("upper", "lower", "apex", "side")})
+    return out
 
 
 def _row(out_root: Path, name: str, case_dir, *, ran: bool) -> dict:
@@ -312,6 +331,8 @@ def _row(out_root: Path, name: str, case_dir, *, ran: bool) -> dict:
             row["worst_level"] = max(dm, key=dm.get)
             row["worst_d_mean_mm"] = dm[row["worst_level"]]
         row["truth"] = res.get("truth", "")
+        if isinstance(res.get("clinical"), dict):
+            row["clinical"] = _headline(res["clinical"])
         row["regions"] = {k: {"reference": r.get("reference"), "levels": r.get("levels", []),
                               "rmse": r.get("rmse")} for k, r in (res.get("regions") or {}).items()}
         if row["failed_levels"] and not row["message"]:

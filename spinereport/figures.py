@@ -23,8 +23,8 @@ import numpy as np
 
 from . import render
 
-__all__ = ["ViewMarks", "write_rgb", "overlay_figure", "alignment_figure", "d_mean_figure",
-           "error_figure", "spine_3d_figure"]
+__all__ = ["ViewMarks", "Drawing", "write_rgb", "overlay_figure", "radiograph_drawing", "crop_sheet",
+           "level_angles_svg", "alignment_figure", "d_mean_figure", "error_figure", "spine_3d_figure"]
 
 COMPONENTS = ("rx (°)", "ry (°)", "rz (°)", "tx (mm)", "ty (mm)", "tz (mm)")
 
@@ -297,3 +297,235 @@ def spine_3d_figure(meshes, out_path, *, size=(420, 760), quality: int = 90) -> 
     for text, x in (("anterior", 8), ("right", size[0] + 16)):
         cv2.putText(img, text, (x, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (60, 60, 60), 1, cv2.LINE_AA)
     return write_rgb(out_path, img, quality=quality)
+
+
+# ---------------------------------------------------------------- clinical drawings
+
+@dataclass
+class Drawing:
+    """What is drawn over a radiograph for the clinical summary (image pixels
+    ``[column, row]``).
+
+    Attributes
+    ----------
+    outlines : dict level -> (k, 2, 2)
+        Outer-outline segments of the fitted models.
+    colours : dict level -> (3,) RGB 0..1
+        Outline colour per level (default yellow).
+    lines : list of ((2,), (2,), colour)
+        Segments drawn as they are (e.g. endplate lines).
+    angles : list of ((2,), (2,), (2,), (2,), (2,) or None, str, colour)
+        A Cobb construction: two endplate segments ``(a1, b1)`` and ``(a2, b2)``, drawn
+        extended toward the curve's concave side (away from the third point, the apex,
+        when given), with perpendiculars from the extended ends meeting where they
+        cross, and the text written there.
+    marks : list of ((2,), str, colour)
+        A ring at a point, with a label beside it.
+    """
+
+    outlines: dict = field(default_factory=dict)
+    colours: dict = field(default_factory=dict)
+    lines: list = field(default_factory=list)
+    angles: list = field(default_factory=list)
+    marks: list = field(default_factory=list)
+
+
+def _font(size: int):
+    from PIL import ImageFont
+
+    try:
+        return ImageFont.truetype("DejaVuSans.ttf", size)
+    except OSError:
+        return ImageFont.load_default(size)
+
+
+def _texts(img, items, size: int):
+    """Write ``(xy, text, rgb255)`` on ``img`` in place, with a dark halo (DejaVu, so
+    degree signs and dashes print)."""
+    if not items:
+        return img
+    from PIL import Image, ImageDraw
+
+    pil = Image.fromarray(img)
+    d = ImageDraw.Draw(pil)
+    font = _font(size)
+    for (x, y), text, col in items:
+        d.text((float(x), float(y)), text, fill=tuple(col), font=font, stroke_width=2, stroke_fill=(0, 0, 0))
+    img[...] = np.asarray(pil)
+    return img
+
+
+def _cross(p, d, q, e):
+    """Where the lines ``p + s d`` and ``q + t e`` meet (None when parallel)."""
+    M = np.array([d, -e]).T
+    if abs(np.linalg.det(M)) < 1e-9:
+        return None
+    s, _ = np.linalg.solve(M, q - p)
+    return p + s * d
+
+
+def radiograph_drawing(image, roi, size, drawing: Drawing, out_path, *, window: tuple[float, float],
+                       quality: int = 85, font_px: int = 15) -> Path:
+    """A radiograph (the part ``roi``, resampled to ``size``) with the fitted outlines,
+    endplate lines, Cobb constructions and marks of a :class:`Drawing`, written to a
+    file (``.jpg``/``.png``). No shading: nothing is rendered in 3D."""
+    size = (int(size[0]), int(size[1]))
+    grey = render.grey_view(image, roi, size, window=window)
+    img = np.repeat(grey[..., None], 3, axis=2)
+    for lv, seg in drawing.outlines.items():
+        if len(seg) and roi.intersects(seg.reshape(-1, 2)):
+            render.draw_segments(img, seg, roi, colour=drawing.colours.get(lv, (1.0, 1.0, 0.3)))
+    for a, b, col in drawing.lines:
+        render.draw_segments(img, np.array([[a, b]], float), roi, colour=col, thickness=2)
+    texts = []
+    to = lambda p: roi.to_output(np.asarray(p, float), size)  # noqa: E731
+    for a1, b1, a2, b2, apex, text, col in drawing.angles:
+        a1, b1, a2, b2 = (np.asarray(v, float) for v in (a1, b1, a2, b2))
+        m1, m2 = (a1 + b1) / 2, (a2 + b2) / 2
+        u1, u2 = (b1 - a1) / 2, (b2 - a2) / 2
+        # the concave side: away from the apex (else the side both lines' ends agree on)
+        away = (m1 + m2) / 2 - (np.asarray(apex, float) if apex is not None else (m1 + m2) / 2 + u1)
+        u1 = u1 * (1.0 if u1 @ away >= 0 else -1.0)
+        u2 = u2 * (1.0 if u2 @ away >= 0 else -1.0)
+        e1, e2 = m1 + 2.6 * u1, m2 + 2.6 * u2                 # the extended ends
+        render.draw_segments(img, np.array([[m1 - u1, e1], [m2 - u2, e2]]), roi, colour=col, thickness=2)
+        n1, n2 = np.array([-u1[1], u1[0]]), np.array([-u2[1], u2[0]])
+        n1 = n1 * (1.0 if n1 @ (m2 - m1) >= 0 else -1.0)
+        n2 = n2 * (1.0 if n2 @ (m1 - m2) >= 0 else -1.0)
+        x = _cross(e1, n1, e2, n2)
+        span = np.linalg.norm(e2 - e1)
+        if x is None or (x - e1) @ n1 < 0 or (x - e2) @ n2 < 0 or np.linalg.norm(x - e1) > 1.5 * span:
+            # nearly parallel endplates: perpendiculars part of the way toward each other
+            ln = 0.3 * span
+            seg = [[e1, e1 + ln * n1 / np.linalg.norm(n1)], [e2, e2 + ln * n2 / np.linalg.norm(n2)]]
+            x = (e1 + e2) / 2
+        else:
+            seg = [[e1, x], [e2, x]]
+        render.draw_segments(img, np.array(seg), roi, colour=col, thickness=1)
+        q = to(x)
+        texts.append(((q[0] + 4 if (to(e1) - to(m1))[0] >= 0 else q[0] - 0.62 * font_px * len(text) - 4,
+                       q[1] - font_px / 2), text, tuple(int(255 * c) for c in col)))
+    h, w = img.shape[:2]
+    for p, text, col in drawing.marks:
+        q = to(p)
+        c255 = tuple(int(255 * c) for c in col)
+        cv2.circle(img, (int(round(q[0])), int(round(q[1]))), 9, c255, 2, cv2.LINE_AA)
+        x = q[0] + 14 if q[0] < 0.7 * w else q[0] - 14 - 0.6 * font_px * len(text)
+        texts.append(((x, q[1] - font_px / 2), text, c255))
+    _texts(img, texts, font_px)
+    return write_rgb(out_path, img, quality=quality)
+
+
+def crop_sheet(image, rois, size: int, marks: ViewMarks, out_path, *, window: tuple[float, float],
+               columns: int = 6, quality: int = 85, font_px: int = 13) -> Path:
+    """The per-level crops of one view on one sheet: for each level (in the order of
+    ``rois``, level -> ROI) a ``size``-pixel square of the radiograph with that level's
+    outline (yellow), picked contour points (cyan) and body centre (red), its name in
+    the corner; ``columns`` to a row. One image instead of one per level."""
+    names = list(rois)
+    rows = max(1, int(np.ceil(len(names) / columns)))
+    gap = 4
+    sheet = np.full((rows * (size + gap) - gap, min(columns, max(1, len(names))) * (size + gap) - gap, 3), 255,
+                    np.uint8)
+    texts = []
+    for i, lv in enumerate(names):
+        r, c = divmod(i, columns)
+        roi = rois[lv]
+        tile = np.repeat(render.grey_view(image, roi, (size, size), window=window)[..., None], 3, axis=2)
+        if lv in marks.outlines and len(marks.outlines[lv]):
+            render.draw_segments(tile, marks.outlines[lv], roi, colour=(1.0, 1.0, 0.3))
+        if lv in marks.contours:
+            render.draw_points(tile, marks.contours[lv], roi, colour=(0.2, 1.0, 1.0), radius=2.2)
+        if lv in marks.centres:
+            render.draw_crosses(tile, np.asarray(marks.centres[lv])[None], roi, colour=(1.0, 0.25, 0.25), arm=5.0)
+        y0, x0 = r * (size + gap), c * (size + gap)
+        sheet[y0:y0 + size, x0:x0 + size] = tile
+        texts.append(((x0 + 5, y0 + 3), lv, (255, 255, 255)))
+    _texts(sheet, texts, font_px)
+    return write_rgb(out_path, sheet, quality=quality)
+
+
+# ---------------------------------------------------------------- SVG plots
+
+def _esc(s) -> str:
+    return (str(s).replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;").replace('"', "&quot;"))
+
+
+def _nice_ticks(lo: float, hi: float, n: int = 5) -> np.ndarray:
+    span = max(hi - lo, 1e-9)
+    raw = span / n
+    mag = 10 ** np.floor(np.log10(raw))
+    step = min((m * mag for m in (1, 2, 2.5, 5, 10) if m * mag >= raw), default=raw)
+    return np.arange(np.ceil(lo / step) * step, hi + 1e-9, step)
+
+
+def level_angles_svg(levels, panels, out_path, *, width_px: int = 520, row_px: float = 16.0) -> Path:
+    """Per-level angles as dot plots side by side, one panel per angle, written as SVG.
+
+    Parameters
+    ----------
+    levels : sequence of str
+        Cranial first (top to bottom).
+    panels : sequence of dict
+        ``{"title": str, "value": (n,), "sd": (n,), "supine": (n,) or None,
+        "truth": (n,) or None}``, degrees (NaN where a level has none): the value with
+        a ±1.96 SD bar (filled dot), the supine value (open grey ring) and the truth
+        (dark cross).
+    """
+    n = len(levels)
+    k = max(1, len(panels))
+    top, bottom, left, gap = 30.0, 30.0, 34.0, 12.0
+    h = top + bottom + max(n, 1) * row_px
+    pw = (width_px - left - gap * (k - 1) - 6) / k
+    out = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width_px}" height="{h:.0f}" '
+           f'viewBox="0 0 {width_px} {h:.0f}" font-family="DejaVu Sans, sans-serif" font-size="10">',
+           '<rect width="100%" height="100%" fill="white"/>']
+    ys = {lv: top + (i + 0.5) * row_px for i, lv in enumerate(levels)}
+    for lv, y in ys.items():
+        out.append(f'<text x="{left - 4}" y="{y + 3.5:.1f}" text-anchor="end">{_esc(lv)}</text>')
+    for j, p in enumerate(panels):
+        x0 = left + j * (pw + gap)
+        v = np.asarray(p["value"], float)
+        sd = np.asarray(p.get("sd", np.full(n, np.nan)), float)
+        extra = [np.asarray(p[key], float) for key in ("supine", "truth") if p.get(key) is not None]
+        allv = np.concatenate([v - 1.96 * np.nan_to_num(sd), v + 1.96 * np.nan_to_num(sd), *extra, [0.0]])
+        allv = allv[np.isfinite(allv)]
+        lo, hi = (float(allv.min()), float(allv.max())) if len(allv) else (-1.0, 1.0)
+        pad = max(0.08 * (hi - lo), 0.5)
+        lo, hi = lo - pad, hi + pad
+        X = lambda a: x0 + (a - lo) / (hi - lo) * pw  # noqa: E731
+        out.append(f'<rect x="{x0:.1f}" y="{top}" width="{pw:.1f}" height="{n * row_px:.1f}" fill="none" '
+                   f'stroke="#b8bec8" stroke-width="0.8"/>')
+        for t in _nice_ticks(lo, hi, 4):
+            xt = X(t)
+            out.append(f'<line x1="{xt:.1f}" y1="{top}" x2="{xt:.1f}" y2="{top + n * row_px:.1f}" '
+                       f'stroke="{"#7a818c" if abs(t) < 1e-9 else "#e3e6ea"}" stroke-width="0.8"/>')
+            out.append(f'<text x="{xt:.1f}" y="{top + n * row_px + 12:.1f}" text-anchor="middle" '
+                       f'font-size="9">{t:g}</text>')
+        out.append(f'<text x="{x0 + pw / 2:.1f}" y="{top - 10}" text-anchor="middle" font-weight="bold">'
+                   f'{_esc(p["title"])}</text>')
+        sup = p.get("supine")
+        tru = p.get("truth")
+        for i, lv in enumerate(levels):
+            y = ys[lv]
+            if sup is not None and np.isfinite(sup[i]):
+                out.append(f'<circle cx="{X(sup[i]):.1f}" cy="{y:.1f}" r="3.2" fill="none" stroke="#8d95a1" '
+                           f'stroke-width="1.2"/>')
+            if np.isfinite(v[i]):
+                if np.isfinite(sd[i]):
+                    out.append(f'<line x1="{X(v[i] - 1.96 * sd[i]):.1f}" y1="{y:.1f}" x2="{X(v[i] + 1.96 * sd[i]):.1f}" '
+                               f'y2="{y:.1f}" stroke="#1f5fa8" stroke-width="1.6"/>')
+                out.append(f'<circle cx="{X(v[i]):.1f}" cy="{y:.1f}" r="2.6" fill="#1f5fa8"/>')
+            if tru is not None and np.isfinite(tru[i]):
+                xt = X(tru[i])
+                out.append(f'<path d="M{xt - 2.5:.1f},{y - 2.5:.1f}L{xt + 2.5:.1f},{y + 2.5:.1f}M{xt - 2.5:.1f},'
+                           f'{y + 2.5:.1f}L{xt + 2.5:.1f},{y - 2.5:.1f}" stroke="#222" stroke-width="1"/>')
+    legend = ["standing ±1.96 SD (filled)", "supine CT (ring)"]
+    if any(p.get("truth") is not None for p in panels):
+        legend.append("truth (cross)")
+    out.append(f'<text x="{left}" y="{h - 4:.0f}" font-size="9" fill="#4a5160">{_esc(" · ".join(legend))} '
+               f'— degrees</text>')
+    out.append("</svg>")
+    path = Path(out_path)
+    path.write_text("\n".join(out), encoding="utf-8")
+    return path

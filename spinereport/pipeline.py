@@ -33,7 +33,8 @@ from .levels import level_index
 from .results import CaseResult, LevelResult, public_mode, write_json_atomic
 from .uncertainty import level_uncertainties
 
-__all__ = ["RunOptions", "RunOutput", "fit_case", "run_case", "run_to_dir", "MAX_CENTRE_RESIDUAL_MM"]
+__all__ = ["RunOptions", "RunOutput", "fit_case", "case_result", "run_case", "run_to_dir",
+           "MAX_CENTRE_RESIDUAL_MM"]
 
 #: Body-centre rays further apart than this (RMS reprojection, mm) do not meet.
 MAX_CENTRE_RESIDUAL_MM = 10.0
@@ -222,7 +223,16 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
             reason = _doubt(lv, results)
             r.doubtful, r.doubt_reason = bool(reason), reason
 
-    # Each fit's covariance, then the relative poses and the clinical parameters with theirs.
+    out = case_result(case, acq, results, options=options, caches=caches)
+    out.seconds = time.perf_counter() - t0
+    return out
+
+
+def case_result(case: Case, acq: Acquisition, results: dict, *, options: RunOptions = RunOptions(),
+                caches: dict | None = None) -> CaseResult:
+    """From the levels' fits (level -> LevelResult) to the case's result: each fit's
+    covariance, the relative poses, the clinical parameters, and the errors where a
+    truth exists. Fills the levels' ``uncertainty`` and ``anatomical_frame`` in place."""
     for lv, u in level_uncertainties(case, acq, results, options=options.fit, caches=caches).items():
         results[lv].uncertainty = u
     poses = {lv: r.pose for lv, r in results.items() if r.status == "ok"}
@@ -254,7 +264,6 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
         out.truth_source = source
         out.errors = pose_errors(relative, truth_rel)
         out.regions = region_stats(out.errors, case.references, relative)
-    out.seconds = time.perf_counter() - t0
     return out
 
 

@@ -62,8 +62,9 @@ import numpy as np
 from .fitting import PoseCost, pose_from_params
 from .silhouette import outline_signed_distances
 
-__all__ = ["PoseUncertainty", "fit_covariance", "level_uncertainties", "robust_sd", "sign_design_effect",
-           "propagate", "perturbed", "linear_cov", "sd_of", "GAUSS_DENSITY"]
+__all__ = ["PoseUncertainty", "Linearisation", "fit_covariance", "linearise", "covariance_from",
+           "level_uncertainties", "robust_sd", "sign_pairs", "sign_correlation", "design_effect",
+           "sign_design_effect", "propagate", "perturbed", "linear_cov", "sd_of", "GAUSS_DENSITY"]
 
 #: ``2 f(0) σ`` for Gaussian errors: ``sqrt(2 / π)``.
 GAUSS_DENSITY = math.sqrt(2.0 / math.pi)
@@ -111,8 +112,13 @@ def robust_sd(distances, *, drop: int = 0) -> float:
     return float(1.4826 * np.median(d)) if len(d) else NAN
 
 
-def sign_design_effect(points_mm, signs, *, bin_mm: float = 1.0, max_mm: float = 30.0) -> float:
-    """Design effect of errors whose signs correlate over distance (module docstring).
+#: Distance bins of the sign correlation (mm at the detector): width and extent.
+SIGN_BIN_MM = 1.0
+SIGN_MAX_MM = 40.0
+
+
+def sign_pairs(points_mm, signs, *, bin_mm: float = SIGN_BIN_MM, max_mm: float = SIGN_MAX_MM):
+    """Pairs of points by distance and the sum of their signs' products.
 
     Parameters
     ----------
@@ -120,44 +126,152 @@ def sign_design_effect(points_mm, signs, *, bin_mm: float = 1.0, max_mm: float =
         Where the points are, mm (at the detector).
     signs : (n,) array
         Sign (or any value; only its sign is used) of each point's residual.
-    bin_mm : float
-        Width of the distance bins.
-    max_mm : float
-        Largest distance considered.
 
     Returns
     -------
-    float
-        ``1 + Σ_b N_b ρ_b`` over the initial positive sequence of bins, at least 1.
+    count, total : (nb,) float64
+        Per distance bin ``[k bin_mm, (k + 1) bin_mm)`` up to ``max_mm``: the number of
+        pairs of distinct points, and the sum of the products of their signs.
+    n : int
+        The points counted (finite, with a sign).
     """
     P = np.asarray(points_mm, dtype=np.float64).reshape(-1, 2)
     s = np.sign(np.asarray(signs, dtype=np.float64).reshape(-1))
     ok = np.isfinite(P).all(axis=1) & np.isfinite(s) & (s != 0)
     P, s = P[ok], s[ok]
     n = len(s)
-    if n < 3:
-        return 1.0
-    d2 = (P[:, None, 0] - P[None, :, 0]) ** 2 + (P[:, None, 1] - P[None, :, 1]) ** 2
     nb = int(np.ceil(max_mm / bin_mm))
+    if n < 2:
+        return np.zeros(nb), np.zeros(nb), n
+    d2 = (P[:, None, 0] - P[None, :, 0]) ** 2 + (P[:, None, 1] - P[None, :, 1]) ** 2
     b = np.minimum(np.sqrt(d2) * (1.0 / bin_mm), nb).astype(np.int64).ravel()
     prod = (s[:, None] * s[None, :]).ravel()
     # every pair twice and each point with itself (bin 0): take those out
-    count = (np.bincount(b, minlength=nb + 1)[:nb] - np.r_[n, np.zeros(nb - 1, np.int64)]) / 2
-    total = (np.bincount(b, weights=prod, minlength=nb + 1)[:nb] - np.r_[n, np.zeros(nb - 1)]) / 2
-    effect = 1.0
-    for k in range(nb):
+    self_pairs = np.r_[n, np.zeros(nb - 1)]
+    count = (np.bincount(b, minlength=nb + 1)[:nb] - self_pairs) / 2
+    total = (np.bincount(b, weights=prod, minlength=nb + 1)[:nb] - self_pairs) / 2
+    return count, total, n
+
+
+def sign_correlation(count, total) -> np.ndarray:
+    """``(nb,)`` the sign correlation per distance bin over its initial positive sequence
+    (0 from the first bin whose correlation is not positive on)."""
+    rho = np.divide(total, count, out=np.zeros(len(count)), where=count > 0)
+    out = np.zeros(len(count))
+    for k in range(len(count)):
         if count[k] == 0:
             continue
-        rho = total[k] / count[k]
-        if rho <= 0:
+        if rho[k] <= 0:
             break
-        effect += 2.0 * count[k] / n * rho        # both points of each pair
-    return float(max(effect, 1.0))
+        out[k] = rho[k]
+    return out
+
+
+def design_effect(count, n: int, rho) -> float:
+    """``1 + Σ_b N_b ρ_b`` for a group of ``n`` points with ``count`` pairs per bin and the
+    sign correlation ``rho`` per bin (:func:`sign_correlation`); at least 1."""
+    if n < 1:
+        return 1.0
+    return float(max(1.0, 1.0 + float(np.sum(2.0 * np.asarray(count) / n * np.asarray(rho)))))
+
+
+def sign_design_effect(points_mm, signs, *, bin_mm: float = SIGN_BIN_MM, max_mm: float = SIGN_MAX_MM) -> float:
+    """Design effect of errors whose signs correlate over distance, from the points
+    alone (module docstring): ``1 + Σ_b N_b ρ_b`` over the initial positive sequence."""
+    count, total, n = sign_pairs(points_mm, signs, bin_mm=bin_mm, max_mm=max_mm)
+    if n < 3:
+        return 1.0
+    return design_effect(count, n, sign_correlation(count, total))
+
+
+@dataclass
+class Linearisation:
+    """A fit's residuals at its pose, what :func:`covariance_from` needs: distances ``d``
+    (mm), their derivatives ``J (n, 6)``, weights ``w``, the group of each point, and per
+    image group its points (mm) and signed residuals."""
+
+    d: np.ndarray
+    J: np.ndarray
+    w: np.ndarray
+    group: np.ndarray
+    image: dict = field(default_factory=dict)      # group -> (points_mm (k, 2), signed (k,))
+
+
+def linearise(model, views, pose, *, picked, up: int, active_deg: float | None = None,
+              active_cache: dict | None = None) -> Linearisation:
+    """The residuals of a fit at its pose (the arguments of :func:`fit_covariance`)."""
+    views = list(views)
+    picked = [int(k) for k in picked]
+    if len(picked) != len(views):
+        raise ValueError(f"picked must give a count per view ({len(views)}), got {picked}")
+    pose = np.asarray(pose, dtype=np.float64)
+    cost = PoseCost(model, views, up=up, active_deg=active_deg, active_cache=active_cache)
+    cost.set_base(pose)
+    d, J, w = cost.linearised(np.zeros(6))
+    group = np.empty(len(d), dtype=object)
+    start, image = 0, {}
+    for v, k in zip(views, picked):
+        n = len(v.contour)
+        group[start:start + k] = "picked"
+        if n > k:
+            g = f"image {v.name}"
+            group[start + k:start + n] = g
+            scale = np.array([v.spacing_mm[1], v.spacing_mm[0]])
+            uv = v.camera.project(model.world_vertices(pose))
+            r = outline_signed_distances(uv, model.faces, *model.edges, v.contour[k:], tuple(scale), up=up)
+            image[g] = (v.contour[k:] * scale, r)
+        start += n
+    return Linearisation(d, J, w, group, image)
+
+
+def covariance_from(lin: Linearisation, effects: dict | None = None) -> PoseUncertainty:
+    """The sandwich covariance of a :class:`Linearisation` (module docstring). ``effects``
+    (group -> design effect) overrides the image groups' own estimate."""
+    d, J, w, group = lin.d, lin.J, lin.w, lin.group
+    ok = np.isfinite(d) & np.isfinite(J).all(axis=1)
+    names = [g for g in ("picked", *lin.image) if (ok & (group == g)).sum() >= 3]
+    if not names:
+        return PoseUncertainty.unknown()
+
+    def curvature(g, sd):
+        m = ok & (group == g)
+        return (w[m] * GAUSS_DENSITY / sd)[:, None, None] * (J[m, :, None] * J[m, None, :])
+
+    sd = {g: robust_sd(d[ok & (group == g)]) for g in names}
+    parts = {g: curvature(g, sd[g]).sum(0) for g in names}
+    try:
+        Ainv = np.linalg.inv(sum(parts.values()))
+    except np.linalg.LinAlgError:
+        return PoseUncertainty.unknown()
+    h = {g: float(np.trace(Ainv @ parts[g])) for g in names}
+    sd = {g: robust_sd(d[ok & (group == g)], drop=int(round(h[g]))) for g in names}
+    A = sum(curvature(g, sd[g]).sum(0) for g in names)
+    effect = {}
+    for g in names:
+        if g == "picked":
+            effect[g] = 1.0
+        elif effects is not None and g in effects:
+            effect[g] = float(effects[g])
+        else:
+            effect[g] = sign_design_effect(*lin.image[g])
+    B = np.zeros((6, 6))
+    for g in names:
+        m = ok & (group == g)
+        B += effect[g] * ((w[m] ** 2)[:, None, None] * (J[m, :, None] * J[m, None, :])).sum(0)
+    try:
+        Ainv = np.linalg.inv(A)
+    except np.linalg.LinAlgError:
+        return PoseUncertainty.unknown()
+    cov = Ainv @ B @ Ainv
+    cov = 0.5 * (cov + cov.T)
+    return PoseUncertainty(cov, residual_sd_mm=sd, points={g: int((ok & (group == g)).sum()) for g in names},
+                           design_effect=effect, parameters=h)
 
 
 def fit_covariance(model, views, pose, *, picked, up: int, active_deg: float | None = None,
                    active_cache: dict | None = None) -> PoseUncertainty:
-    """Covariance of a fitted pose from its residuals (see the module docstring).
+    """Covariance of a fitted pose from its residuals (see the module docstring); the
+    image groups' sign correlation from this fit's points alone.
 
     Parameters
     ----------
@@ -178,63 +292,8 @@ def fit_covariance(model, views, pose, *, picked, up: int, active_deg: float | N
     -------
     PoseUncertainty
     """
-    views = list(views)
-    picked = [int(k) for k in picked]
-    if len(picked) != len(views):
-        raise ValueError(f"picked must give a count per view ({len(views)}), got {picked}")
-    pose = np.asarray(pose, dtype=np.float64)
-    cost = PoseCost(model, views, up=up, active_deg=active_deg, active_cache=active_cache)
-    cost.set_base(pose)
-    d, J, w = cost.linearised(np.zeros(6))
-    group = np.empty(len(d), dtype=object)
-    start, image_pts = 0, {}
-    for v, k in zip(views, picked):
-        n = len(v.contour)
-        group[start:start + k] = "picked"
-        if n > k:
-            group[start + k:start + n] = f"image {v.name}"
-            image_pts[f"image {v.name}"] = (v, k)
-        start += n
-    ok = np.isfinite(d) & np.isfinite(J).all(axis=1)
-    names = [g for g in ("picked", *image_pts) if (ok & (group == g)).sum() >= 3]
-    if not names:
-        return PoseUncertainty.unknown()
-
-    def curvature(g, sd):
-        m = ok & (group == g)
-        return (w[m] * GAUSS_DENSITY / sd)[:, None, None] * (J[m, :, None] * J[m, None, :])
-
-    sd = {g: robust_sd(d[ok & (group == g)]) for g in names}
-    parts = {g: curvature(g, sd[g]).sum(0) for g in names}
-    A = sum(parts.values())
-    try:
-        Ainv = np.linalg.inv(A)
-    except np.linalg.LinAlgError:
-        return PoseUncertainty.unknown()
-    h = {g: float(np.trace(Ainv @ parts[g])) for g in names}
-    sd = {g: robust_sd(d[ok & (group == g)], drop=int(round(h[g]))) for g in names}
-    A = sum(curvature(g, sd[g]).sum(0) for g in names)
-    effect = {"picked": 1.0} if "picked" in names else {}
-    for g in names:
-        if g == "picked":
-            continue
-        v, k = image_pts[g]
-        scale = np.array([v.spacing_mm[1], v.spacing_mm[0]])
-        uv = v.camera.project(model.world_vertices(pose))
-        r = outline_signed_distances(uv, model.faces, *model.edges, v.contour[k:], tuple(scale), up=up)
-        effect[g] = sign_design_effect(v.contour[k:] * scale, r)
-    B = np.zeros((6, 6))
-    for g in names:
-        m = ok & (group == g)
-        B += effect[g] * ((w[m] ** 2)[:, None, None] * (J[m, :, None] * J[m, None, :])).sum(0)
-    try:
-        Ainv = np.linalg.inv(A)
-    except np.linalg.LinAlgError:
-        return PoseUncertainty.unknown()
-    cov = Ainv @ B @ Ainv
-    cov = 0.5 * (cov + cov.T)
-    return PoseUncertainty(cov, residual_sd_mm=sd, points={g: int((ok & (group == g)).sum()) for g in names},
-                           design_effect=effect, parameters=h)
+    return covariance_from(linearise(model, views, pose, picked=picked, up=up, active_deg=active_deg,
+                                     active_cache=active_cache))
 
 
 def _steps(step: float):
@@ -345,6 +404,11 @@ def sd_of(cov) -> np.ndarray:
 def level_uncertainties(case, acquisition, results: dict, *, options, caches: dict | None = None) -> dict:
     """The covariance of every fitted level's pose, from the points of its final fit.
 
+    The image contour points' sign correlation is a property of the radiograph and the
+    edge detector more than of one vertebra: it is estimated per view from the pairs of
+    every refined level together (pairs within a level), so that its tail is not lost
+    in one level's noise, and each level's design effect takes its own pairs.
+
     Parameters
     ----------
     case : spinereport.case.Case
@@ -364,7 +428,7 @@ def level_uncertainties(case, acquisition, results: dict, *, options, caches: di
     from .case import VIEWS
     from .fitting import ViewData, raster_factor
 
-    out = {}
+    lins, pairs = {}, {}
     for lv, r in results.items():
         if r.status != "ok" or r.pose is None:
             continue
@@ -373,9 +437,25 @@ def level_uncertainties(case, acquisition, results: dict, *, options, caches: di
         views = [ViewData(v, acquisition.cameras[v], np.vstack([p, e]), case.spacing_mm)
                  for v, p, e in zip(VIEWS, picked, extra)]
         try:
-            out[lv] = fit_covariance(case.models[lv], views, r.pose, picked=[len(p) for p in picked],
-                                     up=raster_factor(views, options.report_raster_mm), active_deg=options.active_deg,
-                                     active_cache=(caches or {}).get(lv))
+            lins[lv] = linearise(case.models[lv], views, r.pose, picked=[len(p) for p in picked],
+                                 up=raster_factor(views, options.report_raster_mm), active_deg=options.active_deg,
+                                 active_cache=(caches or {}).get(lv))
         except (ValueError, np.linalg.LinAlgError):
+            lins[lv] = None
+            continue
+        for g, (pts, signed) in lins[lv].image.items():
+            pairs.setdefault(lv, {})[g] = sign_pairs(pts, signed)
+    pooled = {}
+    for by_group in pairs.values():
+        for g, (count, total, _n) in by_group.items():
+            c, t = pooled.get(g, (0.0, 0.0))
+            pooled[g] = (c + count, t + total)
+    rho = {g: sign_correlation(c, t) for g, (c, t) in pooled.items()}
+    out = {}
+    for lv, lin in lins.items():
+        if lin is None:
             out[lv] = PoseUncertainty.unknown()
+            continue
+        effects = {g: design_effect(count, n, rho[g]) for g, (count, _t, n) in pairs.get(lv, {}).items()}
+        out[lv] = covariance_from(lin, effects)
     return out

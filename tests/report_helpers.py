@@ -71,7 +71,29 @@ def result_from_poses(case, acq, poses, *, failed=None, doubtful=(), seed=0):
         res.truth_source = "truth.json"
         res.errors = pose_errors(rel, relative_poses(case.truth, case.references))
         res.regions = region_stats(res.errors, case.references, rel)
+    _add_clinical(case, acq, res)
     return res
+
+
+def _add_clinical(case, acq, res):
+    """Each level's covariance from its picks at its pose, the relative SDs and the
+    clinical parameters, as the pipeline's last stages compute them."""
+    from spinereport.clinical import anatomical_frames, clinical_result
+    from spinereport.fitting import FitOptions
+    from spinereport.uncertainty import level_uncertainties
+
+    for lv, u in level_uncertainties(case, acq, res.levels, options=FitOptions()).items():
+        res.levels[lv].uncertainty = u
+    poses = {lv: r.pose for lv, r in res.levels.items() if r.status == "ok"}
+    cov = {lv: res.levels[lv].uncertainty.cov for lv in poses}
+    res.relative = relative_poses(poses, case.references, covariances=cov)
+    anat, src = anatomical_frames({lv: case.models[lv] for lv in poses}, case.anatomical)
+    for lv in poses:
+        res.levels[lv].anatomical_frame = case.models[lv].frame_ct @ anat[lv]
+        res.levels[lv].anatomical_source = src[lv]
+    res.clinical = clinical_result(poses, anat, case.references, covariances=cov,
+                                   supine={lv: case.models[lv].frame_ct for lv in poses} if case.same_ct else None,
+                                   truth={lv: case.truth[lv] for lv in poses if lv in case.truth} or None)
 
 
 def truth_result(case, acq, *, seed=0, **kw):

@@ -223,3 +223,22 @@ def test_the_largest_cases_start_first_and_the_rows_keep_path_order(tmp_path):
     assert ex.order == ["b-large", "c-medium", "a-small"]
     assert [r["name"] for r in s.rows] == ["a-small", "b-large", "c-medium"]
     assert s.exit_code == 0
+
+
+def test_rows_carry_the_headline_clinical_parameters(tmp_path):
+    root, out = tmp_path / "cases", tmp_path / "out"
+    write_case(root / "p", levels=("L3", "L4", "L5"), seed=4, contour_noise_px=0.5)
+    write_case(root / "q", levels=("L4",), seed=5)
+    s = batch.run_batch(root, out, jobs=1, runner=fake_run_to_dir, progress=False)
+    summary = json.loads((out / "summary.json").read_text())
+    rows = {c["name"]: c for c in summary["cases"]}
+    cp = rows["p"]["clinical"]
+    assert set(cp) == set(batch.HEADLINE)
+    assert cp["cobb"]["deg"] is not None and cp["cobb"]["sd"] > 0 and cp["cobb"]["upper"] in ("L3", "L4")
+    assert cp["kyphosis_T4_T12"] == {"deg": None, "sd": None}
+    # one level: no Cobb angle, the same keys
+    assert rows["q"]["clinical"]["cobb"]["deg"] is None and set(rows["q"]["clinical"]) == set(cp)
+    html = (out / "index.html").read_text()
+    assert 'class="sortable"' in html and "Apical rotation (°)" in html
+    assert f'data-sort="{cp["cobb"]["deg"]}"' in html
+    assert s.exit_code == 0

@@ -234,3 +234,37 @@ def test_posture_change():
     np.testing.assert_allclose(ch["L3"].change, 0.0, atol=1e-9)
     assert ch["L2"].intervertebral.flexion.deg == pytest.approx(6.0, abs=1e-9)
     assert ch["L1"].intervertebral.flexion.deg == pytest.approx(-6.0, abs=1e-9)
+
+
+def test_sd_of_a_near_tie_end_vertebra_covers_the_other_choice():
+    """Two candidates for the lower end 0.05° apart whose axial rotations differ by 6°:
+    the draws choose either, so the apical rotation's SD covers both values."""
+    names = ["T9", "T10", "T11", "T12", "L1"]
+    p = spine(names, coronal=[10.0, 4.0, -2.0, -9.0, -8.95], axial=[0.0, 8.0, 14.0, 0.0, 6.0],
+              x=[0.0, 5.0, 8.0, 3.0, 0.0])
+    cov = {lv: np.diag([0.2, 0.2, 0.2, 0.1, 0.1, 0.1]) ** 2 for lv in names}
+    s = spine_parameters(p, covariances=cov)
+    assert (s.cobb.upper, s.cobb.lower) == ("T9", "T12")
+    other = 14.0 - 0.5 * (0.0 + 6.0)                       # with L1 as the lower end
+    assert abs(other - s.apical_axial_rotation.deg) < 1.96 * s.apical_axial_rotation.sd + 0.5
+    assert s.apical_axial_rotation.sd > 1.0
+    # the same spine with a clear lower end: the SD is the click noise's
+    q = spine(names, coronal=[10.0, 4.0, -2.0, -9.0, -3.0], axial=[0.0, 8.0, 14.0, 0.0, 6.0], x=[0.0, 5.0, 8.0, 3.0, 0.0])
+    assert spine_parameters(q, covariances=cov).apical_axial_rotation.sd < 0.4
+
+
+def test_anatomical_frames_sources():
+    from types import SimpleNamespace
+
+    from spinereport.clinical import anatomical_frames
+
+    F = _pose(np.eye(3), [1.0, 2.0, 3.0])
+    models = {lv: SimpleNamespace(frame_ct=F) for lv in ("L1", "L2", "L3")}
+    A = _pose(Rotation.from_euler("x", 20, degrees=True).as_matrix(), [1.0, 2.0, 3.0])
+    frames, src = anatomical_frames(models, {"L1": A})
+    assert src == {"L1": "frames.json", "L2": "local frame", "L3": "local frame"}
+    np.testing.assert_allclose(frames["L1"][:3, :3], A[:3, :3])           # local → model is a translation
+    np.testing.assert_allclose(frames["L2"], np.eye(4))
+    frames, src = anatomical_frames(models, {"L1": A}, compute=lambda m: F @ _pose(_rz(5.0), [0, 0, 0]))
+    assert src["L2"] == "computed" and src["L1"] == "frames.json"
+    np.testing.assert_allclose(frames["L2"][:3, :3], _rz(5.0), atol=1e-12)

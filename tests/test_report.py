@@ -16,7 +16,8 @@ from conftest import SHARED
 from report_helpers import truth_result
 from spinereport.report import write_report
 
-TABLES = ("summary-table", "levels-table", "relative-table", "table1", "errors-table")
+TABLES = ("clinical-table", "summary-table", "levels-table", "relative-table", "change-table", "angles-table",
+          "table1", "errors-table")
 
 PROBE = """<script>
 window.addEventListener('load', function () {
@@ -89,8 +90,8 @@ def test_report_files_and_links(eos_report):
     assert all(p.is_file() and p.stat().st_size > 1000 for p in paths["figures"])
     text = paths["html"].read_text()
     srcs = re.findall(r'<img src="([^"]+)"', text)
-    # a full view and a crop per level and view, D_mean, alignment, errors, 3D
-    assert len(srcs) == 2 + 2 * len(case.levels) + 4
+    # a drawing and a sheet of crops per view, the per-level angles
+    assert len(srcs) == 2 + 2 + 1
     for s in srcs:
         assert not re.match(r"[a-z]+:", s) and not s.startswith("/"), s
         assert (out / s).is_file(), s
@@ -115,7 +116,7 @@ def test_report_in_chromium(eos_report, tmp_path):
     _, _, out, paths = eos_report
     dom = chromium_dom(paths["html"], tmp_path)
     n, broken = probe_result(dom)
-    assert n >= 10 and broken == []
+    assert n == 5 and broken == []
     for t in TABLES:
         assert f'id="{t}"' in dom
     assert dom.count("<tr") > 20
@@ -161,7 +162,7 @@ def test_conventional_report_shows_calibration_and_failures(tmp_path):
         assert f"{acq.calibration[view].rms_px:.3f}" in rms
     assert "lateral contour has 2 points; need at least 6" in text
     assert re.search(r'<tr class="failed">\s*<td class="l">L2</td>', text)
-    assert (tmp_path / "figures" / "L2-frontal.jpg").is_file()     # its picks are still shown
+    assert (tmp_path / "figures" / "frontal-levels.jpg").is_file()     # its picks are still shown
     assert len(pdf_pages(paths["pdf"], tmp_path)) >= 2
 
 

@@ -13,6 +13,7 @@ deterministic from the case's seed and ``k``.
 """
 from __future__ import annotations
 
+import functools
 import json
 import os
 import shutil
@@ -69,6 +70,15 @@ def true_anatomical_frames(case_dir) -> dict:
     return {lv: np.asarray(T, dtype=np.float64) for lv, T in sim["anatomical_pose_ct"].items()}
 
 
+@functools.lru_cache(maxsize=4)
+def _true_surfaces(levels: tuple, anatomy: str) -> dict:
+    """The simulator's true surfaces (deterministic; kept for the next draw of a case)."""
+    from .simulate import _anatomy
+
+    verts = _anatomy(list(levels), anatomy)
+    return {lv: (v, mesh_edges(v.faces)) for lv, v in verts.items()}
+
+
 def redraw_points(case_dir, *, seed: int, contour_noise_mm: float | None = None,
                   centre_noise_mm: float | None = None, n_contour: int | None = None) -> dict:
     """New picks for a simulated case, in ``points.json``'s layout.
@@ -87,7 +97,6 @@ def redraw_points(case_dir, *, seed: int, contour_noise_mm: float | None = None,
     dict level -> view -> {"center": [c, r], "contour": [[c, r], ...]}
     """
     from .operator import pick_centre, pick_contour
-    from .simulate import _anatomy
 
     sim = _sim(Path(case_dir))
     rec = sim["recipe"]
@@ -96,14 +105,13 @@ def redraw_points(case_dir, *, seed: int, contour_noise_mm: float | None = None,
     n = rec["n_contour"] if n_contour is None else int(n_contour)
     cams = _cameras(sim)
     spacing = _spacing(sim)
-    verts = _anatomy(rec["levels"], rec["anatomy"])
+    surfaces = _true_surfaces(tuple(rec["levels"]), rec["anatomy"])
     rng = np.random.default_rng(np.random.SeedSequence([int(rec["seed"]), int(seed), 0x5EED]))
     out = {}
     for lv in rec["levels"]:
         W = np.asarray(sim["anatomical_pose_world"][lv], dtype=np.float64)
-        v = verts[lv]
+        v, e = surfaces[lv]
         Vw = v.vertices @ W[:3, :3].T + W[:3, 3]
-        e = mesh_edges(v.faces)
         out[lv] = {}
         for view, cam in cams.items():
             cont = pick_contour(cam.project(Vw), v.faces, spacing, rng=rng, n_points=n, noise_mm=noise, edges=e)
