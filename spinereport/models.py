@@ -44,8 +44,62 @@ def _closed_with_pinches(F) -> bool:
     return True
 
 
+#: A binary STL triangle record.
+_STL_TRIANGLE = np.dtype([("normals", "<f4", (3,)), ("vertices", "<f4", (3, 3)), ("attributes", "<u2")])
+#: Vertices closer than this (mm, per coordinate, by rounding) are one vertex, as trimesh merges them.
+_MERGE_DIGITS = 8
+
+
+def _merge_vertices(V32: np.ndarray):
+    """Vertices ``V32 (3m, 3)`` float32 of separate triangles merged where their coordinates round
+    alike to :data:`_MERGE_DIGITS` decimals, in the order of first occurrence, and the
+    faces ``(m, 3)`` over them: the same arrays as trimesh's ``process=True`` gives."""
+    # exact duplicates first (a vertex is in about six triangles), by a hash of the bits
+    # checked afterwards, then the rounding merge on the distinct ones
+    bits = np.ascontiguousarray(V32).view(np.uint32).reshape(-1, 3)
+    h = (bits[:, 0].astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)
+         ^ bits[:, 1].astype(np.uint64) * np.uint64(0xC2B2AE3D27D4EB4F) ^ bits[:, 2])
+    _, first, inv1 = np.unique(h, return_index=True, return_inverse=True)
+    if not np.array_equal(bits, bits[first][inv1]):           # a hash collision: no first stage
+        first, inv1 = np.arange(len(V32)), np.arange(len(V32))
+    order1 = np.argsort(first, kind="stable")                # distinct vertices by first occurrence
+    rank1 = np.empty(len(first), np.int64)
+    rank1[order1] = np.arange(len(first))
+    U = V32[first[order1]].astype(np.float64)
+    key = (U * 10.0 ** _MERGE_DIGITS).round().astype(np.int64)
+    order = np.lexsort((key[:, 2], key[:, 1], key[:, 0]))
+    k = key[order]
+    new = np.r_[True, (k[1:] != k[:-1]).any(axis=1)]
+    group = np.cumsum(new) - 1
+    lead = order[new]                                        # stable: each group's first
+    rank = np.empty(len(lead), np.int64)
+    rank[np.argsort(lead, kind="stable")] = np.arange(len(lead))
+    inv2 = np.empty(len(U), np.int64)
+    inv2[order] = rank[group]
+    return U[np.sort(lead)], inv2[rank1[inv1]].reshape(-1, 3)
+
+
+def _binary_stl(path):
+    """``(vertices, faces)`` of a binary STL file, merged as trimesh merges them, or None
+    when the file is not a (non-empty) binary STL."""
+    try:
+        data = open(path, "rb").read()
+    except OSError:
+        return None
+    if len(data) < 84:
+        return None
+    n = int.from_bytes(data[80:84], "little")
+    if n == 0 or len(data) - 84 != n * _STL_TRIANGLE.itemsize:
+        return None
+    tri = np.frombuffer(data, dtype=_STL_TRIANGLE, offset=84, count=n)
+    return _merge_vertices(tri["vertices"].reshape(-1, 3))
+
+
 def load_mesh(path):
-    """Read an STL/PLY/OBJ surface with trimesh and check it.
+    """Read an STL/PLY/OBJ surface and check it.
+
+    A binary STL is read directly (:func:`_binary_stl`: its vertices merged as trimesh
+    merges them, the same arrays); anything else with trimesh.
 
     Returns ``(vertices (n, 3) float64, faces (m, 3) int64)`` in the file's own axes, mm.
 
@@ -55,6 +109,24 @@ def load_mesh(path):
         Unreadable, empty, non-finite or open meshes, with the reason. A surface closed
         but for edges where two sheets are pinched together is accepted.
     """
+    if str(path).lower().endswith(".stl"):
+        fast = _binary_stl(path)
+        if fast is not None:
+            V, F = fast
+            if not np.isfinite(V).all():
+                raise MeshError("the mesh has non-finite vertex coordinates")
+            try:
+                mesh_edges(F, pair_pinched=True)
+            except MeshError:
+                e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+                _, counts = np.unique(e[:, 0] * (int(F.max()) + 1) + e[:, 1], return_counts=True)
+                raise MeshError(
+                    f"the surface is not closed ({len(F)} triangles, {int((counts == 1).sum())} open edges); "
+                    "export a closed (watertight) surface") from None
+            a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+            if np.einsum("ij,ij->", a, np.cross(b, c)) <= 0:
+                F = F[:, ::-1].copy()      # inside-out: turn it the right way
+            return V, F
     import trimesh
 
     try:

@@ -173,3 +173,29 @@ def test_edge_order_is_the_stable_sort_by_low_then_high_vertex():
     hi = lo + rng.integers(0, 6, 3000)                  # many repeats, as the edges of faces
     want = np.lexsort((hi, lo))                         # stable: ties keep their order
     assert np.array_equal(edge_order(lo, hi, int(hi.max()) + 1), want)
+
+
+def test_binary_stl_read_directly_gives_trimeshs_arrays(tmp_path):
+    """The direct binary STL reader merges vertices as trimesh does: the same vertices, in
+    the same order, and the same faces; inside-out files are turned; open ones refused."""
+    import trimesh
+
+    from spinereport import models as M
+    from synthetic import blob_mesh
+
+    V, F = blob_mesh(subdivisions=3)
+    path = tmp_path / "blob.stl"
+    trimesh.Trimesh(V + [3.0, -2.0, 150.0], F, process=False).export(str(path))
+    inside_out = tmp_path / "inside-out.stl"
+    trimesh.Trimesh(V, F[:, ::-1], process=False).export(str(inside_out))
+    for p in (path, inside_out):
+        got = M.load_mesh(p)
+        mesh = trimesh.load(str(p), force="mesh", process=True)
+        want_F = np.asarray(mesh.faces) if mesh.volume > 0 else np.asarray(mesh.faces)[:, ::-1]
+        np.testing.assert_array_equal(got[0], np.asarray(mesh.vertices))
+        np.testing.assert_array_equal(got[1], want_F)
+    open_mesh = tmp_path / "open.stl"
+    trimesh.Trimesh(V, F[:-3], process=False).export(str(open_mesh))
+    with pytest.raises(M.MeshError, match="not closed"):
+        M.load_mesh(open_mesh)
+    assert M._binary_stl(tmp_path / "missing.stl") is None
