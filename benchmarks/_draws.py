@@ -103,7 +103,8 @@ def _record(case, result) -> dict:
         if r.status != "ok":
             continue
         rec["levels"][lv] = {"err": pose_error(r.pose, case.truth[lv]).tolist(), "sd": r.pose_sd.tolist(),
-                             "refined": bool(r.image_refined)}
+                             "refined": bool(r.image_refined),
+                             "scale": (r.uncertainty.image_scale.tolist() if r.uncertainty is not None else None)}
     for lv, rp in result.relative.items():
         if lv in result.errors:
             rec["relative"][lv] = {"err": np.asarray(result.errors[lv]).tolist(), "sd": rp.sd.tolist()}
@@ -125,6 +126,7 @@ def _fits(result) -> dict:
         out[lv] = {"status": r.status, "reason": r.reason}
         if r.status == "ok":
             out[lv].update({"pose": np.asarray(r.pose).tolist(), "refined": bool(r.image_refined),
+                            "picked_pose": None if r.picked_pose is None else np.asarray(r.picked_pose).tolist(),
                             "image_px": {v: np.asarray(p).tolist() for v, p in r.image_contour_px.items()},
                             "d_mean_mm": r.d_mean_mm, "seconds": r.seconds})
     return out
@@ -142,6 +144,7 @@ def _refit_free(case, acq, fits, options):
             continue
         levels[lv] = LevelResult(lv, "ok", pose=np.asarray(f["pose"]), d_mean_mm=f["d_mean_mm"],
                                  seconds=f["seconds"], image_refined=f["refined"],
+                                 picked_pose=None if f.get("picked_pose") is None else np.asarray(f["picked_pose"]),
                                  image_contour_px={v: np.asarray(p) for v, p in f["image_px"].items()})
     return case_result(case, acq, levels, options=options)
 

@@ -409,6 +409,7 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
                             f"disagree with the picked contours")
             say(f"{lv}: {r.image_note}")
             continue
+        r.picked_pose = r.pose
         r.pose, r.d_mean_mm, r.d_mean_views_mm, r.image_refined = poses[lv], d, tuple(terms), True
         r.image_contour_px = used[lv]
         say(f"{lv}: refined with {r.image_points['frontal']} + {r.image_points['lateral']} image contour points: "

@@ -68,6 +68,9 @@ class LevelResult:
     #: view -> ``(n, 2)`` pixels: the image contour points of the refit that gave the
     #: pose (refined levels only; not written to results.json).
     image_contour_px: dict = field(default_factory=dict)
+    #: The pose of the fit to the picked points alone, where image contours refined it
+    #: (not written to results.json).
+    picked_pose: np.ndarray | None = None
     #: The pose's covariance (:class:`spinereport.uncertainty.PoseUncertainty`), or None.
     uncertainty: object = None
     #: The anatomical frame, local-anatomical → model (4×4), and where it came from
@@ -98,6 +101,7 @@ class LevelResult:
             if self.uncertainty is not None:
                 u = self.uncertainty
                 d["uncertainty"] = {"pose_covariance": [_vec(row) for row in u.cov],
+                                    "image_scale": _vec(u.image_scale),
                                     "residual_sd_mm": {k: _num(x) for k, x in u.residual_sd_mm.items()},
                                     "points": {k: int(n) for k, n in u.points.items()},
                                     "design_effect": {k: _num(x) for k, x in u.design_effect.items()},

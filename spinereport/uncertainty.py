@@ -64,7 +64,8 @@ from .silhouette import outline_signed_distances
 
 __all__ = ["PoseUncertainty", "Linearisation", "fit_covariance", "linearise", "covariance_from",
            "level_uncertainties", "robust_sd", "sign_pairs", "sign_correlation", "design_effect",
-           "sign_design_effect", "propagate", "perturbed", "linear_cov", "sd_of", "GAUSS_DENSITY"]
+           "sign_design_effect", "pose_difference", "image_scale", "propagate", "perturbed", "linear_cov", "sd_of",
+           "GAUSS_DENSITY"]
 
 #: ``2 f(0) σ`` for Gaussian errors: ``sqrt(2 / π)``.
 GAUSS_DENSITY = math.sqrt(2.0 / math.pi)
@@ -93,6 +94,16 @@ class PoseUncertainty:
     points: dict = field(default_factory=dict)
     design_effect: dict = field(default_factory=dict)
     parameters: dict = field(default_factory=dict)
+    #: ``(6,)`` the factor each component's variance was scaled by for the image term's
+    #: systematic error (:func:`image_scale`); ones for a fit to the picked points alone.
+    image_scale: np.ndarray = field(default_factory=lambda: np.ones(6))
+
+    def scaled(self, factors) -> "PoseUncertainty":
+        """A copy whose component ``k``'s variance is ``factors[k]`` times larger (the
+        correlations kept)."""
+        f = np.sqrt(np.asarray(factors, dtype=np.float64))
+        return PoseUncertainty(self.cov * f[:, None] * f[None, :], dict(self.residual_sd_mm), dict(self.points),
+                               dict(self.design_effect), dict(self.parameters), self.image_scale * f ** 2)
 
     @property
     def sd(self) -> np.ndarray:
@@ -401,6 +412,65 @@ def sd_of(cov) -> np.ndarray:
     return np.sqrt(np.where(c < 0, 0.0, c))
 
 
+#: The image term's scale is estimated from at least this many refined levels.
+MIN_SCALE_LEVELS = 3
+
+
+def pose_difference(T, T0) -> np.ndarray:
+    """``(6,)`` the fit parameters that move ``T0`` to ``T``
+    (:func:`spinereport.fitting.pose_from_params`): turns about the world axes, deg, x
+    first, and the translation, mm."""
+    from scipy.spatial.transform import Rotation
+
+    T, T0 = np.asarray(T, dtype=np.float64), np.asarray(T0, dtype=np.float64)
+    return np.r_[Rotation.from_matrix(T[:3, :3] @ T0[:3, :3].T).as_euler("xyz", degrees=True), T[:3, 3] - T0[:3, 3]]
+
+
+def image_scale(deltas, picked_var, refined_var, *, max_scale: float = 1e4) -> np.ndarray:
+    """How much the image-refined fits' variances must grow for their disagreement with
+    the fits to the picked points alone to be what the two SDs say.
+
+    The picked points are an independent, unbiased measurement of each pose whose
+    covariance is calibrated; the difference ``Δ`` between a level's refined and
+    picked-only poses then has variance ``var_picked + var_refined`` per component when
+    the refined SD is right. Per component ``k``, ``λ_k`` solves the moment equation
+    ``Σ_l Δ_lk² / (var_picked,lk + λ_k var_refined,lk) = n`` over the ``n`` levels
+    (at least 1: the SD is never made smaller).
+
+    Parameters
+    ----------
+    deltas, picked_var, refined_var : (n, 6) arrays
+
+    Returns
+    -------
+    (6,) float64
+    """
+    D = np.asarray(deltas, dtype=np.float64).reshape(-1, 6)
+    P = np.asarray(picked_var, dtype=np.float64).reshape(-1, 6)
+    R = np.asarray(refined_var, dtype=np.float64).reshape(-1, 6)
+    out = np.ones(6)
+    for k in range(6):
+        ok = np.isfinite(D[:, k]) & np.isfinite(P[:, k]) & np.isfinite(R[:, k]) & (R[:, k] > 0)
+        n = int(ok.sum())
+        if n < MIN_SCALE_LEVELS:
+            continue
+        d2, p, r = D[ok, k] ** 2, P[ok, k], R[ok, k]
+
+        def excess(lam):
+            return float(np.sum(d2 / (p + lam * r))) - n
+
+        if excess(1.0) <= 0:
+            continue
+        lo, hi = 1.0, 2.0
+        while excess(hi) > 0 and hi < max_scale:
+            lo, hi = hi, hi * 2.0
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if excess(mid) > 0 else (lo, mid)
+        out[k] = 0.5 * (lo + hi)
+    return out
+
+
 def level_uncertainties(case, acquisition, results: dict, *, options, caches: dict | None = None) -> dict:
     """The covariance of every fitted level's pose, from the points of its final fit.
 
@@ -458,4 +528,25 @@ def level_uncertainties(case, acquisition, results: dict, *, options, caches: di
             continue
         effects = {g: design_effect(count, n, rho[g]) for g, (count, _t, n) in pairs.get(lv, {}).items()}
         out[lv] = covariance_from(lin, effects)
+    # the image term's systematic error: the refined fits against the picked-only ones
+    refined = [lv for lv, u in out.items() if results[lv].image_refined and results[lv].picked_pose is not None
+               and np.isfinite(u.cov).all()]
+    if len(refined) >= MIN_SCALE_LEVELS:
+        deltas, pv, rv = [], [], []
+        for lv in refined:
+            r = results[lv]
+            views = [ViewData(v, acquisition.cameras[v], case.points[lv][v].contour, case.spacing_mm) for v in VIEWS]
+            try:
+                up = covariance_from(linearise(case.models[lv], views, r.picked_pose,
+                                               picked=[len(v.contour) for v in views],
+                                               up=raster_factor(views, options.report_raster_mm),
+                                               active_deg=options.active_deg, active_cache=(caches or {}).get(lv)))
+            except (ValueError, np.linalg.LinAlgError):
+                continue
+            deltas.append(pose_difference(r.pose, r.picked_pose))
+            pv.append(np.diag(up.cov))
+            rv.append(np.diag(out[lv].cov))
+        lam = image_scale(deltas, pv, rv)
+        for lv in refined:
+            out[lv] = out[lv].scaled(lam)
     return out

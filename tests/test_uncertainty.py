@@ -130,3 +130,28 @@ def test_propagate_wraps_periodic_outputs():
     C = propagate(heading, {"A": T}, cov, periods=360.0)
     assert C[0, 0] == pytest.approx(1.0, rel=1e-6)
     assert pose_from_params(np.zeros(6), T) == pytest.approx(T)
+
+
+def test_image_scale_from_the_disagreement_with_the_picked_fits():
+    from spinereport.uncertainty import image_scale
+
+    rng = np.random.default_rng(4)
+    n = 400
+    pv = np.full((n, 6), 0.09)              # picked-only SD 0.3
+    rv = np.full((n, 6), 0.01)              # the refined fit claims SD 0.1 ...
+    true_r = np.r_[[0.01] * 3, [0.04] * 3]  # ... but half the components' error has SD 0.2
+    deltas = rng.normal(0, np.sqrt(pv + true_r))
+    lam = image_scale(deltas, pv, rv)
+    np.testing.assert_allclose(lam[:3], 1.0, atol=0.6)          # honest components: no inflation (at least 1)
+    assert (lam >= 1.0).all()
+    np.testing.assert_allclose(lam[3:], 4.0, rtol=0.4)
+    # too few levels: nothing estimated
+    np.testing.assert_array_equal(image_scale(deltas[:2], pv[:2], rv[:2]), np.ones(6))
+
+
+def test_pose_difference_inverts_pose_from_params():
+    from spinereport.uncertainty import pose_difference
+
+    T0 = pose([10, -5, 30], [1, 2, 3])
+    p = np.array([0.3, -0.2, 0.5, 0.1, -0.4, 0.2])
+    np.testing.assert_allclose(pose_difference(pose_from_params(p, T0), T0), p, atol=1e-12)
