@@ -25,7 +25,7 @@ import numpy as np
 
 from .interrupt import reraise_if_stopping
 from .levels import DEFAULT_REFERENCES, LEVELS, REGIONS, level_index, sort_levels
-from .models import LPS_TO_RAS, MeshError, VertebraModel, body_frame, load_mesh
+from .models import LPS_TO_RAS, MeshError, VertebraModel, body_frame, load_mesh_with_edges
 
 __all__ = ["VIEWS", "MIN_CONTOUR_POINTS", "CaseError", "Picks", "Case", "read_case", "read_image"]
 
@@ -508,7 +508,7 @@ def _read_level(case: Case, lv, models_dir: Path, space, entry, frame_raw, compu
         case.level_problems[lv] = (f"no model: expected {models_dir.name}/{lv}.stl, .ply or .obj")
         return
     try:
-        V, F = load_mesh(mpath)
+        V, F, edges = load_mesh_with_edges(mpath)
     except MeshError as exc:
         case.level_problems[lv] = f"model {models_dir.name}/{mpath.name}: {exc}"
         return
@@ -529,5 +529,7 @@ def _read_level(case: Case, lv, models_dir: Path, space, entry, frame_raw, compu
     inv = np.linalg.inv(Fm)
     local = V @ inv[:3, :3].T + inv[:3, 3]
     case.models[lv] = VertebraModel(lv, local, F, Fm)
+    if edges is not None:
+        case.models[lv].__dict__["edges"] = edges      # what its ``edges`` would compute again
     if problem:
         case.level_problems[lv] = problem

@@ -25,7 +25,7 @@ import numpy as np
 from . import _kernels as K
 from .interrupt import reraise_if_stopping
 
-__all__ = ["LPS_TO_RAS", "VertebraModel", "body_frame", "mesh_edges", "load_mesh"]
+__all__ = ["LPS_TO_RAS", "VertebraModel", "body_frame", "mesh_edges", "load_mesh", "load_mesh_with_edges"]
 
 #: diag(-1, -1, 1, 1): LPS <-> RAS, its own inverse (a rotation of 180° about Z).
 LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
@@ -109,12 +109,27 @@ def load_mesh(path):
         Unreadable, empty, non-finite or open meshes, with the reason. A surface closed
         but for edges where two sheets are pinched together is accepted.
     """
+    V, F, _ = load_mesh_with_edges(path)
+    return V, F
+
+
+def load_mesh_with_edges(path):
+    """:func:`load_mesh`, and the mesh's edge table (:func:`mesh_edges`) when reading it
+    gave it (a binary STL without pinched edges; else None): what
+    :attr:`VertebraModel.edges` would compute again."""
     if str(path).lower().endswith(".stl"):
         fast = _binary_stl(path)
         if fast is not None:
             V, F = fast
             if not np.isfinite(V).all():
                 raise MeshError("the mesh has non-finite vertex coordinates")
+            a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+            if np.einsum("ij,ij->", a, np.cross(b, c)) <= 0:
+                F = F[:, ::-1].copy()      # inside-out: turn it the right way
+            try:
+                return V, F, mesh_edges(F)
+            except MeshError:
+                pass
             try:
                 mesh_edges(F, pair_pinched=True)
             except MeshError:
@@ -123,10 +138,11 @@ def load_mesh(path):
                 raise MeshError(
                     f"the surface is not closed ({len(F)} triangles, {int((counts == 1).sum())} open edges); "
                     "export a closed (watertight) surface") from None
-            a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
-            if np.einsum("ij,ij->", a, np.cross(b, c)) <= 0:
-                F = F[:, ::-1].copy()      # inside-out: turn it the right way
-            return V, F
+            return V, F, None
+    return (*_load_with_trimesh(path), None)
+
+
+def _load_with_trimesh(path):
     import trimesh
 
     try:

@@ -12,7 +12,8 @@ absolute deviations (L1) fit, an M-estimator whose sandwich covariance is
     ``Cov = A⁻¹ B A⁻¹``,  ``A = Σ_i w_i 2 f_i(0) J_i J_iᵀ``,  ``B = Σ_g D_g Σ_{i∈g} w_i² J_i J_iᵀ``,
 
 with ``J_i`` the derivative of ``|r_i|`` with respect to the pose parameters (from
-:meth:`spinereport.fitting.PoseCost.linearised`, at the fitted pose), ``f_i(0)`` the
+:meth:`spinereport.fitting.PoseCost.linearised`, at the fitted pose, without the hole
+test as the fit's Gauss–Newton steps), ``f_i(0)`` the
 density of the point's error at zero and ``D_g`` the design effect of the point's
 group (1 for independent errors). For Gaussian errors of SD ``σ``, ``2 f(0) =
 sqrt(2/π) / σ``; with equal weights the sandwich is ``(π/2) σ² (JᵀJ)⁻¹``, the L1 fit's
@@ -216,7 +217,8 @@ def linearise(model, views, pose, *, picked, up: int, active_deg: float | None =
     if len(picked) != len(views):
         raise ValueError(f"picked must give a count per view ({len(views)}), got {picked}")
     pose = np.asarray(pose, dtype=np.float64)
-    cost = PoseCost(model, views, up=up, active_deg=active_deg, active_cache=active_cache)
+    # without the hole test, as the fit's Gauss–Newton steps linearise (one compiled call)
+    cost = PoseCost(model, views, up=up, active_deg=active_deg, holes=False, active_cache=active_cache)
     cost.set_base(pose)
     d, J, w = cost.linearised(np.zeros(6))
     group = np.empty(len(d), dtype=object)
@@ -229,7 +231,8 @@ def linearise(model, views, pose, *, picked, up: int, active_deg: float | None =
             group[start + k:start + n] = g
             scale = np.array([v.spacing_mm[1], v.spacing_mm[0]])
             uv = v.camera.project(model.world_vertices(pose))
-            r = outline_signed_distances(uv, model.faces, *model.edges, v.contour[k:], tuple(scale), up=up)
+            r = outline_signed_distances(uv, model.faces, *model.edges, v.contour[k:], tuple(scale), up=up,
+                                         holes=False)
             image[g] = (v.contour[k:] * scale, r)
         start += n
     return Linearisation(d, J, w, group, image)
