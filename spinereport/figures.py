@@ -5,9 +5,11 @@ one image, closes its figure, and returns the path. Nothing here reads a case or
 result record wholesale: the caller (:mod:`spinereport.report`) hands each function the
 arrays it draws.
 
-Plots use matplotlib's Agg canvas (no display; the pyplot state machine is not used, so
-nothing global is left behind). Overlays and the 3D view are rendered with pyrender
-(:mod:`spinereport.render`).
+The report's figures are drawn directly: the radiograph drawings and crop sheets with
+OpenCV (lines) and Pillow (labels, DejaVu Sans), the per-level angles as SVG written by
+hand (vector, small, printed as is). The older plots use matplotlib's Agg canvas (no
+display; the pyplot state machine is not used, so nothing global is left behind); the
+overlays and the 3D view are rendered with pyrender (:mod:`spinereport.render`).
 
 Units and frames: world coordinates in mm (the acquisition's world: +X left to right in
 the frontal image, +Y toward the frontal detector, +Z up, the patient's RAS axes roughly

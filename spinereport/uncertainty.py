@@ -30,7 +30,7 @@ them out makes the estimate unbiased: on a linear L1 problem with 40 points and 
 parameters, 1.4826 × median gives 0.83 σ, without the 6 smallest 1.03 σ, and 94.5 %
 coverage of ±1.96 SD).
 
-Image contour points are 0.5–1 mm apart along the outline and their errors are not
+Image contour points are 0.5–1 mm apart and their errors are not
 independent: the radiograph's edge and the model's surface disagree smoothly over
 several millimetres. The L1 fit's score is ``Σ w_i sign(r_i) ∇r_i``, so what matters is
 the correlation of the residuals' *signs*: ``D_g = 1 + Σ_b N_b ρ_b``, where ``ρ_b`` is
@@ -38,8 +38,19 @@ the mean product of the signs of two points of the group whose distance (mm at t
 detector) falls in bin ``b`` (1 mm wide) and ``N_b`` the mean number of such neighbours
 per point, summed over the bins up to the first whose ``ρ_b`` is not positive (the
 initial positive sequence, Geyer 1992, Statistical Science 7:473, doi:10.1214/ss/1177011137).
-It is the ratio of the points to the independent ones they are worth, estimated from
-the residuals themselves (:func:`sign_design_effect`); no factor is tuned.
+It is the ratio of the points to the independent ones they are worth. ``ρ_b`` is a
+property of the radiograph and the edge detector: :func:`level_uncertainties` pools it
+per view over the case's refined levels (:func:`sign_pairs`), each level's ``N_b`` its
+own; :func:`fit_covariance` alone uses the fit's own points.
+
+The image term also carries errors that no residual shows as noise, the same at every
+click draw (the model's surface against the radiograph's edge). The fit to the picked
+points alone is an independent, unbiased measurement of the same pose whose covariance
+is calibrated, so the refined fits' disagreement with it says how large those are:
+:func:`image_scale` scales each refined covariance per component by the ``λ_k ≥ 1`` that
+solves the moment equation ``Σ_l Δ_lk² / (var_picked,lk + λ_k var_refined,lk) = n``
+over the case's ``n`` refined levels (``Δ`` refined − picked-only pose). No factor is
+tuned: each is estimated from the case's own residuals.
 
 What is not in the covariance: the models' own shape error, the calibration's error
 (conventional system), and the errors all levels share (the image contours' offsets per
