@@ -351,6 +351,10 @@ def _euler(pose) -> list[float]:
     return list(Rotation.from_matrix(np.asarray(pose)[:3, :3]).as_euler("XYZ", degrees=True))
 
 
+#: Below this main Cobb angle (deg) the report says the plane of maximum curvature means
+#: little: between the ends of a straight spine it follows the kyphosis and lordosis.
+MIN_CURVE_FOR_PLANE_DEG = 10.0
+
 #: The one word of each level's note, and what it means (the legend under the table).
 NOTE_WORDS = {
     "refined": "fitted to the picked points, then refined with the radiographs' own edges along the outline",
@@ -443,7 +447,9 @@ def _clinical_rows(c) -> list:
         row("Apical axial rotation", "apical_axial_rotation", lambda p: p.apical_axial_rotation,
             f"{st.cobb.apex} against {st.cobb.upper}, {st.cobb.lower}" if st.cobb.apex else ""),
         row("Plane of max. curvature", "plane_of_maximum_curvature.orientation",
-            lambda p: p.plane_of_maximum_curvature.orientation, "orientation: 0° sagittal, 90° frontal",
+            lambda p: p.plane_of_maximum_curvature.orientation,
+            "orientation: 0° sagittal, 90° frontal" + (
+                "; little meaning for a curve under 10°" if st.cobb.deg < MIN_CURVE_FOR_PLANE_DEG else ""),
             period=180.0),
         row("Cobb in that plane", "plane_of_maximum_curvature.cobb",
             lambda p: p.plane_of_maximum_curvature.cobb, f"ends {st.cobb.upper}, {st.cobb.lower}" if st.cobb.upper
