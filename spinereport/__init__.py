@@ -4,8 +4,10 @@ The package reads as the pipeline it is, one module a stage:
 
 ``case`` (reading) → ``geometry`` / ``calibration`` (cameras, DLT, markers) → ``models``
 (meshes, frames) → ``silhouette`` (outlines, D_mean; the hot path) → ``fitting``
-(Nelder–Mead) → ``alignment`` (relative poses, statistics) → ``results`` →
-``render`` / ``figures`` / ``report`` → ``batch``.
+(Nelder–Mead) → ``edges`` (image contours) → ``uncertainty`` (pose covariances) →
+``alignment`` (relative poses, statistics) → ``clinical`` (Cobb, kyphosis, lordosis,
+rotation, supine to standing) → ``results`` → ``render`` / ``figures`` / ``report`` →
+``batch``.
 """
 from importlib.metadata import PackageNotFoundError, version as _version
 

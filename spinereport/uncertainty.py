@@ -491,7 +491,10 @@ def level_uncertainties(case, acquisition, results: dict, *, options, caches: di
     The image contour points' sign correlation is a property of the radiograph and the
     edge detector more than of one vertebra: it is estimated per view from the pairs of
     every refined level together (pairs within a level), so that its tail is not lost
-    in one level's noise, and each level's design effect takes its own pairs.
+    in one level's noise, and each level's design effect takes its own pairs. With at
+    least :data:`MIN_SCALE_LEVELS` refined levels, their covariances are then scaled
+    per component by :func:`image_scale`, from their disagreement with the fits to the
+    picked points alone (``LevelResult.picked_pose``).
 
     Parameters
     ----------
