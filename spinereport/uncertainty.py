@@ -22,13 +22,13 @@ asymptotic covariance. The points fall into groups of one kind of error each:
 * ``picked``: the operator's contour points of both views; independent (``D = 1``);
 * ``image frontal`` / ``image lateral``: the image contour points of each view.
 
-``σ_g`` is robust, from the residuals of the group at the fit: 1.4826 × the median of
-``|r_i|``, leaving out the ``h_g`` smallest, where ``h_g = trace(A⁻¹ A_g)`` is the
-number of parameters the group carries (an L1 fit passes exactly through as many points
-as it has parameters, so their residuals are zero and say nothing of the noise; leaving
-them out makes the estimate unbiased: on a linear L1 problem with 40 points and 6
-parameters, 1.4826 × median gives 0.83 σ, without the 6 smallest 1.03 σ, and 94.5 %
-coverage of ±1.96 SD).
+``σ_g`` comes from the residuals of the group at the fit, as D_mean measures them:
+``sqrt(π/2) Σ|r_i| / (n_g − h_g)``, where ``h_g = trace(A⁻¹ A_g)`` is the number of
+parameters the group carries (the degrees of freedom the fit takes from it: an L1 fit
+passes exactly through as many points as it has parameters). On a linear L1 problem
+with 40 points and 6 parameters this gives 1.04 σ and 95.7 % coverage of ±1.96 SD (1500
+trials); 1.4826 × the median residual gives 0.83 σ (1.03 σ without the 6 smallest, but
+half again as variable: 94.6 %).
 
 Image contour points are 0.5–1 mm apart and their errors are not
 independent: the radiograph's edge and the model's surface disagree smoothly over
@@ -75,7 +75,7 @@ from .fitting import PoseCost, pose_from_params
 from .silhouette import outline_signed_distances
 
 __all__ = ["PoseUncertainty", "Linearisation", "fit_covariance", "linearise", "covariance_from",
-           "level_uncertainties", "robust_sd", "sign_pairs", "sign_correlation", "design_effect",
+           "level_uncertainties", "residual_sd", "robust_sd", "sign_pairs", "sign_correlation", "design_effect",
            "sign_design_effect", "pose_difference", "image_scale", "propagate", "perturbed", "linear_cov", "sd_of",
            "GAUSS_DENSITY"]
 
@@ -93,7 +93,8 @@ class PoseUncertainty:
     cov : (6, 6) float64
         Covariance of ``(rx, ry, rz, tx, ty, tz)`` (deg, mm) about the fitted pose.
     residual_sd_mm : dict group -> float
-        Robust SD of the group's residuals, mm at the detector.
+        SD of the group's errors from its residuals (:func:`residual_sd`), mm at the
+        detector.
     points : dict group -> int
     design_effect : dict group -> float
         How many correlated points count as one independent point (1: independent).
@@ -125,6 +126,16 @@ class PoseUncertainty:
     @staticmethod
     def unknown() -> "PoseUncertainty":
         return PoseUncertainty(np.full((6, 6), NAN))
+
+
+def residual_sd(distances, *, parameters: float = 0.0) -> float:
+    """SD of zero-centred Gaussian errors from a fit's absolute residuals:
+    ``sqrt(π/2) Σ|r_i| / (n − parameters)`` (the mean absolute residual, D_mean's own
+    measure, over the degrees of freedom the fit leaves). NaN for none."""
+    d = np.abs(np.asarray(distances, dtype=np.float64))
+    d = d[np.isfinite(d)]
+    dof = len(d) - float(parameters)
+    return float(math.sqrt(math.pi / 2.0) * d.sum() / dof) if len(d) and dof > 0 else NAN
 
 
 def robust_sd(distances, *, drop: int = 0) -> float:
@@ -262,14 +273,14 @@ def covariance_from(lin: Linearisation, effects: dict | None = None) -> PoseUnce
         m = ok & (group == g)
         return (w[m] * GAUSS_DENSITY / sd)[:, None, None] * (J[m, :, None] * J[m, None, :])
 
-    sd = {g: robust_sd(d[ok & (group == g)]) for g in names}
+    sd = {g: residual_sd(d[ok & (group == g)]) for g in names}
     parts = {g: curvature(g, sd[g]).sum(0) for g in names}
     try:
         Ainv = np.linalg.inv(sum(parts.values()))
     except np.linalg.LinAlgError:
         return PoseUncertainty.unknown()
     h = {g: float(np.trace(Ainv @ parts[g])) for g in names}
-    sd = {g: robust_sd(d[ok & (group == g)], drop=int(round(h[g]))) for g in names}
+    sd = {g: residual_sd(d[ok & (group == g)], parameters=h[g]) for g in names}
     A = sum(curvature(g, sd[g]).sum(0) for g in names)
     effect = {}
     for g in names:

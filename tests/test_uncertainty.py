@@ -24,6 +24,17 @@ def blob():
     return model, cams, T, segs
 
 
+def test_residual_sd_of_half_normal_values():
+    from spinereport.uncertainty import residual_sd
+
+    rng = np.random.default_rng(0)
+    d = np.abs(rng.normal(0, 0.4, 20000))
+    assert residual_sd(d) == pytest.approx(0.4, rel=0.02)
+    # the degrees of freedom a fit takes: 6 zero residuals of 40 do not lower it
+    assert residual_sd(np.r_[np.zeros(6), d[:34]], parameters=6) == pytest.approx(residual_sd(d[:34]))
+    assert np.isnan(residual_sd([])) and np.isnan(residual_sd([0.1, 0.2], parameters=2))
+
+
 def test_robust_sd_of_half_normal_values():
     rng = np.random.default_rng(0)
     d = np.abs(rng.normal(0, 0.4, 20000))
