@@ -25,7 +25,7 @@ import numpy as np
 
 from .interrupt import reraise_if_stopping
 from .levels import DEFAULT_REFERENCES, LEVELS, REGIONS, sort_levels
-from .models import LPS_TO_RAS, MeshError, VertebraModel, body_frame, load_mesh, scale_problem
+from .models import LPS_TO_RAS, MeshError, VertebraModel, body_frame, load_mesh_with_edges, scale_problem
 
 __all__ = ["VIEWS", "MIN_CONTOUR_POINTS", "CaseError", "Picks", "Case", "read_case", "read_image"]
 
@@ -74,6 +74,12 @@ class Case:
     references : dict region -> level
     level_problems : dict level -> str
         Why a level cannot be fitted, for levels that cannot.
+    anatomical : dict level -> (4, 4)
+        Anatomical frames (local-anatomical → model, RAS), where the case gives them;
+        empty otherwise.
+    same_ct : bool
+        Whether every model is in one CT space (``[models] same_ct``, default true), so
+        that the models' frames are the supine spine.
     warnings : list of str
     """
 
@@ -94,6 +100,8 @@ class Case:
     references: dict = field(default_factory=lambda: dict(DEFAULT_REFERENCES))
     level_problems: dict = field(default_factory=dict)
     frames_given: set = field(default_factory=set)
+    anatomical: dict = field(default_factory=dict)
+    same_ct: bool = True
     warnings: list = field(default_factory=list)
 
     @property
@@ -348,6 +356,10 @@ def read_case(root, *, compute_frame=body_frame) -> Case:
     if not isinstance(mcfg.get("dir", "models"), str):
         _fail("case.toml: models.dir", f"must be a directory name, got {mcfg['dir']!r}")
     models_dir = root / mcfg.get("dir", "models")
+    same_ct = mcfg.get("same_ct", True)
+    if not isinstance(same_ct, bool):
+        _fail("case.toml: models.same_ct", f"must be true or false, got {same_ct!r}")
+    case.same_ct = same_ct
 
     points = _load_json(root / "points.json", "points.json")
     if not isinstance(points, dict):
@@ -540,7 +552,7 @@ def _read_level(case: Case, lv, models_dir: Path, space, entry, frame_raw, compu
         return
     mpath = hits[0]
     try:
-        V, F = load_mesh(mpath)
+        V, F, edges = load_mesh_with_edges(mpath)
     except MeshError as exc:
         case.level_problems[lv] = f"model {models_dir.name}/{mpath.name}: {exc}"
         return
@@ -565,5 +577,7 @@ def _read_level(case: Case, lv, models_dir: Path, space, entry, frame_raw, compu
     inv = np.linalg.inv(Fm)
     local = V @ inv[:3, :3].T + inv[:3, 3]
     case.models[lv] = VertebraModel(lv, local, F, Fm)
+    if edges is not None:
+        case.models[lv].__dict__["edges"] = edges      # what its ``edges`` would compute again
     if problem:
         case.level_problems[lv] = problem

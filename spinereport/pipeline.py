@@ -1,4 +1,5 @@
-"""The case runner: read → cameras → fit every level → image contours → relative poses → results (→ report).
+"""The case runner: read → cameras → fit every level → image contours → uncertainty → relative poses
+→ clinical parameters → results (→ report).
 
 :func:`fit_case` is the numerical pipeline on a read case (no I/O); :func:`run_case`
 reads a case directory and fits it; :func:`run_to_dir` also writes ``results.json`` and
@@ -19,6 +20,7 @@ from . import __version__
 from .alignment import pose_errors, region_stats, relative_poses
 from .calibration import Acquisition, build_cameras
 from .case import VIEWS, Case, read_case
+from .clinical import anatomical_frames, clinical_result
 from .edges import EdgeOptions, contour_points, detect_view, spread_mm
 from .fitting import FitOptions, PoseCost, ViewData, fit_vertebra, raster_factor, refine_vertebra
 from .geometry import triangulate
@@ -26,8 +28,9 @@ from .interrupt import reraise_if_stopping
 from .levels import level_index
 from .outputs import check_output_dir, publish, remove_stale_staging, staging_dir
 from .results import CaseResult, LevelResult, write_json_atomic
+from .uncertainty import level_uncertainties
 
-__all__ = ["RunOptions", "RunOutput", "ReportError", "RUN_OUTPUTS", "fit_case", "run_case", "run_to_dir",
+__all__ = ["RunOptions", "RunOutput", "ReportError", "RUN_OUTPUTS", "fit_case", "case_result", "run_case", "run_to_dir",
            "MAX_CENTRE_RESIDUAL_MM"]
 
 #: Body-centre rays further apart than this (RMS reprojection, mm) do not meet.
@@ -217,14 +220,36 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
             reason = _doubt(lv, results)
             r.doubtful, r.doubt_reason = bool(reason), reason
 
+    out = case_result(case, acq, results, options=options, caches=caches)
+    out.seconds = time.perf_counter() - t0
+    return out
+
+
+def case_result(case: Case, acq: Acquisition, results: dict, *, options: RunOptions = RunOptions(),
+                caches: dict | None = None) -> CaseResult:
+    """From the levels' fits (level -> LevelResult) to the case's result: each fit's
+    covariance, the relative poses, the clinical parameters, and the errors where a
+    truth exists. Fills the levels' ``uncertainty`` and ``anatomical_frame`` in place."""
+    for lv, u in level_uncertainties(case, acq, results, options=options.fit, caches=caches).items():
+        results[lv].uncertainty = u
     poses = {lv: r.pose for lv, r in results.items() if r.status == "ok"}
-    relative = relative_poses(poses, case.references)
+    covariances = {lv: results[lv].uncertainty.cov for lv in poses if results[lv].uncertainty is not None}
+    relative = relative_poses(poses, case.references, covariances=covariances)
+    # Shape-based anatomical axes would plug in here (anatomical_frames(..., compute=...)).
+    anatomical, sources = anatomical_frames({lv: case.models[lv] for lv in poses}, case.anatomical)
+    for lv in poses:
+        results[lv].anatomical_frame = case.models[lv].frame_ct @ anatomical[lv]
+        results[lv].anatomical_source = sources[lv]
+    clinical = clinical_result(
+        poses, anatomical, case.references, covariances=covariances,
+        supine={lv: case.models[lv].frame_ct for lv in poses} if case.same_ct else None,
+        truth={lv: case.truth[lv] for lv in poses if lv in case.truth} or None)
     out = CaseResult(
         case=case.name, modality=case.modality, levels=results, relative=relative,
         calibration=acq.calibration, geometry=_geometry(case),
         software_version=__version__,
         created=_dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat(),
-        warnings=list(case.warnings))
+        warnings=list(case.warnings), clinical=clinical)
 
     truth_rel, source = None, ""
     if case.truth:
@@ -236,7 +261,6 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
         out.truth_source = source
         out.errors = pose_errors(relative, truth_rel)
         out.regions = region_stats(out.errors, case.references, relative)
-    out.seconds = time.perf_counter() - t0
     return out
 
 
@@ -277,6 +301,7 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
         return own.get(lv, {}).get(v, offsets[v])
 
     extra = {lv: [0, 0.0] for lv in ok}
+    used = {}                                         # level -> view -> the points of its last refit
     refs = set(case.references.values())
     own_offsets = _own_offsets(options.image_reference_own_offsets, case.modality)
 
@@ -357,6 +382,7 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
                 notes[lv] = f"refinement failed: {type(exc).__name__}: {exc}"
                 continue
             poses[lv] = fit.pose
+            used[lv] = points[lv]
             extra[lv][0] += fit.evaluations
             extra[lv][1] += fit.seconds
     for lv, r in ok.items():
@@ -380,7 +406,9 @@ def _image_refine(case: Case, acq: Acquisition, results: dict, options: RunOptio
                             f"disagree with the picked contours")
             say(f"{lv}: {r.image_note}")
             continue
+        r.picked_pose = r.pose
         r.pose, r.d_mean_mm, r.d_mean_views_mm, r.image_refined = poses[lv], d, tuple(terms), True
+        r.image_contour_px = used[lv]
         say(f"{lv}: refined with {r.image_points['frontal']} + {r.image_points['lateral']} image contour points: "
             f"D_mean of the picked points {r.d_mean_picked_fit_mm:.3f} -> {d:.3f} mm")
 

@@ -133,3 +133,14 @@ def test_the_wheel_runs_a_case_away_from_the_repository(tmp_path):
     res = json.loads((out / "results.json").read_text())
     assert [r["status"] for r in res["levels"].values()] == ["ok", "ok"]
     assert (out / "report.pdf").read_bytes().startswith(b"%PDF")
+
+    # an installation that lost its templates: the fit's results survive, one line says why
+    for f in (site / "spinereport" / "templates").glob("*.j2"):
+        f.unlink()
+    run = subprocess.run([str(site / "bin" / "spinereport"), "run", str(case), "--out", "broken"],
+                         env=env, cwd=elsewhere, capture_output=True, text=True, timeout=600)
+    assert run.returncode == 1, run.stderr[-3000:]
+    assert "report could not be written" in run.stderr and "Traceback" not in run.stderr
+    assert len(run.stderr.strip().splitlines()) == 1, run.stderr
+    assert sorted(p.name for p in (elsewhere / "broken").iterdir()) == ["results.json"]
+    assert json.loads((elsewhere / "broken" / "results.json").read_text())["report_error"]

@@ -135,17 +135,26 @@ def test_a_read_only_output_is_refused_before_the_fit(small, tmp_path):
     assert list(ro.iterdir()) == []
 
 
-def test_a_failed_report_spares_the_results(small, tmp_path):
-    """The report fails (no usable OpenGL platform here): results.json is written and says
-    why, the run says so in one line and exits 1."""
+def test_a_failed_report_spares_the_results(small, tmp_path, monkeypatch, capsys):
+    """The report fails (here: its writer raises; the wheel test removes the templates of
+    an installed copy): results.json is written and says why, the run says so in one
+    line and exits 1."""
+    import spinereport.report
+    from spinereport.cli import main
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("report templates not found")
+
+    monkeypatch.setattr(spinereport.report, "write_report", broken)
     out = tmp_path / "out"
-    r = _cli("run", small, "--out", out, env=cli_env(PYOPENGL_PLATFORM="no-such-platform"))
-    assert r.returncode == 1, r.stderr
-    lines = [ln for ln in r.stderr.strip().splitlines() if ln]
-    assert len(lines) == 1 and "report could not be written" in lines[0] and "Traceback" not in r.stderr
+    assert main(["run", str(small), "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.strip().splitlines() if ln]
+    assert len(lines) == 1 and "report could not be written" in lines[0], err
+    assert "report templates not found" in lines[0] and "Traceback" not in err
     res = json.loads((out / "results.json").read_text())
     assert all(lv["status"] == "ok" for lv in res["levels"].values())
-    assert res["report_error"]
+    assert "report templates not found" in res["report_error"]
     assert sorted(p.name for p in out.iterdir()) == ["results.json"]
 
 
