@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 __all__ = ["LEVELS", "REGIONS", "DEFAULT_REFERENCES", "level_index", "sort_levels",
-           "region_of", "region_members"]
+           "region_of", "region_members", "parse_levels"]
 
 LEVELS: tuple[str, ...] = tuple(
     [f"C{i}" for i in range(1, 8)] + [f"T{i}" for i in range(1, 13)] + [f"L{i}" for i in range(1, 6)])
@@ -40,3 +40,28 @@ def region_of(level: str) -> str | None:
 def region_members(region: str, reference: str, present) -> list[str]:
     """The levels of ``present`` in ``region`` other than its ``reference``, cranial first."""
     return sort_levels([lv for lv in present if lv in REGIONS[region] and lv != reference])
+
+
+def parse_levels(spec) -> list[str]:
+    """``"C3-L5"``, ``"L2,L3"`` or a sequence of names -> level names, cranial first."""
+    if isinstance(spec, str):
+        names = []
+        for part in spec.replace(" ", "").split(","):
+            if not part:
+                continue
+            if "-" in part:
+                a, b = part.split("-", 1)
+                i, j = level_index(a), level_index(b)
+                if i > j:
+                    i, j = j, i
+                names += list(LEVELS[i:j + 1])
+            else:
+                level_index(part)
+                names.append(part)
+    else:
+        names = [str(n) for n in spec]
+        for n in names:
+            level_index(n)
+    if not names:
+        raise ValueError("no levels given")
+    return sorted(set(names), key=level_index)

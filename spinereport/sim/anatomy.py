@@ -42,7 +42,7 @@ import numpy as np
 
 from ..levels import LEVELS, level_index
 
-__all__ = ["Vertebra", "Morphometry", "morphometry", "procedural_vertebra",
+__all__ = ["Vertebra", "Morphometry", "morphometry", "procedural_vertebra", "rib_capsules",
            "mean_lumbar_vertebrae", "default_mean_shape_dir", "PROCEDURAL_LEVELS",
            "MEAN_LUMBAR_LEVELS"]
 
@@ -346,6 +346,55 @@ def procedural_vertebra(level: str, *, voxel_mm: float = 0.9) -> Vertebra:
         mesh.invert()
     return Vertebra(level, np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64),
                     m.vbh, m.disc)
+
+
+def rib_capsules(level: str) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """The heads, necks and first few centimetres of the two ribs that articulate with a
+    thoracic vertebra, as capsules in the vertebra's anatomical local frame (RAS mm).
+
+    Only the simulated CT has ribs (the radiographs do not): they make the vertebra's
+    label touch the ribs' labels at the costovertebral joints, as a segmentation network's
+    labels do. Each side: a ball at the head beside the posterolateral corner of the body,
+    a neck running to the front of the transverse process's tip, and a shaft leaving it
+    laterally and curving forward. The capsules keep clear of the procedural surface of
+    :func:`procedural_vertebra` by about a millimetre (the joint space).
+
+    Parameters
+    ----------
+    level : str
+        ``T1`` ... ``T12``; other levels have no ribs.
+
+    Returns
+    -------
+    list of (a (3,), b (3,), radius)
+        Segment end points (mm) and radius (mm); empty for a non-thoracic level.
+    """
+    if not level.startswith("T"):
+        level_index(level)
+        return []
+    m = morphometry(level)
+    a_b, b_b = m.epw / 2, m.epd / 2
+    yb = -b_b
+    xp = m.scw / 2 + m.pdw / 2 - 0.5
+    yp = yb - max(0.45 * m.scd, 5.0)
+    zc = 0.1 * m.vbh
+    # the transverse process's tip (as _parts builds it)
+    root = np.array([xp, yp, zc + 1.0])
+    span = m.tpw / 2 - xp - 4.0
+    tip = np.array([xp + span, yp - 0.45 * span, zc + 1.0 + 0.15 * span])
+    out = []
+    for s in (-1.0, 1.0):
+        # head: beside the body's wall at 60 % of its depth behind the centre
+        y0 = 0.6 * yb
+        x0 = a_b * np.sqrt(1.0 - (y0 / b_b) ** 2)
+        n = np.array([x0 / a_b ** 2, y0 / b_b ** 2, 0.0])
+        n /= np.linalg.norm(n)
+        head = np.array([s * x0, y0, 0.3 * m.vbh]) + (4.0 + 1.6) * n * [s, 1.0, 1.0]
+        tub = np.array([s * (tip[0] + 1.0), tip[1] + 4.0 + 3.0 + 1.6, tip[2] - 1.0])
+        c2 = tub + [s * 22.0, -6.0, -6.0]
+        c3 = c2 + [s * 18.0, 6.0, -6.0]
+        out += [(head, head, 4.0), (head, tub, 3.0), (tub, c2, 3.5), (c2, c3, 3.5)]
+    return out
 
 
 def default_mean_shape_dir() -> Path:

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..levels import LEVELS, level_index
+from ..levels import LEVELS, level_index, parse_levels
 
 __all__ = ["Posture", "STANDING", "SUPINE", "spine_poses", "parse_levels"]
 
@@ -53,31 +53,6 @@ STANDING = Posture()
 #: The flatter shape of a supine CT.
 SUPINE = Posture(lumbar_lordosis_deg=35.0, thoracic_kyphosis_deg=30.0,
                  cervical_lordosis_deg=15.0, l5_inclination_deg=18.0)
-
-
-def parse_levels(spec) -> list[str]:
-    """``"C3-L5"``, ``"L2,L3"`` or a sequence of names -> level names, cranial first."""
-    if isinstance(spec, str):
-        names = []
-        for part in spec.replace(" ", "").split(","):
-            if not part:
-                continue
-            if "-" in part:
-                a, b = part.split("-", 1)
-                i, j = level_index(a), level_index(b)
-                if i > j:
-                    i, j = j, i
-                names += list(LEVELS[i:j + 1])
-            else:
-                level_index(part)
-                names.append(part)
-    else:
-        names = [str(n) for n in spec]
-        for n in names:
-            level_index(n)
-    if not names:
-        raise ValueError("no levels given")
-    return sorted(set(names), key=level_index)
 
 
 def _inclinations(posture: Posture):

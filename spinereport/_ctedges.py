@@ -1,0 +1,259 @@
+"""The bone's edge along a surface's normals in a CT (for :mod:`spinereport.ctsurface`).
+
+Stage: CT → models; numerics only.
+
+Along each vertex's outward normal the CT is sampled (trilinear) and matched to a
+blurred model of a bone edge at offset ``e``:
+
+    I(t) = s + (c - s) Φ((e - t) / σ) + A φ((t - e + τ/2) / σ) / σ
+
+a step from the bone inside (``c``) to the soft tissue outside (``s``) and a thin
+cortical layer (``A``: excess density × thickness, its centre ``τ/2`` inside the edge;
+``τ`` = :data:`CORTEX_MM`), blurred by a Gaussian of ``σ`` — the CT's resolution along
+that normal. This is the model of cortical-bone mapping (Treece GM, Gee AH, Mayhew PM,
+Poole KES. High resolution cortical bone thickness measurement from clinical CT data.
+Med Image Anal 2010;14:276-290, doi:10.1016/j.media.2010.01.003) reduced to what a
+position needs. Given ``e`` and ``σ`` it is linear in ``(s, c - s, A)``, so each
+candidate offset costs one weighted 3×3 least-squares solve; the best offset on a
+0.1 mm grid, refined by a parabola, is the edge. Where the cortex is thinner than the
+blur — always so along the slices of a thick-slice CT — the half-maximum of the
+profile lies outside the bone (by 0.2-0.6 mm at 1-3 mm slices on the simulator), this
+model's edge does not.
+
+``σ`` is not taken from the CT's header: it is estimated from the profiles themselves
+(the best-fitting ``σ`` of each of a few hundred profiles, their median over normals
+across the slices and over normals along them), and modelled as
+``σ(n)² = σ_xy² (1 - n_z²) + σ_z² n_z²`` with ``n_z`` the normal's component along the
+slice axis.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+from scipy.special import ndtr
+
+__all__ = ["CORTEX_MM", "EdgeFit", "sample_profiles", "fit_edges", "estimate_blur", "edge_offsets"]
+
+#: Assumed cortical thickness (mm) that places the layer inside the edge; vertebral
+#: shells are 0.4-1 mm thick, so the edge found is within ~0.2 mm of the truth either way.
+CORTEX_MM = 0.7
+_SIGMA_GRID = (0.3, 0.45, 0.6, 0.8, 1.0, 1.3, 1.7, 2.2)
+
+
+class EdgeFit:
+    """Edge offsets along a set of profiles.
+
+    Attributes
+    ----------
+    offset : (n,) float64
+        Edge position along the outward normal from the profile's origin, mm (NaN where
+        no candidate fitted).
+    r2 : (n,) float64
+        Windowed coefficient of determination of the best fit.
+    inside, outside, layer : (n,) float64
+        ``c``, ``s`` (HU) and ``A`` (HU·mm) of the best fit.
+    """
+
+    __slots__ = ("offset", "r2", "inside", "outside", "layer")
+
+    def __init__(self, offset, r2, inside, outside, layer):
+        self.offset, self.r2, self.inside, self.outside, self.layer = offset, r2, inside, outside, layer
+
+
+def sample_profiles(hu, affine, points, normals, t):
+    """CT values along the normals: ``hu`` at ``points + t * normals`` (trilinear).
+
+    Parameters
+    ----------
+    hu : (nx, ny, nz) array, HU
+    affine : (4, 4) voxel index -> model mm
+    points, normals : (n, 3) arrays, model mm and unit vectors
+    t : (k,) offsets, mm
+
+    Returns
+    -------
+    (n, k) float64
+    """
+    Ainv = np.linalg.inv(np.asarray(affine, float))
+    P = points[:, None, :] + t[None, :, None] * normals[:, None, :]
+    idx = P.reshape(-1, 3) @ Ainv[:3, :3].T + Ainv[:3, 3]
+    return ndimage.map_coordinates(np.asarray(hu, np.float32), idx.T, order=1, mode="nearest"
+                                   ).reshape(len(points), len(t)).astype(np.float64)
+
+
+def fit_edges(profiles, t, sigma, limit, *, n_grid: int = 21) -> EdgeFit:
+    """The blurred-edge model (module docstring) fitted to each profile.
+
+    Parameters
+    ----------
+    profiles : (n, k) array
+        CT values at offsets ``t`` along each normal, HU.
+    t : (k,) array, mm
+    sigma : (n,) array
+        Blur along each normal, mm.
+    limit : (n,) array
+        The offset is searched within ``±limit`` mm, on ``n_grid`` even steps (then refined
+        by a parabola through the best and its neighbours).
+
+    Returns
+    -------
+    EdgeFit
+    """
+    p = np.asarray(profiles, float)
+    n, k = p.shape
+    sig = np.asarray(sigma, float)[:, None]
+    lim = np.asarray(limit, float)
+    u = np.linspace(-1.0, 1.0, n_grid)
+    cost = np.full((n_grid, n), np.inf)
+    pars = np.zeros((n_grid, n, 3))
+    r2 = np.zeros((n_grid, n))
+    tt = t[None, :]
+    for g, ug in enumerate(u):
+        e = (ug * lim)[:, None]
+        w = np.exp(-0.5 * ((tt - e) / (2.5 * sig + 1.0)) ** 2)
+        X1 = ndtr((e - tt) / sig)
+        X2 = np.exp(-0.5 * ((tt - e + CORTEX_MM / 2) / sig) ** 2) / sig
+        wX1, wX2 = w * X1, w * X2
+        # the weighted normal equations of (1, X1, X2), solved in closed form
+        g00, g01, g02 = w.sum(1), wX1.sum(1), wX2.sum(1)
+        g11, g12, g22 = (wX1 * X1).sum(1), (wX1 * X2).sum(1), (wX2 * X2).sum(1)
+        b0, b1, b2 = (w * p).sum(1), (wX1 * p).sum(1), (wX2 * p).sum(1)
+        G = np.stack([np.stack([g00, g01, g02], -1), np.stack([g01, g11, g12], -1),
+                      np.stack([g02, g12, g22], -1)], -2) + 1e-6 * np.eye(3)
+        b = np.stack([b0, b1, b2], -1)
+        beta = np.linalg.solve(G, b[..., None])[..., 0]
+        spp = (w * p * p).sum(1)
+        ssr = np.maximum(spp - (beta * b).sum(1), 0.0)
+        sst = np.maximum(spp - b0 * b0 / g00, 1e-9)
+        ok = beta[:, 2] >= 0.0
+        cost[g] = np.where(ok, ssr / g00, np.inf)
+        pars[g] = beta
+        r2[g] = 1.0 - ssr / sst
+    best = np.argmin(cost, axis=0)
+    cols = np.arange(n)
+    found = np.isfinite(cost[best, cols])
+    off = u[best] * lim
+    # parabolic refinement between the neighbours on the grid
+    b0 = np.clip(best, 1, n_grid - 2)
+    c_m, c_0, c_p = cost[b0 - 1, cols], cost[b0, cols], cost[b0 + 1, cols]
+    inner = (best == b0) & np.isfinite(c_m) & np.isfinite(c_p)
+    den = np.where(inner, c_m - 2 * c_0 + c_p, 0.0)
+    inner &= den > 0
+    frac = np.where(inner, 0.5 * (np.where(inner, c_m - c_p, 0.0)) / np.where(inner, den, 1.0), 0.0)
+    off = off + frac * (u[1] - u[0]) * lim
+    off = np.where(found, off, np.nan)
+    P = pars[best, cols]
+    return EdgeFit(off, np.where(found, r2[best, cols], np.nan), P[:, 0] + P[:, 1], P[:, 0], P[:, 2])
+
+
+def estimate_blur(profiles, t, limit, slice_cos, *, min_profiles: int = 30):
+    """The CT's blur across and along the slices, from the profiles.
+
+    Parameters
+    ----------
+    profiles : (n, k) array, HU
+    t : (k,) offsets, mm
+    limit : (n,) search range of each profile's offset, mm
+    slice_cos : (n,) array
+        ``|n_z|``: the normal's component along the slice axis.
+
+    Returns
+    -------
+    sigma_xy, sigma_z : float
+        mm; NaN where too few good profiles of that kind.
+    """
+    best_r2 = np.full(len(profiles), -np.inf)
+    best_s = np.full(len(profiles), np.nan)
+    for s in _SIGMA_GRID:
+        fit = fit_edges(profiles, t, np.full(len(profiles), s), limit, n_grid=11)
+        r2 = np.nan_to_num(fit.r2, nan=-np.inf)
+        better = r2 > best_r2
+        best_r2[better] = r2[better]
+        best_s[better] = s
+    good = best_r2 > 0.8
+    out = []
+    for sel in (good & (slice_cos < 0.3), good & (slice_cos > 0.85)):
+        out.append(float(np.median(best_s[sel])) if sel.sum() >= min_profiles else float("nan"))
+    return out[0], out[1]
+
+
+def edge_offsets(hu, affine, points, normals, *, max_shift_voxels: float = 1.0, others=None,
+                 max_profiles: int = 3000, rng_seed: int = 0):
+    """Where the bone's edge lies along each normal, and how far to trust it.
+
+    Parameters
+    ----------
+    hu : (nx, ny, nz) array, HU
+    affine : (4, 4) voxel index -> model mm
+    points, normals : (n, 3) arrays
+        Surface points (model mm) and outward unit normals.
+    max_shift_voxels : float
+        The edge is searched within this many voxels (along the normal) of each point.
+    others : (nx, ny, nz) bool array, optional
+        Other structures' labels: a profile whose outside runs into one is not trusted.
+    max_profiles : int
+        At most this many points are fitted (an even subset); the others get NaN.
+
+    Returns
+    -------
+    offset : (n,) float64
+        Edge offset along the normal, mm (NaN where not fitted).
+    weight : (n,) float64
+        Trust in ``offset``, 0-1 (0 where the CT shows no edge).
+    sigma : (float, float)
+        The blur (across, along the slices) used, mm.
+    """
+    A = np.asarray(affine, float)
+    V = np.asarray(points, float)
+    N = np.asarray(normals, float)
+    spacing = np.sqrt((A[:3, :3] ** 2).sum(axis=0))
+    axes = A[:3, :3] / spacing
+    cosines = N @ axes                                   # the normal in voxel axes
+    h = np.sqrt(((cosines * spacing) ** 2).sum(1))       # a voxel's size along the normal
+    limit = max_shift_voxels * h
+    nz = np.abs(cosines[:, 2])
+    n = len(V)
+    sel = np.arange(n)
+    if n > max_profiles:
+        sel = np.sort(np.random.default_rng(rng_seed).choice(n, max_profiles, replace=False))
+    reach = float(limit.max()) + 3.0
+    t = np.arange(-reach, reach + 1e-9, 0.15)
+    prof = sample_profiles(hu, A, V[sel], N[sel], t)
+    sub = sel[:: max(1, len(sel) // 600)]
+    pos = np.searchsorted(sel, sub)
+    sxy, sz = estimate_blur(prof[pos], t, limit[sub], nz[sub])
+    default = 0.5 * spacing
+    if not np.isfinite(sxy):
+        sxy = float(max(default[0], default[1]))
+    if not np.isfinite(sz):
+        sz = float(max(sxy, default[2]))
+    sig = np.sqrt(sxy ** 2 * (1 - nz[sel] ** 2) + sz ** 2 * nz[sel] ** 2)
+    fit = fit_edges(prof, t, sig, limit[sel])
+    contrast = (fit.inside - fit.outside) + fit.layer / (np.sqrt(2 * np.pi) * sig)
+    noise = _noise_sd(hu)
+    w = np.clip((np.nan_to_num(fit.r2, nan=0.0) - 0.7) / 0.2, 0.0, 1.0)
+    w *= contrast > max(80.0, 5.0 * noise)
+    w *= np.abs(np.nan_to_num(fit.offset, nan=1e9)) < limit[sel] - 0.05
+    if others is not None and np.asarray(others).any():
+        out_t = np.clip(np.nan_to_num(fit.offset, nan=0.0)[:, None] + np.linspace(0.2, 1.0, 5)[None, :]
+                        * (2.0 * sig[:, None] + 1.0), -reach, reach)
+        P = V[sel, None, :] + out_t[..., None] * N[sel, None, :]
+        Ainv = np.linalg.inv(A)
+        idx = np.rint(P.reshape(-1, 3) @ Ainv[:3, :3].T + Ainv[:3, 3]).astype(int)
+        idx = np.clip(idx, 0, np.array(np.asarray(others).shape) - 1)
+        hit = np.asarray(others)[idx[:, 0], idx[:, 1], idx[:, 2]].reshape(out_t.shape).any(1)
+        w *= ~hit
+    offset = np.full(n, np.nan)
+    weight = np.zeros(n)
+    offset[sel] = fit.offset
+    weight[sel] = w
+    return offset, weight, (float(sxy), float(sz))
+
+
+def _noise_sd(hu) -> float:
+    """Robust SD of the CT's noise (HU) from the differences of neighbouring voxels."""
+    a = np.asarray(hu, np.float32)
+    d = np.diff(a, axis=0).ravel()
+    if len(d) > 200000:
+        d = d[:: len(d) // 200000]
+    return float(1.4826 * np.median(np.abs(d - np.median(d))) / np.sqrt(2.0))
