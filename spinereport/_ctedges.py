@@ -136,10 +136,11 @@ def fit_edges(profiles, t, sigma, limit, *, n_grid: int = 21) -> EdgeFit:
     # parabolic refinement between the neighbours on the grid
     b0 = np.clip(best, 1, n_grid - 2)
     c_m, c_0, c_p = cost[b0 - 1, cols], cost[b0, cols], cost[b0 + 1, cols]
-    inner = (best == b0) & np.isfinite(c_m) & np.isfinite(c_p)
-    den = np.where(inner, c_m - 2 * c_0 + c_p, 0.0)
+    inner = (best == b0) & np.isfinite(c_m) & np.isfinite(c_0) & np.isfinite(c_p)
+    c_m, c_0, c_p = (np.where(inner, c, 0.0) for c in (c_m, c_0, c_p))
+    den = c_m - 2 * c_0 + c_p
     inner &= den > 0
-    frac = np.where(inner, 0.5 * (np.where(inner, c_m - c_p, 0.0)) / np.where(inner, den, 1.0), 0.0)
+    frac = np.where(inner, 0.5 * (c_m - c_p) / np.where(inner, den, 1.0), 0.0)
     off = off + frac * (u[1] - u[0]) * lim
     off = np.where(found, off, np.nan)
     P = pars[best, cols]

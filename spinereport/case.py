@@ -74,7 +74,13 @@ class Case:
     references : dict region -> level
     level_problems : dict level -> str
         Why a level cannot be fitted, for levels that cannot.
+    frames_given : set of str
+        Levels whose frame came from frames.json.
     warnings : list of str
+    anatomical : dict level -> (4, 4) float64
+        Anatomical local frames (X right, Y anterior, Z cranial of the vertebra itself,
+        origin at its body centroid) from frames.json's ``"anatomical"``: local-anatomical
+        → model (CT RAS; LPS files converted), for levels with a model.
     """
 
     root: Path
@@ -95,6 +101,7 @@ class Case:
     level_problems: dict = field(default_factory=dict)
     frames_given: set = field(default_factory=set)
     warnings: list = field(default_factory=list)
+    anatomical: dict = field(default_factory=dict)
 
     @property
     def levels(self) -> list[str]:
@@ -327,16 +334,27 @@ def read_case(root, *, compute_frame=body_frame) -> Case:
     points = _load_json(root / "points.json", "points.json")
     if not isinstance(points, dict):
         _fail("points.json", "must be an object keyed by level name")
-    frames = {}
-    if (root / "frames.json").exists():
-        frames = _load_json(root / "frames.json", "frames.json")
+    frames, frames_name = {}, "frames.json"
+    if not (root / "frames.json").exists() and (models_dir / "frames.json").is_file():
+        frames_name = f"{models_dir.name}/frames.json"      # as `spinereport models` writes it
+    frames_path = root / frames_name
+    if frames_path.exists():
+        frames = _load_json(frames_path, frames_name)
         if not isinstance(frames, dict):
-            _fail("frames.json", "must be an object keyed by level name")
+            _fail(frames_name, "must be an object keyed by level name")
+    frames = dict(frames)
+    anatomical_raw = frames.pop("anatomical", {})
+    if not isinstance(anatomical_raw, dict):
+        _fail(f"{frames_name}: anatomical", "must be an object keyed by level name")
+    for lv in anatomical_raw:
+        if lv not in LEVELS:
+            _fail(f"{frames_name}: anatomical", f"{lv!r} is not a level name (C1..C7, T1..T12, L1..L5)")
+    built = _read_models_json(models_dir)
 
     present = set()
     for lv in list(points) + list(frames):
         if lv not in LEVELS:
-            src = "points.json" if lv in points else "frames.json"
+            src = "points.json" if lv in points else frames_name
             _fail(src, f"{lv!r} is not a level name (C1..C7, T1..T12, L1..L5)")
     if models_dir.is_dir():
         for p in models_dir.iterdir():
@@ -363,6 +381,18 @@ def read_case(root, *, compute_frame=body_frame) -> Case:
                              f"{mcfg.get('dir', 'models')}/")
     for lv in sort_levels(present):
         _read_level(case, lv, models_dir, space, points.get(lv), frames.get(lv), compute_frame)
+    for lv in sort_levels(anatomical_raw):
+        M = _matrix4(anatomical_raw[lv], f"{frames_name}: anatomical.{lv}")
+        if lv in case.models:
+            case.anatomical[lv] = LPS_TO_RAS @ M if space == "LPS" else M
+    for lv, entry in built.items():
+        if lv not in present:
+            continue
+        for w in entry["warnings"]:
+            case.warnings.append(f"{lv}: {w} ({models_dir.name}/models.json)")
+        if entry["status"] == "failed" and lv not in case.models:
+            case.level_problems[lv] = (f"{models_dir.name}/models.json: its model could not be made: "
+                                       f"{entry['reason']}")
 
     for lv, M in truth_raw.items():
         if lv not in LEVELS:
@@ -376,6 +406,30 @@ def read_case(root, *, compute_frame=body_frame) -> Case:
             case.warnings.append(f"{lv}: truth given but no frame in frames.json; its errors use the computed frame")
         case.truth[lv] = T
     return case
+
+
+def _read_models_json(models_dir: Path) -> dict:
+    """Per-level status, reason and warnings from the ``models.json`` that ``spinereport
+    models`` writes beside the models; {} when there is none. A models.json that is not
+    one is ignored (it is not part of the case format)."""
+    path = models_dir / "models.json"
+    if not path.is_file():
+        return {}
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError):
+        return {}
+    if not isinstance(doc, dict) or doc.get("format") != "spinereport-models/1" or not isinstance(
+            doc.get("levels"), dict):
+        return {}
+    out = {}
+    for lv, e in doc["levels"].items():
+        if lv not in LEVELS or not isinstance(e, dict):
+            continue
+        warnings = [str(w) for w in e.get("warnings", []) if isinstance(w, str)] \
+            if isinstance(e.get("warnings"), list) else []
+        out[lv] = {"status": e.get("status"), "reason": str(e.get("reason", "")), "warnings": warnings}
+    return out
 
 
 def _read_eos(cfg, case: Case):

@@ -1,11 +1,25 @@
-"""Vertebral models from a CT and a label map: ``spinereport models CT LABELS --out DIR``.
+"""Vertebral models from a CT and its labels: ``spinereport models CT LABELS --out DIR``.
 
-As in the paper: the bone is segmented by a threshold (default 226 HU, the usual "bone"
-threshold of CT modelling software), restricted to each vertebra's label, its inner
-cavities filled, and meshed by marching cubes; the surface is decimated to at most
-``target_faces`` triangles and written as ``<LEVEL>.stl`` in CT space, RAS mm. Each
-level's frame (local -> model, RAS) goes to ``frames.json``: axes parallel to the RAS
-axes, origin at the vertebral-body centroid found by :func:`spinereport.models.body_frame`.
+For each labelled level (or those of ``--levels``):
+
+1. the label's largest piece is kept, its cavities filled; stray pieces are dropped and
+   reported, and a piece too large to be a stray fragment fails the level
+   (:mod:`spinereport.ctchecks`);
+2. one closed, manifold surface is built by :func:`spinereport.ctsurface.label_surface`
+   (``--surface auto``, the default: the label's boundary moved to the bone's edge where
+   the CT shows it; ``label``: the label's boundary; ``threshold``: the paper's bone
+   threshold, 226 HU);
+3. its frames: the RAS-aligned frame of :func:`spinereport.models.body_frame` (origin at
+   the body centroid) and the anatomical one of :func:`spinereport.axes.anatomical_axes`;
+4. checks: the model's volume against the label's, the label touching the CT's border
+   (cut by the field of view: a warning), two vertebral bodies or a bone beyond any
+   vertebra's reach (an error for the level).
+
+Output directory (a case's ``models/`` as it stands): ``<LEVEL>.stl`` (CT space, RAS
+mm), ``frames.json`` (level -> 4×4 local → model, RAS-aligned, as the case format says,
+plus ``"anatomical"``: level -> 4×4 local-anatomical → model) and ``models.json`` (the
+options and every level's checks, :class:`LevelModel`). A failed level gets no STL (a
+stale one is removed).
 
 Inputs
 ------
@@ -15,30 +29,42 @@ CT
 Labels
     Either a multilabel NIfTI on the CT's grid, read with :data:`TOTALSEGMENTATOR_V2`
     (TotalSegmentator v2 "total" task: vertebrae_S1 = 26, vertebrae_L5 = 27 ... L1 = 31,
-    T12 = 32 ... T1 = 43, C7 = 44 ... C1 = 50), or a directory of one binary mask per
-    level named ``vertebrae_<LEVEL>.nii.gz`` (or ``.nii``), as TotalSegmentator writes
-    them without ``--ml``.
+    T12 = 32 ... T1 = 43, C7 = 44 ... C1 = 50; every other non-zero value is another
+    structure, which no model grows into), or a directory of one binary mask per level
+    named ``vertebrae_<LEVEL>.nii.gz`` (or ``.nii``), as TotalSegmentator writes them
+    without ``--ml`` (the other bones' masks beside them, :data:`OTHER_BONE_MASKS`, are
+    read as other structures).
 
-The simulator makes its models with :func:`surface_from_volume` too.
+The simulator makes its threshold models with :func:`surface_from_volume`, and its
+clinical-CT models with :func:`build_level`.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import re
+import sys
 import tempfile
-from dataclasses import dataclass
+import time
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 from scipy import ndimage
 
-from .levels import LEVELS, sort_levels
-from .models import LPS_TO_RAS, MeshError, body_frame, mesh_edges
+from .axes import anatomical_axes
+from .ctchecks import border_sides, separate_piece_problem, shape_problem
+from .ctsurface import BONE_THRESHOLD_HU, SURFACE_MODES, SurfaceOptions, clean_label, label_surface, \
+    surface_from_volume
+from .levels import LEVELS, parse_levels, sort_levels
+from .models import LPS_TO_RAS, body_part
 
-__all__ = ["TOTALSEGMENTATOR_V2", "TOTALSEGMENTATOR_V2_INV", "BONE_THRESHOLD_HU", "BuiltModel", "surface_from_volume",
-           "read_ct", "read_labels", "build_models", "add_arguments", "run"]
+__all__ = ["TOTALSEGMENTATOR_V2", "TOTALSEGMENTATOR_V2_INV", "BONE_THRESHOLD_HU", "OTHER_BONE_MASKS",
+           "MODELS_FORMAT", "ModelsOptions", "LabelChecks", "LevelModel", "Segmentation",
+           "surface_from_volume", "read_ct", "read_labels", "read_segmentation", "build_level",
+           "build_models", "add_arguments", "run"]
 
 #: TotalSegmentator v2 ("total" task) label value -> level.
 TOTALSEGMENTATOR_V2: dict[int, str] = {
@@ -50,104 +76,159 @@ TOTALSEGMENTATOR_V2: dict[int, str] = {
 #: level -> TotalSegmentator v2 label value.
 TOTALSEGMENTATOR_V2_INV: dict[str, int] = {lv: k for k, lv in TOTALSEGMENTATOR_V2.items()}
 
-BONE_THRESHOLD_HU = 226.0
+#: Masks of other bones a TotalSegmentator output directory holds beside the vertebrae.
+OTHER_BONE_MASKS = re.compile(r"(rib_(left|right)_\d+|sacrum|vertebrae_S1|hip_(left|right)|sternum|"
+                              r"costal_cartilages|scapula_(left|right)|clavicula_(left|right)|skull|"
+                              r"humerus_(left|right)|femur_(left|right))\.nii(\.gz)?")
+
+MODELS_FORMAT = "spinereport-models/1"
+NAN = float("nan")
+
+#: The model's volume against its label's beyond which a level gets a warning.
+VOLUME_RATIO_WARN = (0.8, 1.2)
 
 
 @dataclass(frozen=True)
-class BuiltModel:
-    """One model written by :func:`build_models`: its file, its frame (local -> model,
-    RAS, 4×4) and its number of triangles."""
+class ModelsOptions:
+    """What ``spinereport models`` does (saved in models.json).
+
+    Attributes
+    ----------
+    surface : {"auto", "label", "threshold"}
+        How each surface is made (:mod:`spinereport.ctsurface`).
+    threshold_hu : float
+        Bone threshold of ``surface="threshold"``, HU.
+    target_faces : int
+        At most this many triangles per model (0: as meshed).
+    levels : tuple of str, optional
+        Only these levels (default: every labelled one).
+    """
+
+    surface: str = "auto"
+    threshold_hu: float = BONE_THRESHOLD_HU
+    target_faces: int = 40000
+    levels: tuple | None = None
+
+    def __post_init__(self):
+        if self.surface not in SURFACE_MODES:
+            raise ValueError(f"surface must be one of {SURFACE_MODES}, got {self.surface!r}")
+        if self.target_faces < 0:
+            raise ValueError(f"target_faces must be >= 0, got {self.target_faces}")
+        if self.levels is not None:
+            object.__setattr__(self, "levels", tuple(parse_levels(list(self.levels))))
+
+    def surface_options(self) -> SurfaceOptions:
+        return SurfaceOptions(mode=self.surface, threshold_hu=self.threshold_hu,
+                              target_faces=self.target_faces)
+
+
+@dataclass
+class LabelChecks:
+    """What was measured on one level's label and model (NaN where not measured).
+
+    Attributes
+    ----------
+    label_voxels : int
+    label_volume_mm3 : float
+    label_pieces : int
+        26-connected pieces in the label.
+    dropped_pieces : int
+        Pieces dropped (all but the largest).
+    dropped_volume_mm3 : float
+    touches_border : list of str
+        Sides of the CT the label touches (cut by the field of view), e.g. ["inferior"].
+    model_pieces : int
+        Pieces of the surface written (1), or 0 when none was.
+    model_volume_mm3 : float
+    volume_ratio : float
+        Model volume / label volume.
+    refined_fraction : float
+        ``auto``: share of the surface where the CT showed the bone's edge.
+    median_shift_mm : float
+        ``auto``: median move of the label boundary there, mm.
+    body_centre_mm : (3,) float
+        Body centroid, model mm.
+    axes_quality : dict
+        :meth:`spinereport.axes.AnatomicalAxes.quality` (NaN values when not found).
+    """
+
+    label_voxels: int = 0
+    label_volume_mm3: float = NAN
+    label_pieces: int = 0
+    dropped_pieces: int = 0
+    dropped_volume_mm3: float = NAN
+    touches_border: list = field(default_factory=list)
+    model_pieces: int = 0
+    model_volume_mm3: float = NAN
+    volume_ratio: float = NAN
+    refined_fraction: float = NAN
+    median_shift_mm: float = NAN
+    body_centre_mm: np.ndarray = field(default_factory=lambda: np.full(3, NAN))
+    axes_quality: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        d = {k: v for k, v in asdict(self).items()}
+        d["body_centre_mm"] = [_num(x) for x in self.body_centre_mm]
+        d["axes_quality"] = {k: _num(v) for k, v in self.axes_quality.items()}
+        for k in ("label_volume_mm3", "dropped_volume_mm3", "model_volume_mm3", "volume_ratio",
+                  "refined_fraction", "median_shift_mm"):
+            d[k] = _num(d[k])
+        return d
+
+
+@dataclass
+class LevelModel:
+    """One level's outcome.
+
+    Attributes
+    ----------
+    level : str
+    status : {"ok", "failed"}
+    reason : str
+        Why the level failed ("" when ok).
+    warnings : list of str
+    vertices : (n, 3) float64 or None
+        The model, CT RAS mm (None when failed).
+    faces : (m, 3) int64 or None
+    frame : (4, 4) float64
+        RAS-aligned local frame (local → model), origin at the body centroid; NaN when
+        failed.
+    anatomical : (4, 4) float64
+        Anatomical local frame (local → model); NaN when not found.
+    checks : LabelChecks
+    surface : str
+        The surface mode used.
+    path : Path or None
+        The STL written (by :func:`build_models`).
+    seconds : float
+    """
 
     level: str
-    path: Path
-    frame: np.ndarray
-    n_faces: int
+    status: str
+    reason: str = ""
+    warnings: list = field(default_factory=list)
+    vertices: np.ndarray | None = None
+    faces: np.ndarray | None = None
+    frame: np.ndarray = field(default_factory=lambda: np.full((4, 4), NAN))
+    anatomical: np.ndarray = field(default_factory=lambda: np.full((4, 4), NAN))
+    checks: LabelChecks = field(default_factory=LabelChecks)
+    surface: str = ""
+    path: Path | None = None
+    seconds: float = NAN
+
+    @property
+    def n_faces(self) -> int:
+        return 0 if self.faces is None else len(self.faces)
+
+    def to_json(self) -> dict:
+        return {"status": self.status, "reason": self.reason, "warnings": list(self.warnings),
+                "file": self.path.name if self.path is not None else None, "surface": self.surface,
+                "triangles": self.n_faces, "checks": self.checks.to_json(), "seconds": _num(self.seconds)}
 
 
-def surface_from_volume(hu, affine, *, mask=None, threshold: float = BONE_THRESHOLD_HU,
-                        target_faces: int = 40000, min_part_fraction: float = 0.02):
-    """Threshold and marching-cubes surface of the bone in a volume.
-
-    Parameters
-    ----------
-    hu : (nx, ny, nz) array
-        CT values (HU).
-    affine : (4, 4) array
-        Voxel index -> model space (RAS mm).
-    mask : (nx, ny, nz) bool array, optional
-        Where this vertebra may be (its label); bone outside it is ignored.
-    threshold : float
-        Bone threshold, HU.
-    target_faces : int
-        Decimate to at most this many triangles (0: never).
-    min_part_fraction : float
-        Connected bone parts smaller than this fraction of the largest are dropped.
-
-    Returns
-    -------
-    vertices (n, 3) float64, faces (m, 3) int64
-        A closed, outward-oriented surface in model space.
-
-    Raises
-    ------
-    ValueError
-        No bone above the threshold.
-    """
-    import trimesh
-    from skimage.measure import marching_cubes
-
-    hu = np.asarray(hu, dtype=np.float32)
-    A = np.asarray(affine, dtype=np.float64)
-    if hu.ndim != 3 or A.shape != (4, 4):
-        raise ValueError("hu must be 3-D and affine 4x4")
-    bone = hu > threshold
-    if mask is not None:
-        mask = np.asarray(mask, dtype=bool)
-        if mask.shape != hu.shape:
-            raise ValueError(f"mask shape {mask.shape} differs from the volume's {hu.shape}")
-        bone &= mask
-    lab, n = ndimage.label(bone, structure=np.ones((3, 3, 3)))
-    if n == 0:
-        raise ValueError(f"no voxel above {threshold} HU")
-    sizes = ndimage.sum(bone, lab, index=np.arange(1, n + 1))
-    keep_ids = 1 + np.flatnonzero(sizes >= min_part_fraction * sizes.max())
-    keep = np.isin(lab, keep_ids)
-    filled = ndimage.binary_fill_holes(keep)
-    low = np.float32(threshold - 500.0)
-    vals = np.where(keep, hu, np.minimum(hu, low))
-    vals = np.where(filled & ~keep, np.float32(threshold + 200.0), vals)
-    if mask is not None:
-        vals = np.where(mask | filled, vals, np.minimum(vals, low))
-    vals = np.pad(vals, 1, constant_values=low)
-    V, F, _, _ = marching_cubes(vals, level=threshold, allow_degenerate=False)
-    V = (V - 1.0) @ A[:3, :3].T + A[:3, 3]
-    mesh = trimesh.Trimesh(V, F, process=True)
-    if mesh.volume < 0:
-        mesh.invert()
-    V, F = np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64)
-    if target_faces and len(F) > target_faces:
-        V, F = _decimate(V, F, target_faces)
-    return V, F
-
-
-def _decimate(V, F, target_faces):
-    import fast_simplification
-    import trimesh
-
-    Vd, Fd = fast_simplification.simplify(V.astype(np.float32), F.astype(np.int32),
-                                          target_reduction=1.0 - target_faces / len(F))
-    m = trimesh.Trimesh(np.asarray(Vd, float), np.asarray(Fd, np.int64), process=True)
-    m.update_faces(m.nondegenerate_faces())
-    m.remove_unreferenced_vertices()
-    try:
-        if not m.is_watertight:
-            raise MeshError("open")
-        mesh_edges(m.faces)
-    except MeshError:
-        return V, F
-    if m.volume < 0:
-        m.invert()
-    return np.asarray(m.vertices, float), np.asarray(m.faces, np.int64)
+def _num(x):
+    x = float(x)
+    return x if math.isfinite(x) else None
 
 
 # ------------------------------------------------------------------ reading
@@ -209,13 +290,31 @@ def _read_dicom_series(d: Path):
     return vol, LPS_TO_RAS @ A
 
 
-def read_labels(path, shape, affine, *, label_table=None) -> dict:
-    """Per-level boolean masks on the CT grid.
+@dataclass(frozen=True)
+class Segmentation:
+    """The labels read for ``spinereport models``.
+
+    Attributes
+    ----------
+    vertebrae : dict level -> (nx, ny, nz) bool
+        Each labelled level's mask, cranial first.
+    others : (nx, ny, nz) bool
+        Every other labelled structure (ribs, sacrum, ... in a multilabel map; the other
+        bones' masks in a directory).
+    """
+
+    vertebrae: dict
+    others: np.ndarray
+
+
+def read_segmentation(path, shape, affine, *, label_table=None) -> Segmentation:
+    """Vertebra masks and the other structures' mask, on the CT grid.
 
     Parameters
     ----------
     path : path
-        Multilabel NIfTI, or a directory of ``vertebrae_<LEVEL>.nii[.gz]`` masks.
+        Multilabel NIfTI, or a directory of ``vertebrae_<LEVEL>.nii[.gz]`` masks (and of
+        other bones' masks, :data:`OTHER_BONE_MASKS`).
     shape, affine
         The CT grid, to check the labels against.
     label_table : dict int -> level, optional
@@ -223,7 +322,12 @@ def read_labels(path, shape, affine, *, label_table=None) -> dict:
 
     Returns
     -------
-    dict level -> (nx, ny, nz) bool
+    Segmentation
+
+    Raises
+    ------
+    ValueError
+        Missing labels, labels off the CT's grid, or no vertebra labelled.
     """
     import nibabel as nib
 
@@ -231,8 +335,11 @@ def read_labels(path, shape, affine, *, label_table=None) -> dict:
     table = TOTALSEGMENTATOR_V2 if label_table is None else dict(label_table)
 
     def load(f):
-        img = nib.load(str(f))
-        a = np.asarray(img.dataobj)
+        try:
+            img = nib.load(str(f))
+            a = np.asarray(img.dataobj)
+        except Exception as exc:
+            raise ValueError(f"{f.name}: cannot read the labels ({exc})") from None
         if a.shape[:3] != tuple(shape):
             raise ValueError(f"{f.name}: shape {a.shape} differs from the CT's {tuple(shape)}")
         if not np.allclose(img.affine, affine, atol=1e-3):
@@ -240,6 +347,7 @@ def read_labels(path, shape, affine, *, label_table=None) -> dict:
         return a
 
     out = {}
+    others = np.zeros(tuple(shape), bool)
     if p.is_dir():
         for f in sorted(p.iterdir()):
             m = re.fullmatch(r"vertebrae_([CTL]\d+)\.nii(\.gz)?", f.name)
@@ -247,22 +355,124 @@ def read_labels(path, shape, affine, *, label_table=None) -> dict:
                 mask = load(f) > 0
                 if mask.any():
                     out[m.group(1)] = mask
+            elif OTHER_BONE_MASKS.fullmatch(f.name):
+                others |= load(f) > 0
     elif p.is_file():
         a = np.rint(load(p)).astype(np.int64)
         for value, lv in table.items():
             mask = a == value
             if mask.any():
                 out[lv] = mask
+        others = (a != 0) & ~np.isin(a, list(table))
     else:
         raise ValueError(f"labels not found: {p}")
     if not out:
         raise ValueError(f"no vertebra labels found in {p}")
-    return {lv: out[lv] for lv in sort_levels(out)}
+    return Segmentation({lv: out[lv] for lv in sort_levels(out)}, others)
 
 
-def build_models(ct_path, labels_path, out_dir, *, threshold: float = BONE_THRESHOLD_HU,
-                 target_faces: int = 40000, label_table=None) -> dict:
-    """Per-level STL models and ``frames.json`` from a CT and its vertebra labels.
+def read_labels(path, shape, affine, *, label_table=None) -> dict:
+    """Per-level boolean masks on the CT grid (:func:`read_segmentation`'s vertebrae).
+
+    Returns
+    -------
+    dict level -> (nx, ny, nz) bool
+    """
+    return read_segmentation(path, shape, affine, label_table=label_table).vertebrae
+
+
+# ------------------------------------------------------------------ building
+
+def build_level(hu, affine, mask, level: str, *, others=None, options: ModelsOptions = ModelsOptions()
+                ) -> LevelModel:
+    """One level's model, frames and checks (no file is written).
+
+    Parameters
+    ----------
+    hu : (nx, ny, nz) array
+        The CT, HU.
+    affine : (4, 4) array
+        Voxel index -> RAS mm.
+    mask : (nx, ny, nz) bool array
+        This level's label.
+    level : str
+    others : (nx, ny, nz) bool array, optional
+        Every other labelled structure (other vertebrae, ribs, ...).
+    options : ModelsOptions
+
+    Returns
+    -------
+    LevelModel
+        ``status == "failed"`` with a reason a person can act on when the label cannot make
+        this vertebra's model; the checks measured so far are kept.
+    """
+    t0 = time.perf_counter()
+    A = np.asarray(affine, float)
+    mask = np.asarray(mask, bool)
+    spacing = np.sqrt((A[:3, :3] ** 2).sum(axis=0))
+    voxel_mm3 = float(np.prod(spacing))
+    out = LevelModel(level, "failed", surface=options.surface)
+    ch = out.checks
+    ch.label_voxels = int(mask.sum())
+    ch.label_volume_mm3 = ch.label_voxels * voxel_mm3
+
+    def done(reason=""):
+        out.status = "failed" if reason else "ok"
+        out.reason = reason
+        out.seconds = time.perf_counter() - t0
+        return out
+
+    if ch.label_voxels == 0:
+        return done("the label is empty")
+    ch.touches_border = border_sides(mask, A)
+    if ch.touches_border:
+        out.warnings.append(f"the label touches the CT's {'/'.join(ch.touches_border)} border: the vertebra "
+                            "is cut by the field of view, and its model lacks what lies outside")
+    kept, dropped = clean_label(mask)
+    ch.label_pieces = 1 + len(dropped)
+    ch.dropped_pieces = len(dropped)
+    ch.dropped_volume_mm3 = float(dropped.sum()) * voxel_mm3
+    problem = separate_piece_problem(dropped, int(kept.sum()), voxel_mm3)
+    if problem:
+        return done(problem)
+    if len(dropped):
+        out.warnings.append(f"{len(dropped)} stray piece(s) of the label ({ch.dropped_volume_mm3:.0f} mm³) "
+                            "dropped")
+    if others is not None:
+        others = np.asarray(others, bool) & ~mask
+    try:
+        surf = label_surface(hu, A, kept, others=others, options=options.surface_options())
+    except ValueError as exc:
+        return done(f"no surface: {exc}")
+    import trimesh
+
+    ch.model_pieces = 1
+    ch.model_volume_mm3 = float(trimesh.Trimesh(surf.vertices, surf.faces, process=False).volume)
+    ch.volume_ratio = ch.model_volume_mm3 / ch.label_volume_mm3
+    ch.refined_fraction, ch.median_shift_mm = surf.refined_fraction, surf.median_shift_mm
+    lo, hi = VOLUME_RATIO_WARN
+    if not lo <= ch.volume_ratio <= hi:
+        out.warnings.append(f"the model encloses {100 * ch.volume_ratio:.0f} % of the label's volume")
+    body = body_part(surf.vertices, surf.faces)
+    ch.body_centre_mm = body.centre.copy()
+    axes = anatomical_axes(surf.vertices, surf.faces, body=body)
+    ch.axes_quality = axes.quality()
+    if not axes:
+        out.warnings.append(f"no anatomical axes: {axes.reason}")
+    problem = shape_problem(surf.vertices, body, axes.frame if axes else np.eye(4))
+    if problem:
+        return done(problem)
+    out.vertices, out.faces = surf.vertices, surf.faces
+    out.frame = np.eye(4)
+    out.frame[:3, 3] = body.centre
+    if axes:
+        out.anatomical = axes.frame
+    return done()
+
+
+def build_models(ct_path, labels_path, out_dir, *, options: ModelsOptions = ModelsOptions(),
+                 label_table=None, progress=None) -> dict:
+    """Per-level STL models, ``frames.json`` and ``models.json`` from a CT and its labels.
 
     Parameters
     ----------
@@ -271,44 +481,85 @@ def build_models(ct_path, labels_path, out_dir, *, threshold: float = BONE_THRES
     labels_path : path
         Multilabel NIfTI or a directory of per-level masks (see the module docstring).
     out_dir : path
-        Created if needed; receives ``<LEVEL>.stl`` and ``frames.json``.
+        Created if needed; receives ``<LEVEL>.stl``, ``frames.json`` and ``models.json``.
+    options : ModelsOptions
+    label_table : dict int -> level, optional
+    progress : callable, optional
+        ``progress(message)`` after each level (the command line prints it).
 
     Returns
     -------
-    dict level -> BuiltModel
+    dict level -> LevelModel
+        Every level asked for (and labelled), cranial first; failed ones included.
+
+    Raises
+    ------
+    ValueError
+        Unusable input: an unreadable CT or labels, labels off the CT's grid, no vertebra
+        labelled, or none of ``options.levels`` labelled.
     """
     import trimesh
 
     hu, A = read_ct(ct_path)
-    masks = read_labels(labels_path, hu.shape, A, label_table=label_table)
+    seg = read_segmentation(labels_path, hu.shape, A, label_table=label_table)
+    levels = list(seg.vertebrae)
+    if options.levels is not None:
+        missing = [lv for lv in options.levels if lv not in seg.vertebrae]
+        levels = [lv for lv in levels if lv in options.levels]
+        if not levels:
+            raise ValueError(f"none of the levels asked for ({', '.join(options.levels)}) is labelled; "
+                             f"labelled: {', '.join(seg.vertebrae)}")
+    else:
+        missing = []
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    built, frames = {}, {}
-    others = np.zeros(hu.shape, bool)
-    for m in masks.values():
-        others |= m
-    for lv, mask in masks.items():
-        idx = np.argwhere(mask)
-        lo = np.maximum(idx.min(0) - 3, 0)
-        hi = np.minimum(idx.max(0) + 4, hu.shape)
-        sl = tuple(slice(a, b) for a, b in zip(lo, hi))
-        sub = mask[sl]
-        # the label grown by 2 voxels, but never into another vertebra's label
-        region = ndimage.binary_dilation(sub, iterations=2) & ~(others[sl] & ~sub)
-        Asub = A.copy()
-        Asub[:3, 3] = A[:3, :3] @ lo + A[:3, 3]
-        try:
-            V, F = surface_from_volume(hu[sl], Asub, mask=region, threshold=threshold,
-                                       target_faces=target_faces)
-        except ValueError as exc:
-            raise ValueError(f"{lv}: {exc}") from None
+    union = seg.others.copy()
+    for m in seg.vertebrae.values():
+        union |= m
+    built = {}
+    for k, lv in enumerate(levels, 1):
+        mask = seg.vertebrae[lv]
+        res = build_level(hu, A, mask, lv, others=union & ~mask, options=options)
         path = out / f"{lv}.stl"
-        trimesh.Trimesh(V, F, process=False).export(str(path))
-        Fr = body_frame(V, F)
-        frames[lv] = Fr.tolist()
-        built[lv] = BuiltModel(lv, path, Fr, len(F))
+        if res.status == "ok":
+            _export_stl_atomic(trimesh.Trimesh(res.vertices, res.faces, process=False), path)
+            res.path = path
+        elif path.exists():
+            path.unlink()                 # a stale model of a level that now fails
+        built[lv] = res
+        if progress is not None:
+            what = (f"{res.n_faces} triangles, {100 * res.checks.volume_ratio:.0f} % of the label's volume"
+                    if res.status == "ok" else f"FAILED: {res.reason}")
+            progress(f"[{k}/{len(levels)}] {lv}: {what} ({res.seconds:.1f} s)"
+                     + "".join(f"\n    warning: {w}" for w in res.warnings))
+    for lv in missing:
+        built[lv] = LevelModel(lv, "failed", reason="not labelled", surface=options.surface)
+    built = {lv: built[lv] for lv in sort_levels(built)}
+    ok = {lv: b for lv, b in built.items() if b.status == "ok"}
+    frames = {lv: b.frame.tolist() for lv, b in ok.items()}
+    frames["anatomical"] = {lv: b.anatomical.tolist() for lv, b in ok.items() if np.isfinite(b.anatomical).all()}
     _write_text_atomic(out / "frames.json", json.dumps(frames, indent=1))
+    from . import __version__
+
+    doc = {"format": MODELS_FORMAT, "software": {"name": "spinereport", "version": __version__},
+           "ct": str(ct_path), "labels": str(labels_path),
+           "ct_grid": {"shape": list(hu.shape), "spacing_mm": np.sqrt((A[:3, :3] ** 2).sum(0)).tolist()},
+           "options": {**asdict(options), "levels": list(options.levels) if options.levels else None},
+           "levels": {lv: b.to_json() for lv, b in built.items()}}
+    _write_text_atomic(out / "models.json", json.dumps(doc, indent=1, allow_nan=False))
     return built
+
+
+def _export_stl_atomic(mesh, path: Path):
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".stl")
+    os.close(fd)
+    try:
+        mesh.export(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
 
 
 def _write_text_atomic(path: Path, text: str):
@@ -325,22 +576,41 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("ct", help="CT volume: NIfTI file or DICOM series directory")
     parser.add_argument("labels", help="multilabel NIfTI (TotalSegmentator v2 values) or a "
                                        "directory of vertebrae_<LEVEL>.nii.gz masks")
-    parser.add_argument("--out", required=True, help="output directory for <LEVEL>.stl and frames.json")
-    parser.add_argument("--threshold", type=float, default=BONE_THRESHOLD_HU, help="bone threshold, HU")
+    parser.add_argument("--out", required=True,
+                        help="output directory for <LEVEL>.stl, frames.json and models.json")
+    parser.add_argument("--surface", choices=SURFACE_MODES, default="auto",
+                        help="auto (default): the label's boundary moved to the bone's edge where the CT "
+                             "shows it; label: the label's boundary; threshold: the bone threshold alone")
+    parser.add_argument("--levels", default=None, help="only these levels, e.g. T1-T12 or T11,T12")
+    parser.add_argument("--threshold", type=float, default=BONE_THRESHOLD_HU,
+                        help="bone threshold of --surface threshold, HU")
     parser.add_argument("--target-faces", type=int, default=40000,
-                        help="decimate each model to at most this many triangles (0: never)")
+                        help="at most this many triangles per model (0: as meshed)")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
 def run(args) -> int:
-    """Run ``spinereport models``; exit status 0 on success, 2 for unusable input."""
-    import sys
+    """Run ``spinereport models``: 0 every level built, 1 some level failed (the others are
+    written), 2 unusable input."""
+    try:
+        levels = None if args.levels is None else tuple(parse_levels(args.levels))
+        options = ModelsOptions(surface=args.surface, threshold_hu=args.threshold,
+                                target_faces=args.target_faces, levels=levels)
+    except ValueError as exc:
+        print(f"spinereport models: {exc}", file=sys.stderr)
+        return 2
+
+    def say(msg):
+        if not args.quiet:
+            print(msg, file=sys.stderr, flush=True)
 
     try:
-        built = build_models(args.ct, args.labels, args.out, threshold=args.threshold,
-                             target_faces=args.target_faces)
+        built = build_models(args.ct, args.labels, args.out, options=options, progress=say)
     except (ValueError, OSError) as exc:
         print(f"spinereport models: {exc}", file=sys.stderr)
         return 2
-    for lv, b in built.items():
-        print(f"{lv}: {b.path} ({b.n_faces} triangles), body centre {np.round(b.frame[:3, 3], 2).tolist()}")
-    return 0
+    failed = [lv for lv, b in built.items() if b.status != "ok"]
+    for lv in failed:
+        print(f"spinereport models: {lv} failed: {built[lv].reason}", file=sys.stderr)
+    print(os.path.join(args.out, "models.json"))
+    return 1 if failed else 0

@@ -25,7 +25,7 @@ import numpy as np
 from . import _kernels as K
 from .interrupt import reraise_if_stopping
 
-__all__ = ["LPS_TO_RAS", "VertebraModel", "body_frame", "mesh_edges", "load_mesh"]
+__all__ = ["LPS_TO_RAS", "VertebraModel", "BodyPart", "body_part", "body_frame", "mesh_edges", "load_mesh"]
 
 #: diag(-1, -1, 1, 1): LPS <-> RAS, its own inverse (a rotation of 180° about Z).
 LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
@@ -223,6 +223,84 @@ class VertebraModel:
         return self.vertices @ pose[:3, :3].T + pose[:3, 3]
 
 
+@dataclass(frozen=True)
+class BodyPart:
+    """The vertebral-body part of a model's solid, found as :func:`body_frame` says.
+
+    Attributes
+    ----------
+    part : (nx, ny, nz) bool
+        The body part on the solid's voxel grid (padded by two voxels).
+    solid : (nx, ny, nz) bool
+        The whole solid on the same grid.
+    index_to_model : (4, 4) float64
+        Voxel index of ``part`` and ``solid`` -> model coordinates (mm).
+    centre : (3,) float64
+        Centroid of the body part, model mm.
+    opening_radius_mm : float
+        Radius of the ball that opened the solid, mm.
+    pieces : tuple of (float, (3,) array)
+        Volume (mm³) and centroid (model mm) of every piece of the opening, largest first
+        (the first is ``part``).
+    """
+
+    part: np.ndarray
+    solid: np.ndarray
+    index_to_model: np.ndarray
+    centre: np.ndarray
+    opening_radius_mm: float
+    pieces: tuple = ()
+
+
+def body_part(vertices, faces, *, voxel_mm: float = 1.0) -> BodyPart:
+    """The vertebral-body part of a closed surface (see the module docstring).
+
+    Parameters
+    ----------
+    vertices : (n, 3) array
+        Model coordinates, mm.
+    faces : (m, 3) array
+    voxel_mm : float
+        Voxel size of the solid used to find the body.
+
+    Returns
+    -------
+    BodyPart
+    """
+    import trimesh
+    from scipy import ndimage
+
+    V = np.asarray(vertices, dtype=np.float64)
+    mesh = trimesh.Trimesh(V, np.asarray(faces), process=False)
+    vox = mesh.voxelized(pitch=voxel_mm).fill()
+    solid = np.asarray(vox.matrix, dtype=bool)
+    solid = np.pad(solid, 2)
+    inner = ndimage.distance_transform_edt(solid)
+    r = 0.7 * inner.max()
+    seeds = inner >= r
+    opened = ndimage.distance_transform_edt(~seeds) <= r
+    opened &= solid
+    lab, n = ndimage.label(opened)
+    # voxel index -> model coordinates through the voxel grid's own transform
+    T = np.asarray(vox.transform, dtype=np.float64)
+    P = T.copy()
+    P[:3, 3] = T[:3, 3] - 2.0 * T[:3, :3].sum(axis=1)      # the padded grid's index 0
+    pieces = ()
+    if n == 0:
+        part = solid
+    else:
+        sizes = ndimage.sum(opened, lab, index=np.arange(1, n + 1))
+        part = lab == (1 + int(np.argmax(sizes)))
+        cents = ndimage.center_of_mass(opened, lab, index=np.arange(1, n + 1))
+        order = np.argsort(-sizes, kind="stable")
+        pieces = tuple((float(sizes[k]) * voxel_mm ** 3, P[:3, :3] @ np.asarray(cents[k]) + P[:3, 3])
+                       for k in order)
+    idx = np.argwhere(part).astype(np.float64) - 2.0
+    centre_vox = idx.mean(axis=0)
+    centre = T[:3, :3] @ centre_vox + T[:3, 3]
+    return BodyPart(part, solid, P, centre, float(r * voxel_mm), pieces)
+
+
 def body_frame(vertices, faces, *, voxel_mm: float = 1.0) -> np.ndarray:
     """Local frame of a vertebra whose case gives none (see the module docstring).
 
@@ -239,30 +317,6 @@ def body_frame(vertices, faces, *, voxel_mm: float = 1.0) -> np.ndarray:
     (4, 4) float64
         Local → model (RAS): identity rotation, origin at the body centroid.
     """
-    import trimesh
-    from scipy import ndimage
-
-    V = np.asarray(vertices, dtype=np.float64)
-    mesh = trimesh.Trimesh(V, np.asarray(faces), process=False)
-    vox = mesh.voxelized(pitch=voxel_mm).fill()
-    solid = np.asarray(vox.matrix, dtype=bool)
-    solid = np.pad(solid, 2)
-    inner = ndimage.distance_transform_edt(solid)
-    r = 0.7 * inner.max()
-    seeds = inner >= r
-    opened = ndimage.distance_transform_edt(~seeds) <= r
-    opened &= solid
-    lab, n = ndimage.label(opened)
-    if n == 0:
-        part = solid
-    else:
-        sizes = ndimage.sum(opened, lab, index=np.arange(1, n + 1))
-        part = lab == (1 + int(np.argmax(sizes)))
-    idx = np.argwhere(part).astype(np.float64) - 2.0
-    centre_vox = idx.mean(axis=0)
-    # voxel index -> model coordinates through the voxel grid's own transform
-    T = np.asarray(vox.transform, dtype=np.float64)
-    centre = T[:3, :3] @ centre_vox + T[:3, 3]
     F = np.eye(4)
-    F[:3, 3] = centre
+    F[:3, 3] = body_part(vertices, faces, voxel_mm=voxel_mm).centre
     return F

@@ -12,7 +12,12 @@
 3. the CT (:mod:`.volume`): each vertebra voxelised at 0.586 × 0.586 × 1.0 mm with a
    cortical shell and cancellous core, CT noise added; the models are made from it as
    the paper does, by a bone threshold and marching cubes
-   (:func:`spinereport.ctmodels.surface_from_volume`), so they carry segmentation error;
+   (:func:`spinereport.ctmodels.surface_from_volume`), so they carry segmentation error
+   (``models="threshold"``, the default). With ``models="ct"`` they are made instead as a
+   clinical case's are: from a clinical CT of protocol ``ct_protocol`` and bone
+   ``bone_density`` (:func:`.volume.clinical_ct`, thoracic rib heads included) and its
+   network-like labels, by ``spinereport models``'s own :func:`spinereport.ctmodels.build_level`;
+   ``models="true"`` writes the true surfaces (for benchmarks that compare with them);
 4. the radiographs (:mod:`.drr`): line integrals through the noise-free bone
    sub-volumes placed at their standing poses, an analytic torso (soft tissue 40 HU,
    lungs -800 HU, neck and head) and, for the conventional system, 54 steel balls on
@@ -22,7 +27,8 @@
 
 Frames (``frames.json``, local -> CT RAS) have the RAS axes of the CT and their origin at
 the true body centroid; ``truth.json`` gives the true standing pose of that same local
-frame. The case directory is written atomically (a temporary directory, then a rename).
+frame. ``frames.json`` also holds, under ``"anatomical"``, each level's true anatomical
+frame (the vertebra's own axes, local-anatomical -> CT RAS). The case directory is written atomically (a temporary directory, then a rename).
 
 World frames: EOS as the contract says (isocentre at the height of the bottom image row);
 conventional: the table frame, origin on the table's rotation axis at the table top, +Z
@@ -66,7 +72,7 @@ CONVENTIONAL_DEFAULTS = dict(source_to_detector_mm=2000.0, table_axis_to_detecto
                              detector_centre_height_mm=1250.0, blur_mm=0.35, photons=2.0e4)
 
 #: Version of the simulator's output; demo cases written by another version are remade.
-SIM_VERSION = 4
+SIM_VERSION = 5
 
 MU_W = 0.0206              # water, 1/mm (see drr.MU_WATER_PER_MM)
 HU_SOFT, HU_LUNG = 40.0, -800.0
@@ -231,6 +237,7 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
                   marker_noise_px: float = 0.3, detections: bool = True,
                   anatomy: str = "procedural", n_contour: int = 20, pixel_mm: float | None = None,
                   ct_noise_hu: float = 15.0, threshold_hu: float = 400.0, step_mm: float = 0.5, name: str | None = None,
+                  models: str = "threshold", ct_protocol: str = "spine-1.0", bone_density: str = "adult",
                   write_ct: bool = False, overwrite: bool = False, verbose: bool = False) -> Path:
     """Write a simulated case with ground truth.
 
@@ -279,10 +286,19 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
         DRR ray-marching step.
     name : str, optional
         Case name in case.toml (default the directory's name).
+    models : {"threshold", "ct", "true"}
+        How the case's models are made: the paper's threshold of the phantom CT, ``spinereport
+        models`` on the clinical CT, or the true surfaces.
+    ct_protocol : str
+        The clinical CT's protocol, a key of :data:`~spinereport.sim.volume.CT_PROTOCOLS`
+        (used by ``models="ct"`` and ``write_ct``).
+    bone_density : str
+        Its bone, a key of :data:`~spinereport.sim.volume.BONE_DENSITIES`: ``young``
+        (cancellous 250-300 HU), ``adult`` (150-200) or ``osteoporotic`` (60-120).
     write_ct : bool
-        Also write the simulated CT (``ct/ct.nii.gz``, int16 HU with noise, RAS affine) and
-        its label map (``ct/labels.nii.gz``, TotalSegmentator v2 values) into the case, as
-        input for ``spinereport models`` (about 30-60 MB for a full spine).
+        Also write the clinical CT (``ct/ct.nii.gz``, int16 HU, RAS affine) and its label map
+        (``ct/labels.nii.gz``, TotalSegmentator v2 values, ribs included) into the case, as
+        input for ``spinereport models`` (tens of MB for a full spine at thin slices).
     overwrite : bool
         Replace an existing ``out_dir``.
 
@@ -298,7 +314,7 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
     from ..models import mesh_edges
     from . import drr
     from .operator import detect_markers, pick_centre, pick_contour
-    from .volume import vertebra_subvolume
+    from .volume import BONE_DENSITIES, CT_PROTOCOLS, vertebra_subvolume
 
     t_start = time.perf_counter()
     if modality not in ("eos", "conventional"):
@@ -313,6 +329,12 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
         raise ValueError("scoliosis_deg must be within ±45 and axial_rotation_deg within ±30")
     if n_contour < 6:
         raise ValueError("n_contour must be at least 6")
+    if models not in ("threshold", "ct", "true"):
+        raise ValueError(f"models must be 'threshold', 'ct' or 'true', got {models!r}")
+    if ct_protocol not in CT_PROTOCOLS:
+        raise ValueError(f"ct_protocol must be one of {sorted(CT_PROTOCOLS)}, got {ct_protocol!r}")
+    if bone_density not in BONE_DENSITIES:
+        raise ValueError(f"bone_density must be one of {sorted(BONE_DENSITIES)}, got {bone_density!r}")
     out = Path(out_dir)
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists (use overwrite=True)")
@@ -322,9 +344,10 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
                   contour_noise_mm=float(contour_noise_mm), centre_noise_mm=float(centre_noise_mm),
                   marker_noise_px=float(marker_noise_px), detections=bool(detections),
                   anatomy=anatomy, n_contour=int(n_contour), pixel_mm=pixel_mm,
-                  ct_noise_hu=float(ct_noise_hu), threshold_hu=float(threshold_hu), step_mm=float(step_mm))
+                  ct_noise_hu=float(ct_noise_hu), threshold_hu=float(threshold_hu), step_mm=float(step_mm),
+                  models=models, ct_protocol=ct_protocol, bone_density=bone_density)
     streams = np.random.SeedSequence(int(seed)).spawn(8)
-    rng_post, rng_place, rng_ct, rng_cam, rng_img, rng_pick, rng_mark, _ = (
+    rng_post, rng_place, rng_ct, rng_cam, rng_img, rng_pick, rng_mark, rng_clinical = (
         np.random.default_rng(s) for s in streams)
     times = {}
 
@@ -370,16 +393,24 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
 
     # 3. CT and models --------------------------------------------------------
     t = time.perf_counter()
-    subvols, models, noisy_ct = {}, {}, {}
+    subvols, model_meshes, true_ct = {}, {}, {}
     for lv in lv_names:
         v = verts[lv]
         Vct = v.vertices @ A[lv][:3, :3].T + A[lv][:3, 3]
+        true_ct[lv] = (Vct, v.faces)
         sv = vertebra_subvolume(lv, Vct, v.faces)
-        noisy = sv.hu + rng_ct.normal(0.0, ct_noise_hu, sv.hu.shape).astype(np.float32)
-        models[lv] = surface_from_volume(noisy, sv.affine, threshold=threshold_hu)
+        if models == "threshold":
+            noisy = sv.hu + rng_ct.normal(0.0, ct_noise_hu, sv.hu.shape).astype(np.float32)
+            model_meshes[lv] = surface_from_volume(noisy, sv.affine, threshold=threshold_hu)
+        elif models == "true":
+            model_meshes[lv] = (Vct, v.faces)
         subvols[lv] = sv
-        if write_ct:
-            noisy_ct[lv] = noisy
+    clinical = None
+    if models == "ct" or write_ct:
+        clinical = _clinical_ct(true_ct, A, CT_PROTOCOLS[ct_protocol], BONE_DENSITIES[bone_density], rng_clinical)
+        log(f"clinical CT ({ct_protocol}, {bone_density} bone)")
+    if models == "ct":
+        model_meshes = _models_from_ct(clinical, lv_names)
     times["ct_and_models_s"] = time.perf_counter() - t
     log("CT and models")
 
@@ -450,13 +481,14 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
     try:
         (tmp / "models").mkdir()
         if write_ct:
-            _write_ct(tmp / "ct", subvols, noisy_ct, rng_ct, ct_noise_hu)
-        for lv, (V, F) in models.items():
+            _write_ct(tmp / "ct", clinical)
+        for lv, (V, F) in model_meshes.items():
             trimesh.Trimesh(V, F, process=False).export(str(tmp / "models" / f"{lv}.stl"))
         for view, im in images.items():
             if not cv2.imwrite(str(tmp / f"{view}.png"), im):
                 raise OSError(f"cannot write {view}.png")
-        _dump(tmp / "frames.json", {lv: F.tolist() for lv, F in frames.items()})
+        _dump(tmp / "frames.json", {**{lv: F.tolist() for lv, F in frames.items()},
+                                    "anatomical": {lv: A[lv].tolist() for lv in lv_names}})
         _dump(tmp / "truth.json", {lv: T.tolist() for lv, T in truth.items()})
         _dump(tmp / "points.json", points)
         if calibration is not None:
@@ -479,36 +511,45 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
     return out
 
 
-def _write_ct(directory: Path, subvols: dict, noisy: dict, rng, noise_hu: float, *,
-              hu_soft: float = HU_SOFT):
-    """One CT volume holding every vertebra's window, and its label map (NIfTI, RAS).
+def _clinical_ct(true_ct: dict, A: dict, protocol, density, rng):
+    """The clinical CT of the whole spine (:func:`.volume.clinical_ct`), with the thoracic
+    rib heads and necks placed by each level's anatomical pose ``A`` (local -> CT)."""
+    from ..ctmodels import TOTALSEGMENTATOR_V2_INV
+    from .anatomy import rib_capsules
+    from .volume import clinical_ct
 
-    Bone voxels carry the very noisy values the case's models were segmented from;
-    the soft tissue around them gets its own noise.
-    """
+    ribs = {}
+    for lv in true_ct:
+        R, t = A[lv][:3, :3], A[lv][:3, 3]
+        ribs[lv] = [(R @ a + t, R @ b + t, r) for a, b, r in rib_capsules(lv)]
+    return clinical_ct(true_ct, protocol=protocol, density=density, rng=rng,
+                       label_values={lv: TOTALSEGMENTATOR_V2_INV[lv] for lv in true_ct}, ribs=ribs)
+
+
+def _models_from_ct(clinical, lv_names) -> dict:
+    """Every level's model from the clinical CT and its labels, as ``spinereport models``
+    makes it (default options)."""
+    from ..ctmodels import TOTALSEGMENTATOR_V2_INV, build_level
+
+    out = {}
+    labelled = clinical.labels > 0
+    for lv in lv_names:
+        mask = clinical.labels == TOTALSEGMENTATOR_V2_INV[lv]
+        res = build_level(clinical.hu, clinical.affine, mask, lv, others=labelled & ~mask)
+        if res.status != "ok":
+            raise RuntimeError(f"simulated {lv}: spinereport models failed: {res.reason}")
+        out[lv] = (res.vertices, res.faces)
+    return out
+
+
+def _write_ct(directory: Path, clinical):
+    """The clinical CT (int16 HU) and its label map (uint8, TotalSegmentator v2 values), NIfTI."""
     import nibabel as nib
 
-    from ..ctmodels import TOTALSEGMENTATOR_V2_INV
-
     directory.mkdir()
-    first = next(iter(subvols.values()))
-    spacing = np.diag(first.affine)[:3]
-    lo = np.min([sv.affine[:3, 3] for sv in subvols.values()], axis=0)
-    hi = np.max([sv.affine[:3, 3] + (np.array(sv.hu.shape) - 1) * spacing for sv in subvols.values()], axis=0)
-    shape = tuple(np.round((hi - lo) / spacing).astype(int) + 1)
-    hu = (hu_soft + rng.normal(0.0, noise_hu, shape)).astype(np.float32)
-    lab = np.zeros(shape, np.uint8)
-    for lv, sv in subvols.items():
-        o = np.round((sv.affine[:3, 3] - lo) / spacing).astype(int)
-        sl = tuple(slice(a, a + n) for a, n in zip(o, sv.hu.shape))
-        bone = sv.hu > hu_soft + 1.0
-        hu[sl][bone] = noisy[lv][bone]
-        lab[sl][sv.hu > hu_soft + 60.0] = TOTALSEGMENTATOR_V2_INV[lv]
-    A = np.eye(4)
-    A[:3, :3] = np.diag(spacing)
-    A[:3, 3] = lo
-    nib.save(nib.Nifti1Image(np.clip(np.rint(hu), -1024, 3071).astype(np.int16), A), str(directory / "ct.nii.gz"))
-    nib.save(nib.Nifti1Image(lab, A), str(directory / "labels.nii.gz"))
+    hu = np.clip(np.rint(clinical.hu), -1024, 3071).astype(np.int16)
+    nib.save(nib.Nifti1Image(hu, clinical.affine), str(directory / "ct.nii.gz"))
+    nib.save(nib.Nifti1Image(clinical.labels, clinical.affine), str(directory / "labels.nii.gz"))
 
 
 def _dump(path, data):
@@ -563,8 +604,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--contour-points", type=int, default=20)
     parser.add_argument("--pixel-mm", type=float, default=None,
                         help="detector pixel size (default the paper's); coarser is faster")
+    parser.add_argument("--models", choices=("threshold", "ct", "true"), default="threshold",
+                        help="threshold: the paper's bone threshold of a phantom CT (default); ct: "
+                             "spinereport models on the clinical CT; true: the true surfaces")
+    parser.add_argument("--ct-protocol", default="spine-1.0",
+                        help="clinical CT protocol: thin-0.6, spine-1.0, iso-1.5, chest-2.5, abdomen-3.0")
+    parser.add_argument("--bone-density", choices=("young", "adult", "osteoporotic"), default="adult",
+                        help="cancellous bone of the clinical CT")
     parser.add_argument("--write-ct", action="store_true",
-                        help="also write the simulated CT and its labels (ct/*.nii.gz) into the case")
+                        help="also write the clinical CT and its labels (ct/*.nii.gz) into the case")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--quiet", action="store_true")
 
@@ -578,6 +626,7 @@ def run(args) -> int:
             contour_noise_mm=args.contour_noise_mm, centre_noise_mm=args.centre_noise_mm,
             marker_noise_px=args.marker_noise_px, detections=not args.no_detections,
             anatomy=args.anatomy, n_contour=args.contour_points, pixel_mm=args.pixel_mm,
+            models=args.models, ct_protocol=args.ct_protocol, bone_density=args.bone_density,
             write_ct=args.write_ct, overwrite=args.overwrite, verbose=not args.quiet)
     except (ValueError, FileExistsError) as exc:
         print(f"spinereport simulate: {exc}", file=sys.stderr)
@@ -597,7 +646,7 @@ def main(argv=None) -> int:
 
 _DEMO_KEYS = {"modality", "levels", "seed", "mode", "scoliosis_deg", "axial_rotation_deg",
               "contour_noise_mm", "centre_noise_mm", "marker_noise_px", "detections", "anatomy",
-              "n_contour", "pixel_mm"}
+              "n_contour", "pixel_mm", "models", "ct_protocol", "bone_density"}
 
 
 def ensure_demo_cases(cases_dir, *, recipe_file=None, verbose: bool = False) -> list[Path]:
