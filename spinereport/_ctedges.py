@@ -34,9 +34,10 @@ from scipy.special import ndtr
 
 __all__ = ["CORTEX_MM", "EdgeFit", "sample_profiles", "fit_edges", "estimate_blur", "edge_offsets"]
 
-#: Assumed cortical thickness (mm) that places the layer inside the edge; vertebral
-#: shells are 0.4-1 mm thick, so the edge found is within ~0.2 mm of the truth either way.
-CORTEX_MM = 0.7
+#: Assumed cortical thickness (mm) that places the layer inside the edge: the vertebral
+#: shell's mean (0.38 mm, Silva et al., Bone 1994;15:409-414); a shell of 0.2-0.8 mm moves
+#: the edge found by at most 0.2 mm.
+CORTEX_MM = 0.4
 _SIGMA_GRID = (0.3, 0.45, 0.6, 0.8, 1.0, 1.3, 1.7, 2.2)
 
 

@@ -17,7 +17,8 @@ X (right)
     tilt and its offset, from a scan of angles within ±40° of the CT's X);
 Y (anterior)
     ``Z × X``, signs chosen so that Y points from the whole vertebra's centroid toward the
-    body's (the posterior elements lie behind the body) and Z toward the CT's cranial side.
+    body's (the posterior elements lie behind the body; a model whose two centroids lie
+    within 1 mm has no front or back, and no axes) and Z toward the CT's cranial side.
 
 Each axis comes with a quality measure (:class:`AnatomicalAxes`): the endplates' wedge
 and the spread of their normals for Z, the symmetry residual and the plane's tilt out of
@@ -231,6 +232,9 @@ def anatomical_axes(vertices, faces, *, body=None, voxel_mm: float = 1.0, n_poin
     x = _unit(x)
     ant = body.centre - whole
     ant = ant - (ant @ z) * z
+    if np.linalg.norm(ant) < 1.0:
+        return AnatomicalAxes(nan4, reason="anterior not told apart from posterior: the body centre lies "
+                                           "within 1 mm of the whole vertebra's centroid (no posterior elements?)")
     y = np.cross(z, x)
     if y @ ant < 0:
         x, y = -x, -y
@@ -238,5 +242,4 @@ def anatomical_axes(vertices, faces, *, body=None, voxel_mm: float = 1.0, n_poin
     Fr = np.eye(4)
     Fr[:3, :3] = R
     Fr[:3, 3] = body.centre
-    y_body = _angle_deg(y, ant) if np.linalg.norm(ant) > 1e-6 else NAN
-    return AnatomicalAxes(Fr, wedge, spread, resid, float(abs(tilt)), y_body)
+    return AnatomicalAxes(Fr, wedge, spread, resid, float(abs(tilt)), _angle_deg(y, ant))

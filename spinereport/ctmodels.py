@@ -139,6 +139,9 @@ class LabelChecks:
         Sides of the CT the label touches (cut by the field of view), e.g. ["inferior"].
     model_pieces : int
         Pieces of the surface written (1), or 0 when none was.
+    surface_pieces_dropped : int
+        Pieces of the meshed surface dropped for the largest (a broken shell in
+        ``threshold`` mode; none otherwise).
     model_volume_mm3 : float
     volume_ratio : float
         Model volume / label volume.
@@ -159,6 +162,7 @@ class LabelChecks:
     dropped_volume_mm3: float = NAN
     touches_border: list = field(default_factory=list)
     model_pieces: int = 0
+    surface_pieces_dropped: int = 0
     model_volume_mm3: float = NAN
     volume_ratio: float = NAN
     refined_fraction: float = NAN
@@ -447,6 +451,9 @@ def build_level(hu, affine, mask, level: str, *, others=None, options: ModelsOpt
     import trimesh
 
     ch.model_pieces = 1
+    ch.surface_pieces_dropped = surf.pieces_dropped
+    if surf.pieces_dropped:
+        out.warnings.append(f"the surface came in {1 + surf.pieces_dropped} pieces; only the largest is kept")
     ch.model_volume_mm3 = float(trimesh.Trimesh(surf.vertices, surf.faces, process=False).volume)
     ch.volume_ratio = ch.model_volume_mm3 / ch.label_volume_mm3
     ch.refined_fraction, ch.median_shift_mm = surf.refined_fraction, surf.median_shift_mm

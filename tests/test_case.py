@@ -139,3 +139,57 @@ def test_bad_frame_matrix_fails_only_that_level(case):
     c = read_case(case)
     assert "frames.json: L4" in c.level_problems["L4"] and "rotation" in c.level_problems["L4"]
     assert "L5" in c.fittable
+
+
+def _turned(F, deg=10.0):
+    """A frame turned by ``deg`` about its X axis (an anatomical frame of that level)."""
+    from scipy.spatial.transform import Rotation
+
+    M = np.asarray(F, float).copy()
+    M[:3, :3] = M[:3, :3] @ Rotation.from_euler("x", deg, degrees=True).as_matrix()
+    return M
+
+
+def test_anatomical_frames_are_read(case):
+    f = json.loads((case / "frames.json").read_text())
+    f["anatomical"] = {"L4": _turned(f["L4"]).tolist()}
+    (case / "frames.json").write_text(json.dumps(f))
+    c = read_case(case)
+    assert set(c.anatomical) == {"L4"}
+    np.testing.assert_allclose(c.anatomical["L4"], _turned(f["L4"]))
+    assert c.levels == ["L4", "L5"] and c.frames_given == {"L4", "L5"}
+
+
+def test_anatomical_frames_of_lps_models_are_turned_to_ras(tmp_path):
+    ras, _, _ = write_case(tmp_path / "ras", levels=("L4",), seed=9)
+    lps, _, _ = write_case(tmp_path / "lps", levels=("L4",), seed=9, space="LPS")
+    for root in (ras, lps):
+        f = json.loads((root / "frames.json").read_text())
+        f["anatomical"] = {"L4": _turned(f["L4"]).tolist()}
+        (root / "frames.json").write_text(json.dumps(f))
+    np.testing.assert_allclose(read_case(ras).anatomical["L4"], read_case(lps).anatomical["L4"], atol=1e-9)
+
+
+@pytest.mark.parametrize("value, words", [
+    ([1, 2], "anatomical.*object"),
+    ({"L9": np.eye(4).tolist()}, "'L9' is not a level"),
+    ({"L4": [[1, 0, 0], [0, 1, 0]]}, "anatomical.L4.*4x4"),
+    ({"L4": (2 * np.eye(4)).tolist()}, "anatomical.L4"),
+    ({"L4": np.diag([1.0, 1.0, -1.0, 1.0]).tolist()}, "anatomical.L4.*rotation"),
+])
+def test_bad_anatomical_frames_are_refused(case, value, words):
+    f = json.loads((case / "frames.json").read_text())
+    f["anatomical"] = value
+    (case / "frames.json").write_text(json.dumps(f))
+    with pytest.raises(CaseError, match=words):
+        read_case(case)
+
+
+def test_frames_beside_the_models_serve_a_case_without_frames(case):
+    """A models directory as ``spinereport models`` writes it (frames.json inside)."""
+    f = json.loads((case / "frames.json").read_text())
+    f["anatomical"] = {"L5": _turned(f["L5"]).tolist()}
+    (case / "models" / "frames.json").write_text(json.dumps(f))
+    (case / "frames.json").unlink()
+    c = read_case(case)
+    assert c.frames_given == {"L4", "L5"} and set(c.anatomical) == {"L5"}

@@ -144,14 +144,16 @@ def test_cli_bad_arguments_exit_2(tmp_path, capsys):
 
 
 def test_written_ct_gives_the_models_back(tmp_path):
-    """The simulated CT and labels, through ``spinereport models``, give the case's levels
-    and frames near the true body centroids."""
+    """The simulated clinical CT and labels, through ``spinereport models``, give the case's
+    levels, frames near the true body centroids and anatomical axes near the true ones."""
+    from spinereport.axes import axis_angles_deg
     from spinereport.ctmodels import build_models
 
     case = simulate_case(tmp_path / "c", modality="eos", seed=2, levels="T12-L1", pixel_mm=2.0,
-                         write_ct=True)
+                         write_ct=True, ct_protocol="iso-1.5", bone_density="osteoporotic")
     built = build_models(case / "ct" / "ct.nii.gz", case / "ct" / "labels.nii.gz", tmp_path / "m")
     assert list(built) == ["T12", "L1"]
     frames = json.loads((case / "frames.json").read_text())
     for lv, b in built.items():
         assert np.linalg.norm(b.frame[:3, 3] - np.asarray(frames[lv])[:3, 3]) < 1.0
+        assert axis_angles_deg(b.anatomical[:3, :3], np.asarray(frames["anatomical"][lv])[:3, :3]).max() < 2.0

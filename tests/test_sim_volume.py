@@ -53,3 +53,55 @@ def test_subvolume_values():
 def test_surface_from_volume_needs_bone():
     with pytest.raises(ValueError):
         surface_from_volume(np.zeros((5, 5, 5)), np.eye(4))
+
+
+@pytest.fixture(scope="module")
+def clinical():
+    """A thick-slice clinical CT of T12-L1 (adult bone) with rib heads, and the truth."""
+    from spinereport.ctmodels import TOTALSEGMENTATOR_V2_INV
+    from spinereport.sim.anatomy import rib_capsules
+    from spinereport.sim.spine import STANDING, spine_poses
+    from spinereport.sim.volume import BONE_DENSITIES, CT_PROTOCOLS, clinical_ct
+
+    levels = ("T12", "L1")
+    verts = {lv: procedural_vertebra(lv) for lv in levels}
+    S = spine_poses(verts, STANDING)
+    true = {lv: (verts[lv].vertices @ S[lv][:3, :3].T + S[lv][:3, 3], verts[lv].faces) for lv in levels}
+    ribs = {lv: [(S[lv][:3, :3] @ a + S[lv][:3, 3], S[lv][:3, :3] @ b + S[lv][:3, 3], r)
+                 for a, b, r in rib_capsules(lv)] for lv in levels}
+    ct = clinical_ct(true, protocol=CT_PROTOCOLS["chest-2.5"], density=BONE_DENSITIES["adult"],
+                     rng=np.random.default_rng(1), ribs=ribs, fine_mm=0.35,
+                     label_values={lv: TOTALSEGMENTATOR_V2_INV[lv] for lv in levels})
+    return ct, true, S, TOTALSEGMENTATOR_V2_INV
+
+
+def test_clinical_ct_sampling_bone_and_noise(clinical):
+    ct, _, S, inv = clinical
+    assert np.allclose(np.diag(ct.affine)[:3], [0.7, 0.7, 2.5])
+    assert ct.hu.dtype == np.float32 and ct.labels.dtype == np.uint8
+    lo, hi = ct.density.cancellous_hu
+    for lv in ("T12", "L1"):
+        assert lo <= ct.cancellous_hu[lv] <= hi
+        # the body's centre shows cancellous bone (with noise), below the 226 HU threshold
+        k = np.round(np.linalg.solve(ct.affine, np.r_[S[lv][:3, 3], 1.0])[:3]).astype(int)
+        core = ct.hu[k[0] - 3:k[0] + 4, k[1] - 3:k[1] + 4, k[2]]
+        assert abs(core.mean() - ct.cancellous_hu[lv]) < 25.0
+    soft = ct.hu[:5, :5, :]
+    assert abs(soft.mean() - 40.0) < 5.0 and 0.7 * 20.0 < soft.std() < 1.3 * 20.0
+
+
+def test_clinical_labels_are_like_a_networks(clinical):
+    """Each label lies within about a voxel of the true surface (mostly outside it); the
+    vertebrae's labels touch the ribs' at the joints."""
+    from scipy import ndimage
+
+    ct, true, _, inv = clinical
+    for lv in ("T12", "L1"):
+        m = ct.labels == inv[lv]
+        occ = voxelise(*true[lv], ct.affine[:3, 3], np.diag(ct.affine)[:3], ct.labels.shape).astype(bool)
+        assert (m & ~occ).sum() > (occ & ~m).sum()                # biased outward
+        assert (m & ~ndimage.binary_dilation(occ, iterations=2)).sum() < 0.01 * m.sum()
+        assert (occ & ~ndimage.binary_dilation(m, iterations=2)).sum() < 0.01 * occ.sum()
+    t12 = ct.labels == inv["T12"]
+    ribs = np.isin(ct.labels, [103, 115])
+    assert ribs.any() and (ndimage.binary_dilation(t12) & ribs).any()

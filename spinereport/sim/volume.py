@@ -239,21 +239,25 @@ class BoneDensity:
     cortical_mm : float
         Cortical shell thickness, mm.
     cortical_hu : float
-        Value of solid cortical bone, HU (the CT shows less where the shell is thinner
-        than its resolution).
+        Value of the shell's bone, HU (the CT shows less: the shell is thinner than its
+        resolution).
     """
 
     name: str
     cancellous_hu: tuple
     cortical_mm: float
-    cortical_hu: float = 1400.0
+    cortical_hu: float = 1200.0
 
 
-#: Cancellous bone by bone density: young 250-300 HU, adult 150-200, osteoporotic 60-120.
+#: Cancellous bone by bone density: young 250-300 HU, adult 150-200, osteoporotic 60-120;
+#: the vertebral shell 0.3-0.5 mm thick (a mean 0.38 mm in the lumbar body: Silva MJ, Wang C,
+#: Keaveny TM, Hayes WC. Direct and computed tomography thickness measurements of the
+#: human, lumbar vertebral shell and endplate. Bone 1994;15:409-414,
+#: doi:10.1016/8756-3282(94)90817-6), of porous bone (1200 HU).
 BONE_DENSITIES: dict[str, BoneDensity] = {d.name: d for d in (
-    BoneDensity("young", (250.0, 300.0), 1.0),
-    BoneDensity("adult", (150.0, 200.0), 0.8),
-    BoneDensity("osteoporotic", (60.0, 120.0), 0.5),
+    BoneDensity("young", (250.0, 300.0), 0.5),
+    BoneDensity("adult", (150.0, 200.0), 0.4),
+    BoneDensity("osteoporotic", (60.0, 120.0), 0.3),
 )}
 
 #: TotalSegmentator v2 ("total" task) values of the ribs: (side, number) -> value.

@@ -1,0 +1,117 @@
+"""Surfaces from labels and CT edges (ctsurface, _ctedges)."""
+import numpy as np
+import pytest
+import trimesh
+from scipy.special import ndtr
+
+from spinereport import _ctedges as ce
+from spinereport.ctsurface import SurfaceOptions, clean_label, keep_largest_piece, label_surface, taubin_smooth
+
+
+def _sphere_ct(spacing, radius=12.0, centre=(0.3, -0.2, 0.4), *, extent=None, blur=0.6, cortex=0.0, rng=None):
+    """A ball on an anisotropic grid (half-width ``extent + 8`` mm): its label (voxel
+    centres inside), and a CT of it."""
+    spacing = np.asarray(spacing, float)
+    n = np.ceil(2 * ((radius if extent is None else extent) + 8) / spacing).astype(int)
+    origin = -spacing * (n - 1) / 2
+    A = np.eye(4)
+    A[:3, :3] = np.diag(spacing)
+    A[:3, 3] = origin
+    P = np.stack(np.meshgrid(*[origin[k] + spacing[k] * np.arange(n[k]) for k in range(3)], indexing="ij"), -1)
+    r = np.linalg.norm(P - centre, axis=-1)
+    s = np.sqrt(blur ** 2 + (spacing ** 2 / 12).mean())
+    hu = 40.0 + 160.0 * ndtr((radius - r) / s)
+    if cortex:
+        hu += 1100.0 * cortex * np.exp(-0.5 * ((r - radius + cortex / 2) / s) ** 2) / (s * np.sqrt(2 * np.pi))
+    if rng is not None:
+        hu += rng.normal(0.0, 10.0, hu.shape)
+    return hu.astype(np.float32), A, r < radius
+
+
+def test_taubin_smoothing_does_not_shrink():
+    s = trimesh.creation.icosphere(subdivisions=4, radius=10.0)
+    V = s.vertices + np.random.default_rng(0).normal(0.0, 0.2, s.vertices.shape)
+    Vs = taubin_smooth(V, s.faces, iterations=20)
+    r = np.linalg.norm(Vs, axis=1)
+    assert abs(r.mean() - 10.0) < 0.05 and r.std() < 0.5 * np.linalg.norm(V, axis=1).std()
+
+
+def test_keep_largest_piece():
+    a = trimesh.creation.icosphere(radius=5.0)
+    b = trimesh.creation.icosphere(radius=1.0)
+    b.apply_translation((20, 0, 0))
+    m = trimesh.util.concatenate([a, b])
+    V, F, dropped = keep_largest_piece(m.vertices, m.faces)
+    assert dropped == 1 and len(F) == len(a.faces) and trimesh.Trimesh(V, F).volume > 0
+
+
+def test_clean_label_keeps_the_largest_piece_filled():
+    m = np.zeros((20, 20, 20), bool)
+    m[2:10, 2:10, 2:10] = True
+    m[5, 5, 5] = False                          # a cavity
+    m[15:17, 15:17, 15:17] = True               # a stray piece
+    kept, dropped = clean_label(m)
+    assert kept[5, 5, 5] and not kept[15, 15, 15] and dropped.tolist() == [8]
+    with pytest.raises(ValueError, match="empty"):
+        clean_label(np.zeros((3, 3, 3), bool))
+
+
+@pytest.mark.parametrize("spacing", [(0.7, 0.7, 3.0), (1.5, 1.5, 1.5)])
+def test_label_surface_has_no_stair_steps(spacing):
+    """A ball labelled on thick slices: the label surface is one closed piece, its radius
+    within a fraction of a slice everywhere (no steps), its volume kept."""
+    hu, A, mask = _sphere_ct(spacing)
+    S = label_surface(hu, A, mask, options=SurfaceOptions(mode="label"))
+    m = trimesh.Trimesh(S.vertices, S.faces)
+    assert m.is_watertight and S.pieces_dropped == 0
+    r = np.linalg.norm(S.vertices - (0.3, -0.2, 0.4), axis=1)
+    assert abs(np.median(r) - 12.0) < 0.25
+    assert np.percentile(np.abs(r - 12.0), 95) < 0.3 * max(spacing)
+
+
+def test_auto_surface_moves_a_biased_label_to_the_edge():
+    """A label 1 mm too large on a 1.5 mm CT: auto brings the surface back to the edge."""
+    rng = np.random.default_rng(2)
+    hu, A, _ = _sphere_ct((1.5, 1.5, 1.5), blur=0.8, cortex=0.4, rng=rng)
+    _, _, big = _sphere_ct((1.5, 1.5, 1.5), radius=13.0, extent=12.0)
+    lab = label_surface(hu, A, big, options=SurfaceOptions(mode="label"))
+    auto = label_surface(hu, A, big, options=SurfaceOptions(mode="auto"))
+    r_lab = np.median(np.linalg.norm(lab.vertices - (0.3, -0.2, 0.4), axis=1))
+    r_auto = np.median(np.linalg.norm(auto.vertices - (0.3, -0.2, 0.4), axis=1))
+    assert abs(r_lab - 13.0) < 0.3
+    assert abs(r_auto - 12.0) < 0.25
+    assert auto.refined_fraction > 0.8
+
+
+def test_edge_model_finds_a_thin_cortex_edge_where_half_maximum_does_not():
+    """Profiles across a blurred thin cortex over low-density bone: the fitted edge is
+    within 0.1 mm, the half-maximum crossing lies outside by more than 0.3 mm."""
+    t = np.arange(-5.0, 5.0, 0.15)
+    sig = 1.0
+    rows = []
+    for e in (-0.6, 0.0, 0.5):
+        inside = ndtr((e - t) / sig)
+        layer = np.exp(-0.5 * ((t - e + 0.2) / sig) ** 2) / (sig * np.sqrt(2 * np.pi))
+        rows.append(40.0 + 50.0 * inside + 1100.0 * 0.4 * layer)
+    p = np.array(rows)
+    fit = ce.fit_edges(p, t, np.full(3, sig), np.full(3, 1.5))
+    assert np.allclose(fit.offset, [-0.6, 0.0, 0.5], atol=0.1)
+    assert (fit.r2 > 0.99).all()
+    half = []
+    for row in p:
+        k = int(np.argmax(row))
+        level = (row[k] + 40.0) / 2
+        j = k + int(np.argmax(row[k:] < level))
+        half.append(t[j - 1] + (row[j - 1] - level) / (row[j - 1] - row[j]) * (t[j] - t[j - 1]))
+    assert (np.array(half) - [-0.6, 0.0, 0.5] > 0.3).all()
+    sxy, sz = ce.estimate_blur(np.repeat(p, 20, axis=0), t, np.full(60, 1.5), np.zeros(60), min_profiles=30)
+    assert sxy == pytest.approx(1.0, abs=0.2) and np.isnan(sz)
+
+
+def test_label_surface_bad_input():
+    with pytest.raises(ValueError, match="mode"):
+        SurfaceOptions(mode="marching")
+    with pytest.raises(ValueError, match="shape"):
+        label_surface(np.zeros((4, 4, 4)), np.eye(4), np.ones((3, 3, 3), bool))
+    with pytest.raises(ValueError, match="empty"):
+        label_surface(np.zeros((4, 4, 4)), np.eye(4), np.zeros((4, 4, 4), bool))
