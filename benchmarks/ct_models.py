@@ -75,8 +75,6 @@ def half_maximum_offsets(hu, A, V, N, reach=4.0):
 
 
 def real(path: Path) -> None:
-    import nibabel as nib
-
     hu, A = ctmodels.read_ct(path / "ct.nii.gz")
     seg = ctmodels.read_segmentation(path, hu.shape, A)
     print(f"real CT {path}: {hu.shape}, voxel {np.round(np.sqrt((A[:3, :3] ** 2).sum(0)), 3).tolist()} mm")
@@ -186,15 +184,21 @@ def sim(work: Path, *, protocols, densities, levels, seed, modes) -> None:
 
 # ------------------------------------------------------------------ fits
 
-def _fit(case: Path):
+def _fit_errors(case: Path) -> dict:
+    """Relative-pose errors (level -> (6,)) of ``spinereport run`` on a case, kept beside it
+    (``<case>.errors.json``) so that later invocations reuse them."""
     from spinereport.pipeline import RunOptions, run_case
 
+    keep = case.with_name(case.name + ".errors.json")
+    if keep.is_file():
+        return {lv: np.asarray(e, float) for lv, e in json.loads(keep.read_text()).items()}
+    t = time.perf_counter()
     out = run_case(case, options=RunOptions(report=False))
-    return getattr(out, "result", out)
-
-
-def _errors(result) -> dict:
-    return {lv: np.asarray(e, float) for lv, e in result.errors.items()}
+    result = getattr(out, "result", out)
+    errors = {lv: np.asarray(e, float) for lv, e in result.errors.items()}
+    keep.write_text(json.dumps({lv: e.tolist() for lv, e in errors.items()}))
+    log(f"fitted {case.name} in {time.perf_counter() - t:.0f} s")
+    return errors
 
 
 def _rmse(E):
@@ -242,18 +246,14 @@ def fits(work: Path, *, protocols, densities, levels, seeds, modality, true_fram
                 case = simulate(work, protocol=protocol, density=density, levels=levels, seed=seed,
                                 modality=modality, pixel_mm=None)
                 if true_err is None:         # the same radiographs and clicks for every protocol
-                    t = time.perf_counter()
-                    true_err = _errors(_fit(case))
+                    true_err = _fit_errors(case)
                     errs["true"].append(true_err)
-                    log(f"fitted {case.name} with the true surfaces in {time.perf_counter() - t:.0f} s")
                 variants = [(f"{protocol}/{density}", True)] + (
                     [(f"{protocol}/{density} (true frames)", False)] if true_frames else [])
                 for name, own in variants:
                     bc = built_case(case, case.with_name(case.name + ("-built" if own else "-built-tf")),
                                     own_frames=own)
-                    t = time.perf_counter()
-                    errs[name].append(_errors(_fit(bc)))
-                    log(f"fitted {bc.name} in {time.perf_counter() - t:.0f} s")
+                    errs[name].append(_fit_errors(bc))
     print(f"fits on the same radiographs and clicks ({modality}, levels {levels}, seeds {seeds[0]}-{seeds[-1]}): "
           "pooled RMSE of the relative-pose errors (deg, mm) over levels and seeds")
     print(f"{'models':34s}" + "".join(f"{c:>8s}" for c in COMPONENTS) + f"{'max |Δ| rot':>13s}{'max |Δ| tr':>12s}")

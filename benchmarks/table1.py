@@ -10,9 +10,15 @@ C7, thoracic T1-T11 against T12, lumbar L1-L4 against L5), and the mean, SD (n -
 RMSE of the pooled errors are printed in the layout of the paper's Table 1, each of ours
 followed by the paper's value in brackets.
 
+With ``--ct-protocol P [P ...]`` the models are not the paper's threshold models of a
+phantom CT but a clinical case's: each case's clinical CT of protocol P (and bone
+``--bone-density``) made by the simulator and turned into models and frames by
+``spinereport models`` (``simulate_case(models="ct")``); one table is printed per protocol.
+
 usage: benchmarks/table1.py [--seeds 3] [--first-seed 1000] [--levels C3-L5]
                             [--work out/table1] [--pixel-mm MM] [--json OUT.json]
                             [--no-image-contours]
+                            [--ct-protocol P [P ...]] [--bone-density adult]
 """
 from __future__ import annotations
 
@@ -73,8 +79,13 @@ def region_levels(result, region: str) -> list:
     return [lv for lv in LV[region] if lv != DEFAULT_REFERENCES[region] and lv in result.errors]
 
 
-def run_benchmark(work: Path, *, seeds, levels: str, pixel_mm=None, log=print, image_contours=True) -> dict:
-    """Simulate and fit every case; return pooled stats region -> modality -> stats."""
+def run_benchmark(work: Path, *, seeds, levels: str, pixel_mm=None, log=print, image_contours=True,
+                  ct_protocol=None, bone_density="adult") -> dict:
+    """Simulate and fit every case; return pooled stats region -> modality -> stats.
+
+    With ``ct_protocol``, the cases' models come from ``spinereport models`` on a clinical
+    CT of that protocol and ``bone_density``; otherwise the paper's threshold models."""
+    ct = {} if ct_protocol is None else dict(models="ct", ct_protocol=ct_protocol, bone_density=bone_density)
     from spinereport.pipeline import RunOptions, run_case
 
     pooled = {r: {m: [] for m in LABEL} for r in REGIONS}
@@ -85,7 +96,7 @@ def run_benchmark(work: Path, *, seeds, levels: str, pixel_mm=None, log=print, i
             if not (case_dir / "case.toml").is_file():
                 t = time.perf_counter()
                 simulate_case(case_dir, modality=modality, levels=levels, seed=seed, mode="phantom",
-                              pixel_mm=pixel_mm, overwrite=True)
+                              pixel_mm=pixel_mm, overwrite=True, **ct)
                 log(f"simulated {case_dir.name} in {time.perf_counter() - t:.0f} s")
             t = time.perf_counter()
             out = run_case(case_dir, options=RunOptions(image_contours=image_contours, report=False))
@@ -136,19 +147,37 @@ def main(argv=None) -> int:
     ap.add_argument("--pixel-mm", type=float, default=None, help="detector pixel (default the paper's)")
     ap.add_argument("--json", type=Path, default=None, help="also write the pooled statistics here")
     ap.add_argument("--no-image-contours", action="store_true", help="the paper's method alone")
+    ap.add_argument("--ct-protocol", nargs="+", default=None, metavar="P",
+                    help="models from spinereport models on a clinical CT of each protocol "
+                         "(thin-0.6, spine-1.0, iso-1.5, chest-2.5, abdomen-3.0); a table per protocol")
+    ap.add_argument("--bone-density", default="adult", choices=("young", "adult", "osteoporotic"),
+                    help="bone of the clinical CTs (with --ct-protocol)")
     a = ap.parse_args(argv)
     if a.seeds < 1:
         ap.error("--seeds must be at least 1")
-    a.work.mkdir(parents=True, exist_ok=True)
+    from spinereport.sim.volume import CT_PROTOCOLS
+
+    for p in a.ct_protocol or []:
+        if p not in CT_PROTOCOLS:
+            ap.error(f"--ct-protocol {p!r}: choose from {', '.join(CT_PROTOCOLS)}")
     seeds = list(range(a.first_seed, a.first_seed + a.seeds))
-    stats = run_benchmark(a.work, seeds=seeds, levels=a.levels, pixel_mm=a.pixel_mm,
-                          log=lambda m: print(m, file=sys.stderr, flush=True),
-                          image_contours=not a.no_image_contours)
-    print(format_table(stats))
+    out = {}
+    for protocol in a.ct_protocol or [None]:
+        work = a.work if protocol is None else a.work.with_name(f"{a.work.name}-{protocol}-{a.bone_density}")
+        work.mkdir(parents=True, exist_ok=True)
+        stats = run_benchmark(work, seeds=seeds, levels=a.levels, pixel_mm=a.pixel_mm,
+                              log=lambda m: print(m, file=sys.stderr, flush=True),
+                              image_contours=not a.no_image_contours, ct_protocol=protocol,
+                              bone_density=a.bone_density)
+        if protocol is not None:
+            print(f"\nModels from spinereport models on a clinical CT: protocol {protocol}, "
+                  f"{a.bone_density} bone")
+        print(format_table(stats))
+        out[protocol or "threshold"] = {r: {m: {k: (v.tolist() if hasattr(v, "tolist") else v)
+                                                for k, v in s.items()} for m, s in ms.items()}
+                                        for r, ms in stats.items()}
     if a.json:
-        a.json.write_text(json.dumps(
-            {r: {m: {k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in s.items()}
-                 for m, s in ms.items()} for r, ms in stats.items()}, indent=1))
+        a.json.write_text(json.dumps(out if a.ct_protocol else out["threshold"], indent=1))
     return 0
 
 

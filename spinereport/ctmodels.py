@@ -52,7 +52,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy import ndimage
 
 from .axes import anatomical_axes
 from .ctchecks import border_sides, separate_piece_problem, shape_problem

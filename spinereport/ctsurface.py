@@ -368,9 +368,10 @@ def label_surface(hu, affine, mask, *, others=None, options: SurfaceOptions = Su
     far = float(2.0 * spacing.max() + max_shift + 4.0)
     field = _resample(np.minimum(sdf, far), A, lo, step, shape, cval=far)
     field = ndimage.gaussian_filter(field, 0.35 * spacing.min() / step, truncate=2.5)
-    if others is not None and others.any():
-        other_sdf = _signed_distance(others & ~mask, spacing)
-        oth = _resample(np.minimum(other_sdf, far), A, lo, step, shape, cval=far)
+    if others is not None and (others & ~mask).any():
+        # only the sign of the others' field matters where it bounds this one: +far outside
+        # them, -far inside, crossing half-way between voxel centres
+        oth = _resample(np.where(others & ~mask, -far, far).astype(np.float32), A, lo, step, shape, cval=far)
     else:
         oth = None
     refined, med = float("nan"), float("nan")
