@@ -334,10 +334,11 @@ def read_case(root, *, compute_frame=body_frame) -> Case:
     points = _load_json(root / "points.json", "points.json")
     if not isinstance(points, dict):
         _fail("points.json", "must be an object keyed by level name")
-    frames, frames_name = {}, "frames.json"
-    if not (root / "frames.json").exists() and (models_dir / "frames.json").is_file():
-        frames_name = f"{models_dir.name}/frames.json"      # as `spinereport models` writes it
-    frames_path = root / frames_name
+    frames, frames_name, frames_path = {}, "frames.json", root / "frames.json"
+    if not frames_path.exists() and (models_dir / "frames.json").is_file():
+        # as `spinereport models` writes it, beside the models
+        frames_path = models_dir / "frames.json"
+        frames_name = f"{mcfg.get('dir', 'models')}/frames.json"
     if frames_path.exists():
         frames = _load_json(frames_path, frames_name)
         if not isinstance(frames, dict):

@@ -329,7 +329,7 @@ def clinical_ct(surfaces: dict, *, protocol: CTProtocol, density: BoneDensity, r
     field of up to ``label_error_vox`` (with the defaults the boundaries lie between the
     bone's edge and half a voxel outside it, and the voxels' own quantisation adds up to half a
     voxel either way: off by up to a voxel, mostly outward, as TotalSegmentator's T12 of
-    the tests lies a median 0.5 mm outside the bone's edge at 1.5 mm); narrow gaps between two
+    the tests lies a median 0.7 mm outside the bone's edge at 1.5 mm); narrow gaps between two
     structures (facet joints, costovertebral joints) are labelled, so neighbouring labels
     touch; and some levels get a small stray island of their label a few millimetres
     outside the bone (``stray_fragments``).
@@ -391,43 +391,10 @@ def clinical_ct(surfaces: dict, *, protocol: CTProtocol, density: BoneDensity, r
         w_lo, w_hi = lo + i0 * s, lo + i1 * s
         nf = np.ceil((w_hi - w_lo) / f).astype(int) + 1 + 2 * np.ceil(s / f).astype(int)
         f_origin = w_lo - np.ceil(s / f) * f
-        occ = voxelise(V, F, f_origin, (f, f, f), nf)
-        shell, core = _shell_and_core(occ, density.cortical_mm / f)
-        mu = (shell * np.float32(density.cortical_hu - hu_soft)
-              + core * np.float32(canc[lv] - hu_soft)).astype(np.float32)
-        fracs = [(label_values[lv], occ.astype(np.float32))]
-        if ribs.get(lv):
-            cx = float(np.mean(V[:, 0]))
-            for side in ("left", "right"):
-                caps = [(np.asarray(a, np.float32), np.asarray(b, np.float32), float(r))
-                        for a, b, r in ribs[lv] if ((a[0] + b[0]) / 2 > cx) == (side == "right")]
-                if not caps:
-                    continue
-                ends = np.concatenate([[a - r, a + r, b - r, b + r] for a, b, r in caps])
-                j0 = np.clip(np.floor((ends.min(0) - f_origin) / f).astype(int), 0, nf)
-                j1 = np.clip(np.ceil((ends.max(0) - f_origin) / f).astype(int) + 1, 0, nf)
-                if (j1 <= j0).any():
-                    continue
-                axes = [(f_origin[k] + f * np.arange(j0[k], j1[k])).astype(np.float32) for k in range(3)]
-                P = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
-                dside = np.min([_capsule_distance(P, a, b, r) for a, b, r in caps], axis=0)
-                del P
-                wsl = tuple(slice(j0[k], j1[k]) for k in range(3))
-                # a millimetre of joint space between the rib and the vertebra
-                near = ndimage.gaussian_filter(occ[wsl].astype(np.float32), 1.0 / f, truncate=3.0) > 0.1587
-                rib = np.zeros(occ.shape, bool)
-                rib[wsl] = (dside < 0) & ~near & (occ[wsl] == 0)
-                rcore = np.zeros(occ.shape, bool)
-                rcore[wsl] = rib[wsl] & (dside < -density.cortical_mm)
-                mu += ((rib & ~rcore) * np.float32(density.cortical_hu - hu_soft)
-                       + rcore * np.float32(canc[lv] - hu_soft)).astype(np.float32)
-                fracs.append((RIB_LABELS[(side, int(lv[1:]))], rib.astype(np.float32)))
-        # scanner blur: pixel box and kernel in-plane, slice box along z
-        for ax in (0, 1):
-            ndimage.uniform_filter1d(mu, max(1, int(round(protocol.pixel_mm / f))), axis=ax, output=mu)
-            ndimage.gaussian_filter1d(mu, sig_xy / f, axis=ax, output=mu, truncate=3.0)
-        ndimage.uniform_filter1d(mu, max(1, int(round(protocol.slice_mm / f))), axis=2, output=mu)
-        ndimage.gaussian_filter1d(mu, 0.25 / f, axis=2, output=mu, truncate=3.0)
+        mu, fracs = _window_bone(V, F, ribs.get(lv, []), f_origin, f, nf, density=density,
+                                 cancellous_hu=canc[lv], hu_soft=hu_soft, value=label_values[lv],
+                                 number=int(lv[1:]) if lv.startswith("T") else 0)
+        _scanner_blur(mu, protocol, f)
         grid = [np.arange(i0[k], i1[k] + 1) for k in range(3)]
         sl = tuple(slice(i0[k], i1[k] + 1) for k in range(3))
         coords = np.meshgrid(*[((lo[k] + grid[k] * s[k]) - f_origin[k]) / f for k in range(3)],
@@ -452,6 +419,54 @@ def clinical_ct(surfaces: dict, *, protocol: CTProtocol, density: BoneDensity, r
     A[:3, :3] = np.diag(s)
     A[:3, 3] = lo
     return ClinicalCT(hu, labels, A, protocol, density, canc)
+
+
+def _window_bone(V, F, ribs, f_origin, f, nf, *, density, cancellous_hu, hu_soft, value, number):
+    """One level's bone on its fine window: the excess over soft tissue (HU) and, for the
+    labels, the occupancy of the vertebra and of each rib (label value, float32 0/1)."""
+    occ = voxelise(V, F, f_origin, (f, f, f), nf)
+    shell, core = _shell_and_core(occ, density.cortical_mm / f)
+    mu = (shell * np.float32(density.cortical_hu - hu_soft)
+          + core * np.float32(cancellous_hu - hu_soft)).astype(np.float32)
+    fracs = [(value, occ.astype(np.float32))]
+    cx = float(np.mean(V[:, 0]))
+    for side in ("left", "right"):
+        caps = [(np.asarray(a, np.float32), np.asarray(b, np.float32), float(r))
+                for a, b, r in ribs if ((a[0] + b[0]) / 2 > cx) == (side == "right")]
+        if not caps:
+            continue
+        ends = np.concatenate([[a - r, a + r, b - r, b + r] for a, b, r in caps])
+        j0 = np.clip(np.floor((ends.min(0) - f_origin) / f).astype(int), 0, nf)
+        j1 = np.clip(np.ceil((ends.max(0) - f_origin) / f).astype(int) + 1, 0, nf)
+        if (j1 <= j0).any():
+            continue
+        axes = [(f_origin[k] + f * np.arange(j0[k], j1[k])).astype(np.float32) for k in range(3)]
+        P = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
+        dside = np.min([_capsule_distance(P, a, b, r) for a, b, r in caps], axis=0)
+        del P
+        wsl = tuple(slice(j0[k], j1[k]) for k in range(3))
+        # a millimetre of joint space between the rib and the vertebra
+        near = ndimage.gaussian_filter(occ[wsl].astype(np.float32), 1.0 / f, truncate=3.0) > 0.1587
+        rib = np.zeros(occ.shape, bool)
+        rib[wsl] = (dside < 0) & ~near & (occ[wsl] == 0)
+        rcore = np.zeros(occ.shape, bool)
+        rcore[wsl] = rib[wsl] & (dside < -density.cortical_mm)
+        mu += ((rib & ~rcore) * np.float32(density.cortical_hu - hu_soft)
+               + rcore * np.float32(cancellous_hu - hu_soft)).astype(np.float32)
+        fracs.append((RIB_LABELS[(side, number)], rib.astype(np.float32)))
+    return mu, fracs
+
+
+def _scanner_blur(mu, protocol: CTProtocol, f: float) -> None:
+    """The protocol's point-spread function on a fine grid of step ``f``, in place: the
+    pixel's box and the kernel's Gaussian in-plane, the slice's box (and a little Gaussian)
+    along z."""
+    sig_xy = protocol.kernel_fwhm_mm / 2.3548
+    for ax in (0, 1):
+        ndimage.uniform_filter1d(mu, max(1, int(round(protocol.pixel_mm / f))), axis=ax, output=mu)
+        ndimage.gaussian_filter1d(mu, sig_xy / f, axis=ax, output=mu, truncate=3.0)
+    ndimage.uniform_filter1d(mu, max(1, int(round(protocol.slice_mm / f))), axis=2, output=mu)
+    ndimage.gaussian_filter1d(mu, 0.25 / f, axis=2, output=mu, truncate=3.0)
 
 
 def _touching(labels, spacing, *, gap_mm: float = 2.0):
