@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["MAX_SEPARATE_FRACTION", "MAX_BODY_ASPECT", "MAX_REACH", "border_sides",
+__all__ = ["MAX_SEPARATE_FRACTION", "MAX_BODY_ASPECT", "MAX_REACH", "border_sides", "box_border_sides",
            "separate_piece_problem", "shape_problem"]
 
 #: A separate piece of a label larger than this fraction of the vertebra is another object.
@@ -28,6 +28,18 @@ MAX_SEPARATE_FRACTION = 0.1
 MAX_BODY_ASPECT = 1.6
 #: Farthest point from the body centre, in units of the body's mean size.
 MAX_REACH = 5.0
+
+
+_SIDES = ("right", "left", "anterior", "posterior", "superior", "inferior")
+
+
+def _side_name(affine, axis: int, high: bool) -> str:
+    """The patient side (from the volume's centre) of the border face at the low or high
+    end of index ``axis``."""
+    names = (("left", "right"), ("posterior", "anterior"), ("inferior", "superior"))
+    col = np.asarray(affine, float)[:3, axis]
+    k = int(np.argmax(np.abs(col)))             # the patient axis this index axis runs along
+    return names[k][int(high == (col[k] > 0))]
 
 
 def border_sides(mask, affine) -> list[str]:
@@ -49,17 +61,22 @@ def border_sides(mask, affine) -> list[str]:
     A = np.asarray(affine, float)
     if mask.ndim != 3 or A.shape != (4, 4):
         raise ValueError("mask must be 3-D and affine 4x4")
-    names = (("left", "right"), ("posterior", "anterior"), ("inferior", "superior"))
-    out = []
+    out = {_side_name(A, ax, high) for ax in range(3) for high in (False, True)
+           if np.take(mask, mask.shape[ax] - 1 if high else 0, axis=ax).any()}
+    return sorted(out, key=_SIDES.index)
+
+
+def box_border_sides(lo, hi, shape, affine) -> list[str]:
+    """:func:`border_sides` of a mask whose bounding box is voxel ``lo`` to ``hi``
+    (exclusive) in a volume of ``shape``: the border faces the box reaches."""
+    A = np.asarray(affine, float)
+    out = set()
     for ax in range(3):
-        col = A[:3, ax]
-        k = int(np.argmax(np.abs(col)))             # the patient axis this index axis runs along
-        up = col[k] > 0                             # index grows toward R, A or S
-        for end, grows in ((0, False), (mask.shape[ax] - 1, True)):
-            face = np.take(mask, end, axis=ax)
-            if face.any():
-                out.append(names[k][int(grows == up)])
-    return sorted(set(out), key=["right", "left", "anterior", "posterior", "superior", "inferior"].index)
+        if lo[ax] <= 0:
+            out.add(_side_name(A, ax, False))
+        if hi[ax] >= shape[ax]:
+            out.add(_side_name(A, ax, True))
+    return sorted(out, key=_SIDES.index)
 
 
 def separate_piece_problem(dropped_voxels, kept_voxels, voxel_mm3: float) -> str:

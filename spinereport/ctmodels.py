@@ -52,15 +52,16 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy import ndimage
 
 from .axes import anatomical_axes
-from .ctchecks import border_sides, separate_piece_problem, shape_problem
+from .ctchecks import border_sides, box_border_sides, separate_piece_problem, shape_problem
 from .ctsurface import BONE_THRESHOLD_HU, SURFACE_MODES, SurfaceOptions, clean_label, label_surface, \
     surface_from_volume
 from .levels import LEVELS, parse_levels, sort_levels
 from .models import LPS_TO_RAS, body_part
 
-__all__ = ["TOTALSEGMENTATOR_V2", "TOTALSEGMENTATOR_V2_INV", "BONE_THRESHOLD_HU", "OTHER_BONE_MASKS",
+__all__ = ["TOTALSEGMENTATOR_V2", "TOTALSEGMENTATOR_V2_INV", "BONE_THRESHOLD_HU", "OTHER_BONE_MASKS", "OTHER_VALUE",
            "MODELS_FORMAT", "ModelsOptions", "LabelChecks", "LevelModel", "Segmentation",
            "surface_from_volume", "read_ct", "read_labels", "read_segmentation", "build_level",
            "build_models", "add_arguments", "run"]
@@ -295,23 +296,42 @@ def _read_dicom_series(d: Path):
 
 @dataclass(frozen=True)
 class Segmentation:
-    """The labels read for ``spinereport models``.
+    """The labels read for ``spinereport models``: one label map, kept once.
 
     Attributes
     ----------
-    vertebrae : dict level -> (nx, ny, nz) bool
-        Each labelled level's mask, cranial first.
-    others : (nx, ny, nz) bool
-        Every other labelled structure (ribs, sacrum, ... in a multilabel map; the other
-        bones' masks in a directory).
+    labels : (nx, ny, nz) integer array
+        The label map on the CT grid, 0 = nothing (a directory of masks is merged into one:
+        each level gets its TotalSegmentator value, the other bones :data:`OTHER_VALUE`).
+    values : dict level -> int
+        Each labelled level's value, cranial first; every other non-zero value is another
+        structure (ribs, sacrum, ...).
     """
 
-    vertebrae: dict
-    others: np.ndarray
+    labels: np.ndarray
+    values: dict
+
+    def mask(self, level: str) -> np.ndarray:
+        """``level``'s label, (nx, ny, nz) bool."""
+        return self.labels == self.values[level]
+
+    @property
+    def vertebrae(self) -> dict:
+        """Every level's mask, level -> (nx, ny, nz) bool (for small volumes)."""
+        return {lv: self.mask(lv) for lv in self.values}
+
+    @property
+    def others(self) -> np.ndarray:
+        """Every labelled structure that is not a vertebra, (nx, ny, nz) bool."""
+        return (self.labels != 0) & ~np.isin(self.labels, list(self.values.values()))
+
+
+#: The value a directory's other bones get in the merged label map.
+OTHER_VALUE = 255
 
 
 def read_segmentation(path, shape, affine, *, label_table=None) -> Segmentation:
-    """Vertebra masks and the other structures' mask, on the CT grid.
+    """The vertebrae's and the other structures' labels, on the CT grid.
 
     Parameters
     ----------
@@ -340,38 +360,42 @@ def read_segmentation(path, shape, affine, *, label_table=None) -> Segmentation:
     def load(f):
         try:
             img = nib.load(str(f))
-            a = np.asarray(img.dataobj)
+            a = np.asanyarray(img.dataobj)
         except Exception as exc:
             raise ValueError(f"{f.name}: cannot read the labels ({exc})") from None
         if a.shape[:3] != tuple(shape):
             raise ValueError(f"{f.name}: shape {a.shape} differs from the CT's {tuple(shape)}")
         if not np.allclose(img.affine, affine, atol=1e-3):
             raise ValueError(f"{f.name}: its affine differs from the CT's (not on the CT grid)")
-        return a
+        a = a.reshape(tuple(shape))
+        a = a if np.issubdtype(a.dtype, np.integer) else np.rint(a).astype(np.int32)
+        return np.maximum(a, 0) if a.min() < 0 else a
 
-    out = {}
-    others = np.zeros(tuple(shape), bool)
     if p.is_dir():
+        inv = {lv: v for v, lv in TOTALSEGMENTATOR_V2.items()}
+        labels = np.zeros(tuple(shape), np.uint8)
+        others = []
+        values = {}
         for f in sorted(p.iterdir()):
             m = re.fullmatch(r"vertebrae_([CTL]\d+)\.nii(\.gz)?", f.name)
             if m and m.group(1) in LEVELS:
                 mask = load(f) > 0
                 if mask.any():
-                    out[m.group(1)] = mask
+                    labels[mask] = inv[m.group(1)]
+                    values[m.group(1)] = inv[m.group(1)]
             elif OTHER_BONE_MASKS.fullmatch(f.name):
-                others |= load(f) > 0
+                others.append(f)
+        for f in others:                          # where a bone overlaps a vertebra, the vertebra wins
+            labels[(load(f) > 0) & (labels == 0)] = OTHER_VALUE
     elif p.is_file():
-        a = np.rint(load(p)).astype(np.int64)
-        for value, lv in table.items():
-            mask = a == value
-            if mask.any():
-                out[lv] = mask
-        others = (a != 0) & ~np.isin(a, list(table))
+        labels = load(p)
+        present = np.unique(labels)
+        values = {lv: v for v, lv in table.items() if v in present}
     else:
         raise ValueError(f"labels not found: {p}")
-    if not out:
+    if not values:
         raise ValueError(f"no vertebra labels found in {p}")
-    return Segmentation({lv: out[lv] for lv in sort_levels(out)}, others)
+    return Segmentation(labels, {lv: values[lv] for lv in sort_levels(values)})
 
 
 def read_labels(path, shape, affine, *, label_table=None) -> dict:
@@ -386,8 +410,8 @@ def read_labels(path, shape, affine, *, label_table=None) -> dict:
 
 # ------------------------------------------------------------------ building
 
-def build_level(hu, affine, mask, level: str, *, others=None, options: ModelsOptions = ModelsOptions()
-                ) -> LevelModel:
+def build_level(hu, affine, mask, level: str, *, others=None, options: ModelsOptions = ModelsOptions(),
+                border=None) -> LevelModel:
     """One level's model, frames and checks (no file is written).
 
     Parameters
@@ -402,6 +426,9 @@ def build_level(hu, affine, mask, level: str, *, others=None, options: ModelsOpt
     others : (nx, ny, nz) bool array, optional
         Every other labelled structure (other vertebrae, ribs, ...).
     options : ModelsOptions
+    border : list of str, optional
+        The sides of the whole CT that the label touches, when ``hu`` is a cut of it
+        (default: :func:`~spinereport.ctchecks.border_sides` of ``mask``).
 
     Returns
     -------
@@ -427,7 +454,7 @@ def build_level(hu, affine, mask, level: str, *, others=None, options: ModelsOpt
 
     if ch.label_voxels == 0:
         return done("the label is empty")
-    ch.touches_border = border_sides(mask, A)
+    ch.touches_border = list(border) if border is not None else border_sides(mask, A)
     if ch.touches_border:
         out.warnings.append(f"the label touches the CT's {'/'.join(ch.touches_border)} border: the vertebra "
                             "is cut by the field of view, and its model lacks what lies outside")
@@ -508,24 +535,33 @@ def build_models(ct_path, labels_path, out_dir, *, options: ModelsOptions = Mode
 
     hu, A = read_ct(ct_path)
     seg = read_segmentation(labels_path, hu.shape, A, label_table=label_table)
-    levels = list(seg.vertebrae)
+    levels = list(seg.values)
     if options.levels is not None:
-        missing = [lv for lv in options.levels if lv not in seg.vertebrae]
+        missing = [lv for lv in options.levels if lv not in seg.values]
         levels = [lv for lv in levels if lv in options.levels]
         if not levels:
             raise ValueError(f"none of the levels asked for ({', '.join(options.levels)}) is labelled; "
-                             f"labelled: {', '.join(seg.vertebrae)}")
+                             f"labelled: {', '.join(seg.values)}")
     else:
         missing = []
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    union = seg.others.copy()
-    for m in seg.vertebrae.values():
-        union |= m
+    boxes = ndimage.find_objects(seg.labels)
+    spacing = np.sqrt((A[:3, :3] ** 2).sum(axis=0))
+    pad = np.ceil(20.0 / spacing).astype(int)         # room for the surface and its checks
     built = {}
     for k, lv in enumerate(levels, 1):
-        mask = seg.vertebrae[lv]
-        res = build_level(hu, A, mask, lv, others=union & ~mask, options=options)
+        box = boxes[seg.values[lv] - 1]
+        lo = np.array([b.start for b in box])
+        hi = np.array([b.stop for b in box])
+        sides = box_border_sides(lo, hi, hu.shape, A)
+        lo, hi = np.maximum(lo - pad, 0), np.minimum(hi + pad, hu.shape)
+        sl = tuple(slice(a, b) for a, b in zip(lo, hi))
+        Ac = A.copy()
+        Ac[:3, 3] = A[:3, :3] @ lo + A[:3, 3]
+        sub = seg.labels[sl]
+        mask = sub == seg.values[lv]
+        res = build_level(hu[sl], Ac, mask, lv, others=(sub != 0) & ~mask, options=options, border=sides)
         path = out / f"{lv}.stl"
         if res.status == "ok":
             _export_stl_atomic(trimesh.Trimesh(res.vertices, res.faces, process=False), path)
