@@ -7,9 +7,11 @@ on. :func:`anatomical_axes` finds them on a closed surface in model space (RAS m
 origin
     the body centroid (:func:`spinereport.models.body_part`);
 Z (cranial)
-    the mean of the two endplates' normals: the area-weighted mean outward normal of the
-    body's cranial faces and the reversed one of its caudal faces (faces of the body part
-    whose normals lie within 40° of ±Z), iterated from the CT's +Z;
+    the mean of the two endplates' normals: the endplates are the body's faces facing
+    within 40° of ±Z, and each one's normal is that of the plane fitted to the centres of
+    its central faces (within 0.9 of the body's radius of its axis and 2 mm of the plane:
+    the rims and the pedicles' roots fall outside; a plane through the points keeps the
+    tilt of an endplate that thick slices leave terraced), iterated from the CT's +Z;
 X (right)
     the normal of the mid-sagittal symmetry plane, made perpendicular to Z: the plane that
     best maps the vertebra onto its mirror image (the trimmed mean point-to-surface
@@ -103,8 +105,41 @@ def axis_angles_deg(R_est, R_true) -> np.ndarray:
     return np.array([_angle_deg(R_est[:, k], R_true[:, k]) for k in range(3)])
 
 
-def _endplate_normal(Vc, Fn, Fa, z0, *, cone_deg=40.0, iterations=6):
-    """Z from the body faces' normals (centroids ``Vc``, unit normals ``Fn``, areas ``Fa``)."""
+def _weighted_median(x, w):
+    o = np.argsort(x)
+    cw = np.cumsum(w[o])
+    return float(x[o][np.searchsorted(cw, 0.5 * cw[-1])])
+
+
+def _endplate_plane(P, Fn, w, guess, centre, radius, *, band_mm=2.0, rounds=3):
+    """Normal of one endplate: the weighted least-squares plane through the points ``P``
+    of its central part (within ``0.9 radius`` of the body's axis through ``centre``) that
+    lie within ``band_mm`` of it (rims and lower shelves such as the pedicles' roots, which
+    face the same way, fall outside), started from the faces' mean normal."""
+    n = _unit((Fn * w[:, None]).sum(0))
+    if n @ guess < 0:
+        n = -n
+    c = P[0]
+    for _ in range(rounds):
+        h = (P - c) @ n
+        R = (P - centre) - np.outer((P - centre) @ n, n)
+        keep = (np.abs(h - _weighted_median(h, w)) < band_mm) & (np.linalg.norm(R, axis=1) < 0.9 * radius)
+        if keep.sum() < 10:
+            break
+        Pk, wk = P[keep], w[keep]
+        c = (Pk * wk[:, None]).sum(0) / wk.sum()
+        Q = Pk - c
+        m = np.linalg.eigh((Q * wk[:, None]).T @ Q)[1][:, 0]
+        n = m if m @ n >= 0 else -m
+    return n
+
+
+def _endplate_normal(Vc, Fn, Fa, z0, centre, radius, *, cone_deg=40.0, iterations=6):
+    """Z from the body's faces (centroids ``Vc``, unit normals ``Fn``, areas ``Fa``): the
+    faces facing within ``cone_deg`` of ±Z are the two endplates; each endplate's normal is
+    that of a plane fitted to its faces' centroids (:func:`_endplate_plane`). A plane
+    through the points keeps the endplate's tilt where thick slices leave it terraced;
+    the mean of the faces' normals alone would lean toward the slices' normal."""
     z = _unit(z0)
     c = np.cos(np.radians(cone_deg))
     for _ in range(iterations):
@@ -112,8 +147,8 @@ def _endplate_normal(Vc, Fn, Fa, z0, *, cone_deg=40.0, iterations=6):
         up, down = d > c, d < -c
         if up.sum() < 10 or down.sum() < 10:
             return None
-        ns = _unit((Fn[up] * Fa[up, None]).sum(0))
-        ni = _unit((Fn[down] * Fa[down, None]).sum(0))
+        ns = _endplate_plane(Vc[up], Fn[up], Fa[up], z, centre, radius)
+        ni = _endplate_plane(Vc[down], Fn[down], Fa[down], -z, centre, radius)
         z = _unit(ns - ni)
     spread = []
     for sel, n in ((up, ns), (down, ni)):
@@ -199,7 +234,11 @@ def anatomical_axes(vertices, faces, *, body=None, voxel_mm: float = 1.0, n_poin
     inside = ((idx >= 0) & (idx < np.array(region.shape))).all(1)
     in_body = np.zeros(len(Fc), bool)
     in_body[inside] = region[idx[inside, 0], idx[inside, 1], idx[inside, 2]]
-    ez = _endplate_normal(Fc[in_body], Fn[in_body], area[in_body], np.array([0.0, 0.0, 1.0]))
+    # the body's radius about its axis (a disc of radius R has a mean squared radius R²/2)
+    Pb = np.argwhere(body.part) @ body.index_to_model[:3, :3].T + body.index_to_model[:3, 3]
+    radius = float(np.sqrt(2.0 * (((Pb - body.centre)[:, :2]) ** 2).sum(1).mean()))
+    ez = _endplate_normal(Fc[in_body], Fn[in_body], area[in_body], np.array([0.0, 0.0, 1.0]),
+                          body.centre, radius)
     if ez is None:
         return AnatomicalAxes(nan4, reason="endplates not found (too few body faces facing up or down)")
     z, wedge, spread = ez
