@@ -82,19 +82,44 @@ def sample_profiles(hu, affine, points, normals, t):
                                    ).reshape(len(points), len(t)).astype(np.float64)
 
 
-def fit_edges(profiles, t, sigma, limit, *, n_grid: int = 21) -> EdgeFit:
+def _psi(x):
+    """Integral of the standard normal CDF: ∫ Φ = x Φ(x) + φ(x)."""
+    return x * ndtr(x) + np.exp(-0.5 * x * x) / np.sqrt(2.0 * np.pi)
+
+
+def _responses(e, t, sig, box):
+    """The model's step (bone inside ``t < e``) and unit-layer responses at ``t``, for a blur
+    of a box of width ``box`` convolved with a Gaussian of ``sig`` (all (n, 1) or (n, k))."""
+    mid = e - CORTEX_MM / 2
+    wide = box > 1e-3
+    b = np.where(wide, box, 1.0)
+    step_box = sig / b * (_psi((e - t + b / 2) / sig) - _psi((e - t - b / 2) / sig))
+    layer_box = (ndtr((t - mid + b / 2) / sig) - ndtr((t - mid - b / 2) / sig)) / b
+    step = np.where(wide, step_box, ndtr((e - t) / sig))
+    layer = np.where(wide, layer_box, np.exp(-0.5 * ((t - mid) / sig) ** 2) / (sig * np.sqrt(2 * np.pi)))
+    return step, layer
+
+
+def fit_edges(profiles, t, sigma, limit, *, layer=None, box=None, valid=None, n_grid: int = 21) -> EdgeFit:
     """The blurred-edge model (module docstring) fitted to each profile.
 
     Parameters
     ----------
     profiles : (n, k) array
         CT values at offsets ``t`` along each normal, HU.
-    t : (k,) array, mm
+    t : (k,) or (n, k) array, mm
     sigma : (n,) array
-        Blur along each normal, mm.
+        Gaussian blur along each normal, mm.
     limit : (n,) array
         The offset is searched within ``±limit`` mm, on ``n_grid`` even steps (then refined
         by a parabola through the best and its neighbours).
+    layer : (n,) array, optional
+        The cortical layer's ``A`` (HU·mm) where it is known; NaN or absent: fitted.
+    box : (n,) array, optional
+        Width (mm) of a box blur along each normal, before the Gaussian (a thick slice
+        seen along the normal); default none.
+    valid : (n, k) bool array, optional
+        Samples to use (default all).
 
     Returns
     -------
@@ -108,26 +133,37 @@ def fit_edges(profiles, t, sigma, limit, *, n_grid: int = 21) -> EdgeFit:
     cost = np.full((n_grid, n), np.inf)
     pars = np.zeros((n_grid, n, 3))
     r2 = np.zeros((n_grid, n))
-    tt = t[None, :]
+    tt = np.asarray(t, float)
+    tt = tt[None, :] if tt.ndim == 1 else tt
+    bx = np.zeros((n, 1)) if box is None else np.asarray(box, float)[:, None]
+    ok_s = np.ones((n, k), bool) if valid is None else np.asarray(valid, bool)
+    p = np.where(ok_s, p, 0.0)
+    known = np.zeros(n, bool) if layer is None else np.isfinite(np.asarray(layer, float))
+    A_known = np.where(known, np.nan_to_num(np.asarray(layer, float) if layer is not None else 0.0), 0.0)
     for g, ug in enumerate(u):
         e = (ug * lim)[:, None]
-        w = np.exp(-0.5 * ((tt - e) / (2.5 * sig + 1.0)) ** 2)
-        X1 = ndtr((e - tt) / sig)
-        X2 = np.exp(-0.5 * ((tt - e + CORTEX_MM / 2) / sig) ** 2) / sig
-        wX1, wX2 = w * X1, w * X2
+        w = np.exp(-0.5 * ((tt - e) / (2.5 * sig + 0.5 * bx + 1.0)) ** 2) * ok_s
+        X1, X2 = _responses(e, tt, sig, bx)
+        # where the layer is known, fit (1, X1) to the profile less the layer
+        q = p - A_known[:, None] * X2
+        kX2 = np.where(known[:, None], 0.0, X2)
+        wX1, wX2 = w * X1, w * kX2
         # the weighted normal equations of (1, X1, X2), solved in closed form
         g00, g01, g02 = w.sum(1), wX1.sum(1), wX2.sum(1)
-        g11, g12, g22 = (wX1 * X1).sum(1), (wX1 * X2).sum(1), (wX2 * X2).sum(1)
-        b0, b1, b2 = (w * p).sum(1), (wX1 * p).sum(1), (wX2 * p).sum(1)
+        g11, g12, g22 = (wX1 * X1).sum(1), (wX1 * kX2).sum(1), (wX2 * kX2).sum(1)
+        b0, b1, b2 = (w * q).sum(1), (wX1 * q).sum(1), (wX2 * q).sum(1)
         G = np.stack([np.stack([g00, g01, g02], -1), np.stack([g01, g11, g12], -1),
                       np.stack([g02, g12, g22], -1)], -2) + 1e-6 * np.eye(3)
         b = np.stack([b0, b1, b2], -1)
         beta = np.linalg.solve(G, b[..., None])[..., 0]
-        spp = (w * p * p).sum(1)
-        ssr = np.maximum(spp - (beta * b).sum(1), 0.0)
-        sst = np.maximum(spp - b0 * b0 / g00, 1e-9)
-        ok = beta[:, 2] >= 0.0
-        cost[g] = np.where(ok, ssr / g00, np.inf)
+        beta[:, 2] = np.where(known, A_known, beta[:, 2])
+        spp = (w * q * q).sum(1)
+        ssr = np.maximum(spp - (np.where(known[:, None], beta * [1, 1, 0], beta) * b).sum(1), 0.0)
+        b0p = (w * p).sum(1)
+        wsum = np.maximum(g00, 1e-12)                 # no sample left: the candidate fails below
+        sst = np.maximum((w * p * p).sum(1) - b0p * b0p / wsum, 1e-9)
+        ok = (beta[:, 2] >= 0.0) & (g00 > 1e-6)
+        cost[g] = np.where(ok, ssr / wsum, np.inf)
         pars[g] = beta
         r2[g] = 1.0 - ssr / sst
     best = np.argmin(cost, axis=0)
@@ -148,7 +184,32 @@ def fit_edges(profiles, t, sigma, limit, *, n_grid: int = 21) -> EdgeFit:
     return EdgeFit(off, np.where(found, r2[best, cols], np.nan), P[:, 0] + P[:, 1], P[:, 0], P[:, 2])
 
 
-def estimate_blur(profiles, t, limit, slice_cos, *, min_profiles: int = 30):
+def sample_profiles_at(hu, affine, points, normals, t):
+    """:func:`sample_profiles` at offsets ``t`` of each point's own, ``(n, k)`` mm."""
+    Ainv = np.linalg.inv(np.asarray(affine, float))
+    P = points[:, None, :] + t[..., None] * normals[:, None, :]
+    idx = P.reshape(-1, 3) @ Ainv[:3, :3].T + Ainv[:3, 3]
+    return ndimage.map_coordinates(np.asarray(hu, np.float32), idx.T, order=1, mode="nearest"
+                                   ).reshape(t.shape).astype(np.float64)
+
+
+def _slice_plane_offsets(affine, points, normals, reach):
+    """Offsets along each normal (``(n, k)`` mm) where it crosses the slice planes (the
+    planes of the third index's voxel centres) within ``±reach``, and which are in range."""
+    A = np.asarray(affine, float)
+    a3 = A[:3, 2] / np.linalg.norm(A[:3, 2])
+    W = float(np.linalg.norm(A[:3, 2]))
+    # slice index (fractional) of each point, and how fast it changes along the normal
+    Ainv = np.linalg.inv(A)
+    k0 = points @ Ainv[2, :3] + Ainv[2, 3]
+    rate = (normals @ a3) / W                           # slices per mm along the normal
+    K = int(np.ceil(reach * np.abs(rate).max())) + 1
+    ks = np.floor(k0)[:, None] + np.arange(-K, K + 2)[None, :]
+    t = (ks - k0[:, None]) / np.where(np.abs(rate) > 1e-9, rate, 1e-9)[:, None]
+    return t, np.abs(t) <= reach
+
+
+def estimate_blur(profiles, t, limit, slice_cos, *, valid=None, min_profiles: int = 30):
     """The CT's blur across and along the slices, from the profiles.
 
     Parameters
@@ -158,6 +219,8 @@ def estimate_blur(profiles, t, limit, slice_cos, *, min_profiles: int = 30):
     limit : (n,) search range of each profile's offset, mm
     slice_cos : (n,) array
         ``|n_z|``: the normal's component along the slice axis.
+    valid : (n, k) bool array, optional
+        Samples to use (default all).
 
     Returns
     -------
@@ -167,7 +230,7 @@ def estimate_blur(profiles, t, limit, slice_cos, *, min_profiles: int = 30):
     best_r2 = np.full(len(profiles), -np.inf)
     best_s = np.full(len(profiles), np.nan)
     for s in _SIGMA_GRID:
-        fit = fit_edges(profiles, t, np.full(len(profiles), s), limit, n_grid=11)
+        fit = fit_edges(profiles, t, np.full(len(profiles), s), limit, valid=valid, n_grid=11)
         r2 = np.nan_to_num(fit.r2, nan=-np.inf)
         better = r2 > best_r2
         best_r2[better] = r2[better]
@@ -192,7 +255,8 @@ def edge_offsets(hu, affine, points, normals, *, max_shift_voxels: float = 1.0, 
     max_shift_voxels : float
         The edge is searched within this many voxels (along the normal) of each point.
     others : (nx, ny, nz) bool array, optional
-        Other structures' labels: a profile whose outside runs into one is not trusted.
+        Other structures' labels: a profile is cut where it runs into one (a joint), and
+        trusted only if it still sees the soft tissue beyond the edge.
     max_profiles : int
         At most this many points are fitted (an even subset); the others get NaN.
 
@@ -221,35 +285,84 @@ def edge_offsets(hu, affine, points, normals, *, max_shift_voxels: float = 1.0, 
     reach = float(limit.max()) + 3.0
     t = np.arange(-reach, reach + 1e-9, 0.15)
     prof = sample_profiles(hu, A, V[sel], N[sel], t)
+    valid = _clear_of(others, A, V[sel], N[sel], np.broadcast_to(t, prof.shape))
     sub = sel[:: max(1, len(sel) // 600)]
     pos = np.searchsorted(sel, sub)
-    sxy, sz = estimate_blur(prof[pos], t, limit[sub], nz[sub])
+    sxy, sz = estimate_blur(prof[pos], t, limit[sub], nz[sub], valid=valid[pos])
     default = 0.5 * spacing
     if not np.isfinite(sxy):
         sxy = float(max(default[0], default[1]))
     if not np.isfinite(sz):
         sz = float(max(sxy, default[2]))
     sig = np.sqrt(sxy ** 2 * (1 - nz[sel] ** 2) + sz ** 2 * nz[sel] ** 2)
-    fit = fit_edges(prof, t, sig, limit[sel])
+    fit = fit_edges(prof, t, sig, limit[sel], valid=valid)
+    t_end = np.where(valid, t[None, :], -np.inf).max(1)          # the last sample used
+    # Along the slices of a thick-slice CT, a slice holds the edge and the cortex together:
+    # those profiles are sampled on the slice planes themselves (no interpolation between
+    # slices), each slice seen as a box of its thickness along the normal, and the layer's
+    # strength, which there trades off against the edge's position, is taken from the
+    # profiles across the slices, where the CT resolves it.
+    W = float(spacing[2])
+    across = (nz[sel] < 0.3) & (np.nan_to_num(fit.r2) > 0.9)
+    along = nz[sel] > 0.85
+    oblique = (nz[sel] > 0.3) & ~along
+    if across.sum() >= 30 and W > 1.5 * max(spacing[0], spacing[1]):
+        A_ref = float(np.median(fit.layer[across]))
+    else:
+        along &= False
+        oblique &= False
+    if oblique.any():
+        # oblique normals: the interpolated profile, a slice's box along the normal and the
+        # in-plane blur (adding the interpolation's mean variance, W² n_z² / 6, moved the edge
+        # 0.1-0.2 mm outward on the simulator: along these normals it is smaller)
+        no = nz[sel][oblique]
+        sig_o = sxy * np.sqrt(1 - no ** 2)
+        refit = fit_edges(prof[oblique], t, sig_o, limit[sel][oblique], layer=np.full(oblique.sum(), A_ref),
+                          box=W * no, valid=valid[oblique])
+        sig[oblique] = np.sqrt(sig_o ** 2 + (W * no) ** 2 / 12.0)
+        for name in ("offset", "r2", "inside", "outside", "layer"):
+            getattr(fit, name)[oblique] = getattr(refit, name)
+    if along.any():
+        idx = sel[along]
+        tk, ok_k = _slice_plane_offsets(A, V[idx], N[idx], reach)
+        pk = sample_profiles_at(hu, A, V[idx], N[idx], tk)
+        ok_k &= _clear_of(others, A, V[idx], N[idx], tk)
+        nzs = nz[idx]
+        sig_k = np.sqrt(sxy ** 2 * (1 - nzs ** 2) + (0.1 * W * nzs) ** 2)
+        refit = fit_edges(pk, tk, sig_k, limit[idx], layer=np.full(len(idx), A_ref), box=W * nzs, valid=ok_k)
+        t_end[along] = np.where(ok_k, tk, -np.inf).max(1)
+        sig[along] = np.sqrt(sig_k ** 2 + (W * nzs) ** 2 / 12.0)
+        for name in ("offset", "r2", "inside", "outside", "layer"):
+            getattr(fit, name)[along] = getattr(refit, name)
     contrast = (fit.inside - fit.outside) + fit.layer / (np.sqrt(2 * np.pi) * sig)
     noise = _noise_sd(hu)
     w = np.clip((np.nan_to_num(fit.r2, nan=0.0) - 0.7) / 0.2, 0.0, 1.0)
     w *= contrast > max(80.0, 5.0 * noise)
     w *= np.abs(np.nan_to_num(fit.offset, nan=1e9)) < limit[sel] - 0.05
-    if others is not None and np.asarray(others).any():
-        out_t = np.clip(np.nan_to_num(fit.offset, nan=0.0)[:, None] + np.linspace(0.2, 1.0, 5)[None, :]
-                        * (2.0 * sig[:, None] + 1.0), -reach, reach)
-        P = V[sel, None, :] + out_t[..., None] * N[sel, None, :]
-        Ainv = np.linalg.inv(A)
-        idx = np.rint(P.reshape(-1, 3) @ Ainv[:3, :3].T + Ainv[:3, 3]).astype(int)
-        idx = np.clip(idx, 0, np.array(np.asarray(others).shape) - 1)
-        hit = np.asarray(others)[idx[:, 0], idx[:, 1], idx[:, 2]].reshape(out_t.shape).any(1)
-        w *= ~hit
+    # the soft tissue outside must be seen: enough samples beyond the edge before another
+    # structure's label begins (a joint)
+    w *= t_end - np.nan_to_num(fit.offset, nan=np.inf) >= np.maximum(1.0, 1.5 * sig)
     offset = np.full(n, np.nan)
     weight = np.zeros(n)
     offset[sel] = fit.offset
     weight[sel] = w
     return offset, weight, (float(sxy), float(sz))
+
+
+def _clear_of(others, affine, points, normals, t):
+    """Which samples (``points + t * normals``, ``t`` (n, k) ascending along each row) come
+    before the first one inside ``others`` (nearest voxel); all of them when ``others`` is
+    None. A profile running into a neighbour's label (a joint) is cut there."""
+    if others is None:
+        return np.ones(np.shape(t), bool)
+    o = np.asarray(others, bool)
+    Ainv = np.linalg.inv(np.asarray(affine, float))
+    P = points[:, None, :] + np.asarray(t)[..., None] * normals[:, None, :]
+    idx = np.rint(P.reshape(-1, 3) @ Ainv[:3, :3].T + Ainv[:3, 3]).astype(int)
+    inside = ((idx >= 0) & (idx < np.array(o.shape))).all(1)
+    hit = np.zeros(len(idx), bool)
+    hit[inside] = o[idx[inside, 0], idx[inside, 1], idx[inside, 2]]
+    return ~np.maximum.accumulate(hit.reshape(np.shape(t)), axis=1)
 
 
 def _noise_sd(hu) -> float:
