@@ -91,7 +91,7 @@ def real(path: Path) -> None:
                                      options=ctmodels.ModelsOptions(surface=mode))
             dt = time.perf_counter() - t0
             if b.status != "ok":
-                print(f"  {mode:10s} failed: {b.reason}")
+                print(f"  {mode:10s}{'-':>7s}{b.checks.volume_ratio:10.3f}  failed: {b.reason}")
                 continue
             import trimesh
 

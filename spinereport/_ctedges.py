@@ -25,6 +25,17 @@ model's edge does not.
 across the slices and over normals along them), and modelled as
 ``σ(n)² = σ_xy² (1 - n_z²) + σ_z² n_z²`` with ``n_z`` the normal's component along the
 slice axis.
+
+Thick slices (thicker than 1.5 pixels) hold an edge and its cortex in one slice, and a
+Gaussian describes neither the slice's box nor the interpolation between slices. There,
+for normals within 32° of the slice axis, the profile is sampled on the slice planes
+themselves and each slice is modelled as a box of ``W n_z`` along the normal
+(``W`` the slice thickness) blurred by the in-plane ``σ``; oblique normals (``n_z`` 0.3-0.85)
+keep the interpolated profile with the same box; and in both the layer's ``A``, which
+there trades off against the edge's position, is the median ``A`` fitted across the
+slices, where the CT resolves the cortex. The step and layer responses of a box ``b``
+blurred by ``σ`` are ``σ/b [ψ((e - t + b/2)/σ) - ψ((e - t - b/2)/σ)]`` (``ψ(x) = xΦ(x) + φ(x)``)
+and ``[Φ((t - m + b/2)/σ) - Φ((t - m - b/2)/σ)] / b`` (``m`` the layer's centre).
 """
 from __future__ import annotations
 

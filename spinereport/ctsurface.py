@@ -19,11 +19,13 @@ Three ways to make one vertebra's closed surface (:data:`SURFACE_MODES`):
     The label's surface, moved to the bone's edge where the CT shows it. Along each
     vertex's normal the CT profile is matched to a blurred bone edge (a step from the bone
     inside to the soft tissue outside plus a thin cortical layer, blurred by the CT's
-    resolution along that direction, which the matching itself estimates); where the
-    match is good the edge's offset is taken, never more than ``max_shift_voxels`` from
-    the label boundary, and the offsets are averaged over a few millimetres of surface,
-    weighted by how well each matched. Where the CT shows no edge (cancellous bone as dark
-    as soft tissue, a joint against a neighbour) the label's boundary stays. The moved
+    resolution along that direction, which the matching itself estimates; on thick slices,
+    a slice's box along the normal: :mod:`spinereport._ctedges`); where the match is good
+    the edge's offset is taken, never more than ``max_shift_voxels`` (along the normal)
+    from the label boundary, and the offsets are averaged over 2.5 mm of surface, weighted
+    by how well each matched. A profile that runs into another structure's label (a joint)
+    is cut there. Where the CT shows no edge (cancellous bone as dark as soft tissue, a
+    joint gap hidden in the neighbour's label) the label's boundary stays. The moved
     surface is built as the zero level of the label's signed distance less the offsets,
     so it is always a closed manifold.
 

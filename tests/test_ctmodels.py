@@ -209,14 +209,15 @@ def test_another_bone_in_the_label_fails(ct):
 
 def test_real_ct_t12(tmp_path):
     """A real T12 (1.5 mm) with TotalSegmentator's label: most of its cancellous bone lies
-    below 226 HU. The model is one solid close to the label's volume, its body centre in
-    the body, in front of the label's centroid; the label is cut by the field of view."""
+    below 226 HU. The model is one solid a little inside the label (which lies outside the
+    bone's edge), its body centre in the body, in front of the label's centroid; the label
+    is cut by the field of view."""
     models = ctmodels.build_models(REAL / "ct.nii.gz", REAL, tmp_path)
     b = models["T12"]
     assert b.status == "ok", b.reason
     mesh = trimesh.Trimesh(b.vertices, b.faces)
     assert mesh.is_watertight and len(mesh.split(only_watertight=False)) == 1
-    assert 0.9 <= b.checks.volume_ratio <= 1.1
+    assert 0.8 <= b.checks.volume_ratio <= 1.0
     assert b.checks.touches_border == ["posterior", "inferior"]
     img = nib.load(REAL / "vertebrae_T12.nii.gz")
     label = np.asarray(img.dataobj) > 0
