@@ -675,10 +675,10 @@ def anatomical_frames(models: dict, given: dict, *, compute=None) -> tuple[dict,
         Anatomical frames given with the case, local-anatomical → model (RAS)
         (``Case.anatomical``).
     compute : callable, optional
-        ``VertebraModel -> (4, 4)`` local-anatomical → model (RAS): axes computed from
-        the vertebra's shape, for the levels the case gives none. **The place where a
-        shape-based frame plugs in**; without one those levels keep their local frame's
-        axes (the contract's RAS axes).
+        ``VertebraModel -> (4, 4) or None`` local-anatomical → model (RAS): axes computed
+        from the vertebra's shape (:func:`spinereport.axes.model_anatomical_frame`), for
+        the levels the case gives none. Where it gives None, or without it, those levels
+        keep their local frame's axes (the contract's RAS axes).
 
     Returns
     -------
@@ -690,10 +690,9 @@ def anatomical_frames(models: dict, given: dict, *, compute=None) -> tuple[dict,
         F = np.asarray(m.frame_ct, dtype=np.float64)
         if lv in given:
             A, src = np.asarray(given[lv], dtype=np.float64), "frames.json"
-        elif compute is not None:
-            A, src = np.asarray(compute(m), dtype=np.float64), "computed"
         else:
-            A, src = F, "local frame"
+            A = compute(m) if compute is not None else None
+            A, src = (F, "local frame") if A is None else (np.asarray(A, dtype=np.float64), "computed")
         frames[lv] = np.linalg.solve(F, A)
         sources[lv] = src
     return frames, sources

@@ -20,6 +20,7 @@ from . import __version__
 from .alignment import pose_errors, region_stats, relative_poses
 from .calibration import Acquisition, build_cameras
 from .case import VIEWS, Case, read_case
+from .axes import model_anatomical_frame
 from .clinical import anatomical_frames, clinical_result
 from .edges import EdgeOptions, contour_points, detect_view, spread_mm
 from .fitting import FitOptions, PoseCost, ViewData, fit_vertebra, raster_factor, refine_vertebra
@@ -235,8 +236,8 @@ def case_result(case: Case, acq: Acquisition, results: dict, *, options: RunOpti
     poses = {lv: r.pose for lv, r in results.items() if r.status == "ok"}
     covariances = {lv: results[lv].uncertainty.cov for lv in poses if results[lv].uncertainty is not None}
     relative = relative_poses(poses, case.references, covariances=covariances)
-    # Shape-based anatomical axes would plug in here (anatomical_frames(..., compute=...)).
-    anatomical, sources = anatomical_frames({lv: case.models[lv] for lv in poses}, case.anatomical)
+    anatomical, sources = anatomical_frames({lv: case.models[lv] for lv in poses}, case.anatomical,
+                                            compute=model_anatomical_frame)
     for lv in poses:
         results[lv].anatomical_frame = case.models[lv].frame_ct @ anatomical[lv]
         results[lv].anatomical_source = sources[lv]

@@ -27,8 +27,10 @@ def test_pose_and_relative_sds(run):
         cov = np.array(r["uncertainty"]["pose_covariance"])
         np.testing.assert_allclose(np.sqrt(np.diag(cov)), r["pose_sd"], rtol=1e-9)
         assert r["uncertainty"]["points"]["picked"] == 48
-        assert r["anatomical_frame_source"] == "local frame"
-        assert np.array(r["anatomical_frame"]).shape == (4, 4)
+        # the synthetic case's frames.json has no "anatomical": the axes come from the shape
+        assert r["anatomical_frame_source"] == "computed"
+        A = np.array(r["anatomical_frame"])
+        np.testing.assert_allclose(A[:3, :3] @ A[:3, :3].T, np.eye(3), atol=1e-9)
     rel = res["relative"]["L3"]
     assert len(rel["rotation_sd_deg"]) == 3 and len(rel["translation_sd_mm"]) == 3
     # the reference's uncertainty is in the relative pose's: its SD exceeds the level's own turn
