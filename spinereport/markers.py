@@ -2,7 +2,7 @@
 
 ``CASE_FORMAT.md`` ("Conventional system with rotating table"): where calibration.json
 has no detections for a view, the program finds the steel balls of the marker panels in
-that radiograph itself. :func:`find_markers` does so in three stages.
+that radiograph itself. :func:`find_markers` does so in four stages.
 
 Detection (:func:`detect_blobs`)
     Peaks of a difference of Gaussians at a few scales (0.35-1.4 mm) are candidates;
@@ -25,9 +25,24 @@ Identification
     alternating a gated one-to-one assignment (Hungarian) with a least-squares fit of
     a 9-parameter pinhole (pose, source-detector distance, principal point), then by
     the same alternation with the DLT of :func:`spinereport.geometry.dlt`, dropping
-    outliers. An identification is accepted when its DLT reprojection RMS is below
+    outliers. An identification is acceptable when its DLT reprojection RMS is below
     ``max_rms_px``, it has at least ``min_markers`` markers, 4 or more of them off the
     plane of the rest, and at least half the markers its camera puts in the image.
+
+Choice
+    A sub-pixel DLT does not make a labelling right. Panels of balls on a regular grid
+    map onto themselves, in part, under the grid's steps (rows 100 mm apart on every
+    panel: a labelling one row off fits the balls of five rows as exactly as the true
+    one fits six, with a camera 100 mm higher). So every acceptable identification is
+    also tried shifted by the layout's own translations, each gets the second look
+    below, and the labellings are weighed by their evidence: the markers found, less
+    those the camera puts in the image where no ball is. Among those within a margin
+    of the best, the one whose image is stored as the contract says (columns along +X
+    in the frontal view, +Y in the lateral, rows down) wins, then one whose focal
+    length and source distance agree with the geometry hints (when case.toml gives
+    them). When another labelling of the same kind comes within the margin
+    (``max(3, 10 %)`` of the markers), the view is refused (:class:`MarkerError`)
+    rather than calibrated with a camera that may be a grid step off.
 
 Second look
     Markers the accepted camera puts in the image but no blob matched (a ball on
@@ -347,13 +362,17 @@ def _fit_pinhole(theta, hyp, spacing_mm, X, x, theta_prior):
     return sol.x
 
 
-@dataclass
+@dataclass(eq=False)
 class _Identification:
     marker_idx: np.ndarray
     xy: np.ndarray
     result: DLTResult | None
-    ok: bool = False      # passes every acceptance test
-    summary: str = ""     # for messages
+    ok: bool = False          # passes every acceptance test
+    summary: str = ""         # for messages
+    oriented: bool = False    # the image is stored as the contract says (_oriented)
+    plausible: bool = True    # agrees with the geometry hints, if any (_plausible)
+    excellent: bool = False   # ok, half the RMS limit, 90 % of the markers in the image
+    score: int = 0            # markers found less markers missed where the camera puts them
 
     @property
     def n(self) -> int:
@@ -482,67 +501,117 @@ def _off_plane(X, *, tol_mm: float) -> int:
     return int(n - on.max())
 
 
-def _identify(X, blobs, shape, *, spacing_mm, view, sdd, table_to_det, max_rms_px,
-              min_markers=8, refine_per_hypothesis=3):
-    """Best identification of ``blobs`` (n, 2) against markers ``X`` (m, 3), or None.
+class _Judge:
+    """What an identification of one view is worth: the tests every candidate passes
+    or fails, in one place for the search, its hops and the final choice."""
+
+    def __init__(self, X, shape, *, spacing_mm, view, max_rms_px, min_markers, hints_given,
+                 sdd, table_to_det):
+        self.X = X
+        self.h, self.w = shape
+        self.spacing_mm = spacing_mm
+        self.view = view
+        self.max_rms_px = max_rms_px
+        self.min_markers = min_markers
+        self.hints_given = hints_given
+        self.sdd = sdd
+        self.table_to_det = table_to_det
+        self.plane_tol = max(1.0, 0.01 * float(np.ptp(X, axis=0).max()))
+
+    def inside(self, p):
+        return (p[:, 0] > -0.5) & (p[:, 0] < self.w - 0.5) & (p[:, 1] > -0.5) & (p[:, 1] < self.h - 0.5)
+
+    def n_visible(self, camera) -> int:
+        return int(self.inside(camera.project(self.X)).sum())
+
+    def judge(self, ident) -> "_Identification":
+        """Set ``ok``, ``oriented``, ``plausible`` and ``summary`` of ``ident`` (in place)."""
+        cam = ident.result.camera
+        n_vis = self.n_visible(cam)
+        off = _off_plane(self.X[ident.marker_idx], tol_mm=self.plane_tol)
+        ident.summary = (f"{ident.n} markers ({off} off the plane of the others; "
+                         f"{n_vis} would be in the image) with a DLT reprojection RMS of "
+                         f"{ident.rms:.2f} px")
+        # Sub-pixel RMS alone is not enough: the markers must also reach beyond one plane
+        # (4 or more off it) and cover half of those the camera puts in the image.
+        ident.ok = bool(ident.rms < self.max_rms_px and ident.n >= self.min_markers
+                        and ident.n >= 0.5 * n_vis and off >= 4)
+        ident.oriented = _oriented(cam, self.X, self.view)
+        ident.plausible = (not self.hints_given) or _plausible(cam, self.X, self.spacing_mm,
+                                                               sdd=self.sdd, table_to_det=self.table_to_det)
+        ident.excellent = bool(ident.ok and ident.rms < 0.5 * self.max_rms_px and ident.n >= 0.9 * n_vis)
+        # Each marker the camera puts in the image counts for it where a ball was found
+        # there and against it where none was.
+        ident.score = 2 * ident.n - n_vis
+        return ident
+
+
+def _oriented(camera, X, view: str) -> bool:
+    """Whether ``camera`` stores its image as the contract says, at the markers.
+
+    ``CASE_FORMAT.md``: the column grows with world +X in the frontal view and with +Y in
+    the lateral view, rows grow downward (with -Z). Tested on the derivatives of the
+    projection at the markers' centroid: the column's largest world derivative must be
+    the view's axis, positive, and the row's derivative along Z negative.
+    """
+    c = X.mean(axis=0)
+    e = 1.0
+    J = np.stack([(camera.project(c + e * d)[0] - camera.project(c - e * d)[0]) / (2 * e) for d in np.eye(3)],
+                 axis=1)                                   # (2, 3): d(column, row) / d(X, Y, Z)
+    axis = 0 if view == "frontal" else 1
+    col = J[0]
+    return bool(np.argmax(np.abs(col[:2])) == axis and col[axis] > 0 and J[1, 2] < 0)
+
+
+def _plausible(camera, X, spacing_mm, *, sdd: float, table_to_det: float, tol: float = 0.15) -> bool:
+    """Whether a camera agrees with the geometry hints (case.toml ``[conventional]``).
+
+    Its focal length (pixels × column spacing) must be the source-detector distance, and
+    the source's distance to the markers' centroid along the beam the source-to-axis
+    distance, each within ``tol`` (the markers stand around the table axis).
+    """
+    from scipy.linalg import rq
+
+    K, _ = rq(camera.P[:, :3])
+    f_mm = abs(K[0, 0] / K[2, 2]) * float(spacing_mm[1])
+    depth = float(camera.depth(X.mean(axis=0)[None])[0] / np.linalg.norm(camera.P[2, :3]))
+    axis_dist = sdd - table_to_det
+    return bool(abs(f_mm / sdd - 1.0) <= tol and abs(depth / axis_dist - 1.0) <= 2 * tol)
+
+
+def _identify(X, blobs, judge: _Judge, *, sdd, table_to_det, refine_per_hypothesis=3):
+    """Every identification of ``blobs`` (n, 2) against markers ``X`` (m, 3) that the
+    search refines (judged by ``judge``), in the order found.
 
     The search runs in two stages: first every hypothesis with no roll and the source
     distance from the hints (× 0.7, 1, 1.4), then, unless that found an excellent
     identification, every hypothesis over the full grid of :func:`_vote`. Within a stage
-    the nominal hypothesis comes first. An identification is excellent when it is
-    acceptable, has an RMS below half ``max_rms_px`` and explains at least 90 % of the
-    markers its camera puts in the image; the search stops at the first excellent one
-    with the contract's handedness (an unmirrored image, ``det P[:, :3] > 0``). Between
-    equally many markers that handedness wins: a marker layout symmetric under a mirror
-    fits a mirrored image equally well with mirrored labels.
+    the nominal hypothesis comes first, and up to ``refine_per_hypothesis`` distinct
+    starts of each are refined. An identification is excellent when it is acceptable,
+    has an RMS below half ``max_rms_px`` and explains at least 90 % of the markers its
+    camera puts in the image; the search stops at the first excellent one whose image
+    is stored as the contract says (:func:`_oriented`). Which of the identifications is
+    the answer is for :func:`_choose`.
     """
-    h, w = shape
+    spacing_mm = judge.spacing_mm
     s = float(min(spacing_mm))
-
-    def inside(p):
-        return (p[:, 0] > -0.5) & (p[:, 0] < w - 0.5) & (p[:, 1] > -0.5) & (p[:, 1] < h - 0.5)
-
-    extent = float(np.ptp(X, axis=0).max())
-    plane_tol = max(1.0, 0.01 * extent)
-
-    def acceptable(ident):
-        # Sub-pixel RMS alone is not enough: the markers must also reach beyond one plane
-        # (4 or more off it) and cover half of those the camera puts in the image.
-        n_vis = int(inside(ident.result.camera.project(X)).sum())
-        off = _off_plane(X[ident.marker_idx], tol_mm=plane_tol)
-        ident.summary = (f"{ident.n} markers ({off} off the plane of the others; "
-                         f"{n_vis} would be in the image) with a DLT reprojection RMS of "
-                         f"{ident.rms:.2f} px")
-        return (ident.rms < max_rms_px and ident.n >= min_markers and ident.n >= 0.5 * n_vis
-                and off >= 4)
-
-    def quality(ident):
-        proper = np.linalg.det(ident.result.camera.P[:, :3]) > 0
-        return (ident.ok, ident.n + (0.5 if proper else 0.0), -ident.rms)
-
     dist0 = max(sdd - table_to_det, 0.3 * sdd)
     mags = np.geomspace(1.0, 2.2, 41)
     bin_px = max(3.0, 1.2 / s)
     gate0 = 2.0 * bin_px
     tree = cKDTree(blobs)
-    best = None
-    def excellent(ident):
-        n_vis = int(inside(ident.result.camera.project(X)).sum())
-        return ident.ok and ident.rms < 0.5 * max_rms_px and ident.n >= 0.9 * n_vis
-
-    hyps = sorted(_hypotheses(view), key=lambda hp: not hp.nominal)
+    found = []
+    hyps = sorted(_hypotheses(judge.view), key=lambda hp: not hp.nominal)
     stages = [dict(dist_factors=(1.0, 0.7, 1.4), rolls_deg=(0.0,)), {}]
     for stage, hyp in ((st, hp) for st in stages for hp in hyps):
-        if stage is stages[1] and best is not None and excellent(best):
+        if stage is stages[1] and any(f.excellent for f in found):
             break  # the wider search is for when the first found nothing good
         cands = _vote(X, blobs, tree, hyp, spacing_mm=spacing_mm, dist0=dist0, mags=mags,
-                      bin_px=bin_px, gate=gate0, inside=inside, **stage)
+                      bin_px=bin_px, gate=gate0, inside=judge.inside, **stage)
         cands.sort(key=lambda c: -c[0])
         tried = []
         for score, theta0 in cands:
-            if len(tried) >= refine_per_hypothesis or score < min_markers:
-                break
-            if best is not None and best.ok and score < 0.7 * best.n:
+            if len(tried) >= refine_per_hypothesis or score < judge.min_markers:
                 break
             if any(np.abs(theta0[7:] - t0[7:]).max() < gate0 and abs(theta0[6] / t0[6] - 1) < 0.05
                    for t0 in tried):
@@ -552,27 +621,133 @@ def _identify(X, blobs, shape, *, spacing_mm, view, sdd, table_to_det, max_rms_p
             mi = bj = np.zeros(0, int)
             for gate in (gate0, gate0, 0.6 * gate0, 0.4 * gate0, 0.4 * gate0):
                 pred = _project(theta, hyp, spacing_mm, X)
-                vis = np.nonzero(inside(pred))[0]
+                vis = np.nonzero(judge.inside(pred))[0]
                 mi, bj = _assign(pred[vis], blobs, gate)
                 mi = vis[mi]
                 if len(mi) < 4:
                     break
                 theta = _fit_pinhole(theta, hyp, spacing_mm, X[mi], blobs[bj], theta0)
-            if len(mi) < min_markers:
+            if len(mi) < judge.min_markers:
                 continue
             fit_px = np.linalg.norm(_project(theta, hyp, spacing_mm, X[mi]) - blobs[bj], axis=1)
-            if np.sqrt(np.mean(fit_px ** 2)) > 3.0 * max_rms_px:
+            if np.sqrt(np.mean(fit_px ** 2)) > 3.0 * judge.max_rms_px:
                 continue  # the pinhole explains these matches badly: a wrong start
             ident = _refine_dlt(X, blobs, mi, bj, gate_px=max(2.0, 0.8 / s),
-                                max_rms_px=max_rms_px, inside=inside)
+                                max_rms_px=judge.max_rms_px, inside=judge.inside)
             if ident.result is None:
                 continue
-            ident.ok = acceptable(ident)
-            if best is None or quality(ident) > quality(best):
-                best = ident
-            if excellent(best) and np.linalg.det(best.result.camera.P[:, :3]) > 0:
-                return best
-    return best
+            found.append(judge.judge(ident))
+            if ident.excellent and ident.oriented:
+                return found
+    return found
+
+
+def _translations(X, *, tol_mm: float, min_support: int, most: int = 24) -> np.ndarray:
+    """Translations that carry many of the markers ``X`` (m, 3) onto other markers.
+
+    A regular layout (panels of balls on a grid, rows the same distance apart on every
+    panel) maps onto itself, in part, under the grid's steps: a labelling shifted by a
+    step is as consistent a DLT (of a camera moved by that step) as the true one, and
+    differs from it only in the markers it leaves unexplained. Returns up to ``most``
+    vectors ``(k, 3)`` mm, each carrying at least ``min_support`` markers onto others
+    within ``tol_mm``, most support first.
+    """
+    m = len(X)
+    if m < 2:
+        return np.zeros((0, 3))
+    D = (X[None, :, :] - X[:, None, :]).reshape(-1, 3)
+    D = D[np.linalg.norm(D, axis=1) > 2 * tol_mm]
+    keys = np.round(D / tol_mm).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    V = D[np.sort(first)]
+    tree = cKDTree(X)
+    d, _ = tree.query((X[None, :, :] + V[:, None, :]).reshape(-1, 3), distance_upper_bound=tol_mm)
+    support = np.isfinite(d).reshape(len(V), m).sum(axis=1)
+    keep = np.nonzero(support >= min_support)[0]
+    keep = keep[np.argsort(-support[keep], kind="stable")][:most]
+    return V[keep]
+
+
+def _hops(ident, X, blobs, judge: _Judge, shifts):
+    """The labellings next to ``ident`` under the layout's translations ``shifts``.
+
+    A labelling shifted by a translation ``v`` of the layout has a camera ``P(X + v)``;
+    the labelling it stands for has ``P(X - v)``: the markers are assigned afresh to the
+    blobs nearest those predictions and refined as every identification is.
+    """
+    s = float(min(judge.spacing_mm))
+    gate = max(2.0, 0.8 / s, 4.0 * ident.rms)
+    out = []
+    for v in shifts:
+        pred = ident.result.camera.project(X - v)
+        vis = np.nonzero(judge.inside(pred))[0]
+        mi, bj = _assign(pred[vis], blobs, gate)
+        if len(mi) < judge.min_markers:
+            continue
+        alt = _refine_dlt(X, blobs, vis[mi], bj, gate_px=max(2.0, 0.8 / s), max_rms_px=judge.max_rms_px,
+                          inside=judge.inside)
+        if alt.result is not None:
+            out.append(judge.judge(alt))
+    return out
+
+
+def _same_labelling(a, b, judge: _Judge, gate_px: float) -> bool:
+    """Whether two identifications put most markers at the same place in the image."""
+    pa, pb = a.result.camera.project(judge.X), b.result.camera.project(judge.X)
+    both = judge.inside(pa) | judge.inside(pb)
+    if not both.any():
+        return True
+    return bool(np.mean(np.linalg.norm(pa[both] - pb[both], axis=1) < gate_px) >= 0.8)
+
+
+def _margin(n: int) -> int:
+    """How much more evidence (:attr:`_Identification.score`) the chosen labelling of
+    ``n`` markers needs than any rival."""
+    return max(3, int(np.ceil(0.1 * n)))
+
+
+def _choose(img, X, found, blobs: Blob, blobs_used, judge: _Judge):
+    """The identification to return and its nearest rival, after hops and second looks.
+
+    Every acceptable identification of the search, and its neighbours under the
+    layout's translations (:func:`_hops`), gets its second look (:func:`_recover_missed`).
+    Distinct labellings are ranked by their evidence (``score``: the markers found less
+    those the camera puts in the image where no ball was found): first those within the
+    uniqueness margin of the best, then an image stored as the contract says
+    (:func:`_oriented`), a camera that agrees with the geometry hints when there are any
+    (:func:`_plausible`), the evidence and the RMS. Returns ``(chosen, rival)``: the
+    rival is the best other labelling of the chosen one's kind (the same orientation and
+    plausibility), or None; ``(None, None)`` when no identification is acceptable.
+    """
+    s = float(min(judge.spacing_mm))
+    ok = sorted([f for f in found if f.ok], key=lambda f: (f.score, -f.rms), reverse=True)
+    if not ok:
+        return None, None
+    shifts = _translations(X, tol_mm=0.5, min_support=judge.min_markers)
+    pool = list(ok)
+    for base in ok[:3]:
+        pool += [h for h in _hops(base, X, blobs_used, judge, shifts) if h.ok]
+    gate = max(2.0, 0.8 / s)
+    distinct = []
+    for f in sorted(pool, key=lambda f: (f.score, -f.rms), reverse=True):
+        if not any(_same_labelling(f, d, judge, gate) for d in distinct):
+            distinct.append(f)
+    looked = []
+    for f in distinct[:8]:
+        g = _recover_missed(img, X, f, blobs, max_rms_px=judge.max_rms_px)
+        looked.append(judge.judge(g) if g is not f else f)
+    best = max(f.score for f in looked)
+    near = [f for f in looked if f.score >= best - _margin(best)]
+
+    def rank(f):
+        return (f.oriented, f.plausible, f.score, -f.rms)
+
+    near.sort(key=rank, reverse=True)
+    chosen = near[0]
+    kind = (chosen.oriented, chosen.plausible)
+    rivals = [f for f in looked if f is not chosen and (f.oriented, f.plausible) == kind]
+    rival = max(rivals, key=lambda f: (f.score, -f.rms)) if rivals else None
+    return chosen, rival
 
 
 def _recover_missed(img, X, ident: _Identification, blobs: Blob, *, max_rms_px, min_snr=2.5):
@@ -627,7 +802,7 @@ def _recover_missed(img, X, ident: _Identification, blobs: Blob, *, max_rms_px, 
             return ident
     if res.rms_px >= max_rms_px:
         return ident
-    return _Identification(mi, xy, res, ident.ok, ident.summary)
+    return _Identification(mi, xy, res)
 
 
 def find_markers(image, markers, *, spacing_mm, view, hints=None,
@@ -671,9 +846,11 @@ def find_markers(image, markers, *, spacing_mm, view, hints=None,
         not ``[x, y, z]``.
     MarkerError
         The case's data do not allow it: fewer than ``min_markers`` markers, hints
-        that contradict each other, no or too few ball-like blobs, or no
-        identification reaching ``max_rms_px``; the message gives the number of blobs
-        and the best RMS reached, and what to check.
+        that contradict each other, no or too few ball-like blobs, no
+        identification reaching ``max_rms_px``, or two labellings that explain the
+        balls almost equally well (a regular layout only partly in the image); the
+        message gives the number of blobs and the best identifications reached, and
+        what to check.
 
     Notes
     -----
@@ -681,9 +858,10 @@ def find_markers(image, markers, *, spacing_mm, view, hints=None,
     the same grid, as in the shared lumbar-conv example) fits a mirrored radiograph as
     well with mirrored labels as with the true ones: either may be returned (both give
     a sub-pixel DLT), and where both are found with as many markers, the contract's
-    handedness (an unmirrored image) is preferred. Only for a layout without such a
-    symmetry is the labelling of a mirrored radiograph certain. Radiographs stored as
-    the contract says are not affected.
+    orientation (the column growing with +X in the frontal view, +Y in the lateral) is
+    preferred. Only for a layout without such a symmetry is the labelling of a
+    mirrored radiograph certain. Radiographs stored as the contract says are not
+    affected.
     """
     if view not in VIEWS:
         raise ValueError(f"view must be 'frontal' or 'lateral', got {view!r}")
@@ -728,12 +906,16 @@ def find_markers(image, markers, *, spacing_mm, view, hints=None,
                           "detections in calibration.json")
     # The most salient blobs are enough to identify the balls (and keep the vote small).
     n_use = max(150, int(1.5 * len(ids)))
-    best = _identify(X, blobs.xy[:n_use], img.shape, spacing_mm=spacing, view=view, sdd=sdd,
-                     table_to_det=t2d, max_rms_px=max_rms_px, min_markers=min_markers)
-    if best is None or not best.ok:
+    used = blobs.xy[:n_use]
+    judge = _Judge(X, img.shape, spacing_mm=spacing, view=view, max_rms_px=max_rms_px,
+                   min_markers=min_markers, hints_given=bool(hints), sdd=sdd, table_to_det=t2d)
+    found = _identify(X, used, judge, sdd=sdd, table_to_det=t2d)
+    best, rival = _choose(img, X, found, blobs, used, judge)
+    if best is None:
+        closest = max(found, key=lambda f: (f.n, -f.rms), default=None)
         what = (f"no candidate camera matched {min_markers} or more of them in more than one plane"
-                if best is None else
-                f"the best identification matched {best.summary}; it needs at least "
+                if closest is None else
+                f"the best identification matched {closest.summary}; it needs at least "
                 f"{min_markers} markers, 4 of them off the plane of the others, half of those in "
                 f"the image, and an RMS below {max_rms_px:.2f} px")
         raise MarkerError(f"{nb} ball-like blobs found in the {view} radiograph for {len(ids)} "
@@ -741,5 +923,18 @@ def find_markers(image, markers, *, spacing_mm, view, hints=None,
                           "to this acquisition, the pixel spacing and the hints "
                           "(source_to_detector_mm, table_axis_to_detector_mm), or give the "
                           f"{view} detections in calibration.json")
-    best = _recover_missed(img, X, best, blobs, max_rms_px=max_rms_px)
+    if rival is not None and best.score - rival.score < _margin(best.n):
+        raise MarkerError(f"{nb} ball-like blobs found in the {view} radiograph for {len(ids)} "
+                          f"markers, and two labellings of them fit almost equally well: "
+                          f"{best.summary}, and {rival.summary}, their cameras "
+                          f"{_apart(best, rival, judge):.0f} px apart. The marker layout repeats "
+                          "itself where this image shows it, so which ball is which cannot be "
+                          f"told; give the {view} detections in calibration.json (or make the "
+                          "panels' layout irregular)")
     return {ids[k]: best.xy[n].copy() for n, k in sorted(enumerate(best.marker_idx), key=lambda t: ids[t[1]])}
+
+
+def _apart(a, b, judge: _Judge) -> float:
+    """Median distance (px) between two identifications' predictions of the markers."""
+    pa, pb = a.result.camera.project(judge.X), b.result.camera.project(judge.X)
+    return float(np.median(np.linalg.norm(pa - pb, axis=1)))

@@ -334,3 +334,70 @@ def test_lumbar_conv_mirrored_image_is_still_calibrated(lumbar_conv_dir):
     assert len(found) >= 50
     res = dlt(np.array([markers[i] for i in found]), np.array([found[i] for i in found]))
     assert res.rms_px < 0.5
+
+
+# ---------------------------------------------------------------- regular layouts
+
+def test_layout_translations_of_the_simulators_panels():
+    """The simulator's panels repeat under a 100 mm step up (45 of 54 balls land on balls)."""
+    from spinereport.markers import _translations
+    from spinereport.sim.simulate import marker_panels
+
+    X = np.array(list(marker_panels().values()))
+    V = _translations(X, tol_mm=0.5, min_support=8)
+    assert len(V)
+    assert np.allclose(V[0], [0.0, 0.0, 100.0]) or np.allclose(V[0], [0.0, 0.0, -100.0])
+    d, _ = __import__("scipy.spatial", fromlist=["cKDTree"]).cKDTree(X).query(X + V[0])
+    assert (d < 0.5).sum() == 45
+    # a jittered layout has no such step
+    assert len(_translations(np.array(list(panel_layout(np.random.default_rng(3)).values())),
+                             tol_mm=0.5, min_support=8)) == 0
+
+
+def test_self_similar_panels_are_not_relabelled(tmp_path):
+    """Issue 16: the lateral view of this case was labelled a grid step off (a DLT of
+    0.1 px through the wrong balls, 700-1700 px from the truth); the finder now takes
+    the labelling that explains every ball."""
+    from spinereport.sim.simulate import simulate_case
+
+    case_dir = simulate_case(tmp_path / "c", modality="conventional", levels="L5", seed=22, mode="posture",
+                             anatomy="mean-lumbar", pixel_mm=0.5)
+    cal = json.loads((case_dir / "calibration.json").read_text())
+    case = read_case(case_dir)
+    found = find_markers(case.images["lateral"], case.markers, spacing_mm=case.spacing_mm, view="lateral",
+                         hints=case.calibration_hints)
+    assert len(found) >= 50
+    d = np.array([np.linalg.norm(found[i] - np.asarray(cal["lateral"][i])) for i in found])
+    assert d.max() < 1.5, f"found markers {np.median(d):.0f} px (median) from the truth"
+
+
+def test_a_repeating_layout_cut_by_the_image_is_refused():
+    """Where the image shows only the rows that a grid step maps onto each other, two
+    labellings explain the balls equally well: a MarkerError, not a camera a step off."""
+    from spinereport.sim.simulate import conventional_cameras, marker_panels
+
+    spacing, shape = (0.5, 0.5), (1692, 1048)
+    cams, _ = conventional_cameras(np.random.default_rng(0), shape, 0.5)
+    markers = {k: np.asarray(v) for k, v in marker_panels().items()}
+    rng = np.random.default_rng(5)
+    X = np.array(list(markers.values()))
+    img = background(rng, shape=shape) + render_balls(cams["lateral"], X, shape=shape, blur_px=0.6)
+    cut = img[420:1380]                      # rows 1070-1370 mm of A and C, 1125-1325 of B
+    with pytest.raises(MarkerError, match="two labellings"):
+        find_markers(cut, markers, spacing_mm=spacing, view="lateral")
+    whole = find_markers(img, markers, spacing_mm=spacing, view="lateral")
+    truth = cams["lateral"].project(X)
+    ids = list(markers)
+    err = [np.linalg.norm(whole[i] - truth[ids.index(i)]) for i in whole]
+    assert len(whole) >= 50 and max(err) < 0.5
+
+
+@pytest.mark.parametrize("view", ["frontal", "lateral"])
+def test_orientation_follows_the_contract(view):
+    """Columns grow with +X (frontal) or +Y (lateral), rows downward; a mirrored image is not."""
+    from spinereport.markers import _oriented
+
+    rng = np.random.default_rng(21)
+    X = np.array(list(panel_layout(rng).values()))
+    assert _oriented(random_camera(view, rng)[0], X, view)
+    assert not _oriented(random_camera(view, rng, mirror=True)[0], X, view)
