@@ -41,7 +41,8 @@ import numpy as np
 
 from ..levels import LEVELS, level_index
 
-__all__ = ["Vertebra", "Morphometry", "morphometry", "procedural_vertebra",
+__all__ = ["Vertebra", "Morphometry", "Shape", "NEUTRAL", "morphometry", "procedural_vertebra",
+           "realistic_vertebra", "patient_anatomy", "varied_mean_lumbar",
            "mean_lumbar_vertebrae", "PROCEDURAL_LEVELS",
            "MEAN_LUMBAR_LEVELS"]
 
@@ -64,6 +65,12 @@ class Vertebra:
         Body height (endplate to endplate) used to stack the spine.
     disc_below_mm : float
         Height of the intervertebral disc below this level.
+    inner : ((k, 3), (l, 3)) arrays or None
+        The surface of the cancellous core (the cortex's inner side), same frame, where
+        known (:func:`realistic_vertebra`).
+    landmarks : dict name -> (3,) or None
+        Local points the rest of the skeleton attaches to: ``rib_head_r``/``_l`` (the
+        costovertebral joints) and ``tp_tip_r``/``_l`` (the transverse processes' tips).
     """
 
     level: str
@@ -71,6 +78,8 @@ class Vertebra:
     faces: np.ndarray
     height_mm: float
     disc_below_mm: float
+    inner: tuple | None = None
+    landmarks: dict | None = None
 
 
 @dataclass(frozen=True)
@@ -91,6 +100,36 @@ class Morphometry:
     spl: float
     sp_angle: float
     disc: float
+
+
+@dataclass(frozen=True)
+class Shape:
+    """A vertebra's shape beyond its morphometry (:func:`realistic_vertebra`).
+
+    ``waist`` narrowing of the body at mid-height (fraction); ``rim_mm`` rounding of the
+    endplates' rims; ``concavity_mm`` depth of the posterior wall's concavity (the
+    body's kidney shape); ``heart`` narrowing of the body anteriorly (fraction, the
+    thoracic heart shape); ``wedge`` anterior height over posterior, less 1 (negative:
+    wedged anteriorly, as thoracic bodies are); ``sp_deg`` extra spinous inclination;
+    ``tp_tilt`` extra upward slope of the transverse processes; ``process`` factor on
+    the processes' lengths; ``lamina`` factor on the laminae's thickness; ``cortex_mm``
+    cortical thickness.
+    """
+
+    waist: float = 0.08
+    rim_mm: float = 1.5
+    concavity_mm: float = 0.0
+    heart: float = 0.0
+    wedge: float = 0.0
+    sp_deg: float = 0.0
+    tp_tilt: float = 0.0
+    process: float = 1.0
+    lamina: float = 1.0
+    cortex_mm: float = 1.0
+
+
+#: The shape of :func:`procedural_vertebra` (today's caricatures).
+NEUTRAL = Shape()
 
 
 # Anchor levels (rounded means from Panjabi 1991 cervical/thoracic, 1992 lumbar; disc
@@ -211,8 +250,24 @@ def _parts_atlas(m: Morphometry):
     return body, parts, None
 
 
-def _parts(m: Morphometry, level: str):
-    """The body field, a list of posterior-element parts and the canal field (or None)."""
+def _transverse(m: Morphometry, level: str, xp: float, yb: float, yp: float, zc: float, tilt: float = 0.0):
+    """Root, direction and radii of a transverse process (right side: x > 0)."""
+    if level.startswith("C"):
+        return (m.epw / 2 - 1.0, yb + 2.0, zc), (0.0, 0.2, 0.0 + tilt), (2.5, 3.5)
+    if level.startswith("T"):
+        return (xp, yp, zc + 1.0), (0.0, -0.45, 0.15 + tilt), (4.0, 4.5)
+    return (xp, yp + 1.0, zc), (0.0, -0.15, 0.0 + tilt), (2.8, 5.0)
+
+
+def _parts(m: Morphometry, level: str, sh: Shape = NEUTRAL, landmarks: dict | None = None):
+    """The body field, a list of posterior-element parts and the canal field (or None).
+
+    With a :class:`Shape` other than :data:`NEUTRAL` the parts take its angles, lengths
+    and thicknesses, and :func:`realistic_vertebra`'s details are added (bifid cervical
+    spinous processes, cervical anterior and posterior tubercles, uncinate processes,
+    thoracic costal facets, lumbar mammillary processes and hatchet spinous tips);
+    ``landmarks``, when given, receives the rib joints and transverse tips.
+    """
     if level == "C1":
         return _parts_atlas(m)
     cervical, thoracic = level.startswith("C"), level.startswith("T")
@@ -231,25 +286,46 @@ def _parts(m: Morphometry, level: str):
     # laminae
     for s in (-1, 1):
         parts.append(_Part((s * xp, yp, zc), (0.0, yl, zc - 0.1 * m.vbh),
-                                             2.6, 0.45 * m.vbh + 2))
+                                             2.6 * sh.lamina, 0.45 * m.vbh + 2))
     # spinous process
-    ang = np.radians(m.sp_angle)
-    tip = (0.0, yl - m.spl * np.cos(ang), zc - 0.1 * m.vbh - m.spl * np.sin(ang))
+    ang = np.radians(m.sp_angle + sh.sp_deg)
+    spl = m.spl * sh.process
+    tip = (0.0, yl - spl * np.cos(ang), zc - 0.1 * m.vbh - spl * np.sin(ang))
     sp_h = 7.0 if cervical else (8.0 if thoracic else 0.32 * m.vbh + 6)
     parts.append(_Part((0.0, yl + 1.0, zc - 0.1 * m.vbh), tip, 2.8, sp_h / 2,
                                     up=(0.0, 0.0, 1.0)))
+    detail = sh is not NEUTRAL
+    if detail:
+        if cervical and level != "C7" and level != "C2":     # bifid tips
+            for s in (-1, 1):
+                parts.append(_Part(tip, (s * 3.5, tip[1] - 3.0, tip[2] - 1.5), 1.8, 2.6))
+        elif not cervical and not thoracic:                     # hatchet: a tall, thick tip
+            parts.append(_Part((0.0, tip[1] + 6.0, tip[2]), (0.0, tip[1] + 1.0, tip[2]), 3.2, sp_h / 2 + 2.0))
+        elif thoracic:
+            parts.append(_Part((0.0, tip[1] + 4.0, tip[2] + 1.0), tip, 2.6, 4.5))
     # transverse processes
-    if cervical:
-        root, tdir, tr = (m.epw / 2 - 1.0, yb + 2.0, zc), (0.0, 0.2, 0.0), (2.5, 3.5)
-    elif thoracic:
-        root, tdir, tr = (xp, yp, zc + 1.0), (0.0, -0.45, 0.15), (4.0, 4.5)
-    else:
-        root, tdir, tr = (xp, yp + 1.0, zc), (0.0, -0.15, 0.0), (2.8, 5.0)
+    root, tdir, tr = _transverse(m, level, xp, yb, yp, zc, sh.tp_tilt)
     for s in (-1, 1):
-        span = m.tpw / 2 - abs(root[0]) - tr[0]
+        span = (m.tpw / 2 - abs(root[0]) - tr[0]) * (sh.process if detail else 1.0)
         end = (s * (abs(root[0]) + span), root[1] + tdir[1] * span, root[2] + tdir[2] * span)
-        parts.append(_Part((s * root[0] * 0.9, root[1], root[2]),
-                                                      end, tr[0], tr[1]))
+        if detail and cervical:
+            # anterior tubercle from the body's side, posterior from the pedicle: the
+            # transverse foramen between them
+            ant = (s * (abs(root[0]) + span), yb + 5.0, zc)
+            post = (s * (abs(root[0]) + span - 1.0), yp - 1.0, zc)
+            parts.append(_Part((s * root[0] * 0.9, yb + 4.0, zc), ant, 2.0, 3.0))
+            parts.append(_Part((s * xp, yp, zc), post, 2.2, 3.2))
+            parts.append(_Part(ant, post, 1.8, 2.8))
+        else:
+            parts.append(_Part((s * root[0] * 0.9, root[1], root[2]),
+                                                          end, tr[0], tr[1]))
+        if detail and thoracic:                                 # costal facet at the tip
+            parts.append(_Part(end, (end[0], end[1] + 2.0, end[2] - 0.5), tr[0] + 1.0, tr[1] + 0.5))
+        if landmarks is not None:
+            side = "r" if s > 0 else "l"
+            landmarks[f"tp_tip_{side}"] = np.array(end, float)
+            landmarks[f"rib_head_{side}"] = np.array([s * (0.5 * m.epw + 1.0), yb + 0.3 * m.epd,
+                                                      0.45 * m.vbh if level in _RIB_AT_DISC else 0.0])
     # articular processes (superior lateral/anterior, inferior medial/posterior)
     up_z = m.vbh / 2 + 0.45 * m.disc
     lo_z = -m.vbh / 2 - 0.3 * m.disc
@@ -268,6 +344,13 @@ def _parts(m: Morphometry, level: str):
                                                  2.8, 3.5, up=(0.0, 1.0, 0.0)))
             parts.append(_Part((s * xi, yi + 2.0, zc - 2.0), (s * xi, yi, lo_z),
                                                  2.8, 3.5, up=(0.0, 1.0, 0.0)))
+            if detail and not thoracic:                         # mammillary process
+                parts.append(_Part((s * (xs + 1.0), ys - 2.0, up_z - 3.0), (s * (xs + 2.0), ys - 5.0, up_z - 4.0),
+                                   2.0, 2.4))
+    if detail and cervical and level not in ("C1", "C2"):       # uncinate processes
+        for s in (-1, 1):
+            parts.append(_Part((s * (m.epw / 2 - 1.6), -0.35 * m.epd, m.vbh / 2 - 0.5),
+                               (s * (m.epw / 2 - 1.6), 0.2 * m.epd, m.vbh / 2 - 0.5), 1.3, 3.2))
     if level == "C2":
         # dens, and broad superior articular surfaces carrying C1
         parts.append(_Part((0.0, -1.0, m.vbh / 2 - 3.0), (0.0, -1.0, m.vbh / 2 + 10.0), 4.5, 4.8,
@@ -280,20 +363,57 @@ def _parts(m: Morphometry, level: str):
         return _ellipsoid(p * np.array([1.0, 1.0, 0.0]), np.array([0.0, yb - m.scd / 2 + 1.5, 0.0]),
                           np.array([m.scw / 2, m.scd / 2, 1.0]))
 
-    return (lambda p: _body(p, m)), parts, canal
+    body = (lambda p: _body(p, m)) if not detail else (lambda p: _body_shaped(p, m, sh))
+    return body, parts, canal
 
 
-def _field(axes, P, m, level):
+#: Levels whose rib heads sit at the disc above (demifacets); the others at their own body.
+_RIB_AT_DISC = ("T2", "T3", "T4", "T5", "T6", "T7", "T8", "T9")
+
+
+def _body_shaped(p, m: Morphometry, sh: Shape):
+    """The body of :func:`realistic_vertebra`: a waisted elliptic cylinder with rounded
+    rims, wedged, narrowed anteriorly (heart shape) and with a concave posterior wall."""
+    x, y, z = p[..., 0], p[..., 1], p[..., 2]
+    a0, b0 = m.epw / 2, m.epd / 2
+    h = m.vbh / 2 * (1.0 + sh.wedge * np.clip(y / b0, -1.0, 1.0))
+    s = 1.0 - sh.waist * (1.0 - np.clip(z / h, -1.0, 1.0) ** 2)
+    a, b = a0 * s, b0 * s
+    xa = x / (1.0 - sh.heart * np.clip(y / b, 0.0, 1.0))
+    k0 = np.sqrt((xa / a) ** 2 + (y / b) ** 2)
+    k1 = np.sqrt((xa / a ** 2) ** 2 + (y / b ** 2) ** 2)
+    rim = sh.rim_mm
+    d2 = k0 * (k0 - 1.0) / np.maximum(k1, 1e-9)
+    if sh.concavity_mm > 0:
+        rc = 0.8 * a0
+        dc = rc - np.sqrt(x ** 2 + (y + b0 + rc - sh.concavity_mm) ** 2)
+        d2 = -_smin(-d2, -dc, 1.5)                    # smooth maximum: the disc cut out
+    d2 = d2 + rim
+    dz = np.abs(z) - h + rim
+    out = np.sqrt(np.maximum(d2, 0) ** 2 + np.maximum(dz, 0) ** 2)
+    return out + np.minimum(np.maximum(d2, dz), 0) - rim
+
+
+def _field(axes, P, m, level, sh: Shape = NEUTRAL, landmarks=None):
     """Signed-distance-like field on the grid ``P`` (nodes ``axes``) and the body's field."""
-    body, parts, canal = _parts(m, level)
-    db = body(P)
+    body, parts, canal = _parts(m, level, sh, landmarks)
+    if sh is NEUTRAL:
+        db = body(P)
+    else:        # the shaped body only within its box (beyond it the union is the parts')
+        half = (m.epw / 2 + 6.0, m.epd / 2 + 6.0, m.vbh / 2 * (1 + abs(sh.wedge)) + 6.0)
+        box = tuple(slice(int(np.searchsorted(ax, -h)), int(np.searchsorted(ax, h))) for ax, h in zip(axes, half))
+        db = np.full(P.shape[:3], 50.0, np.float32)
+        db[box] = body(P[box])
     post = np.full(P.shape[:3], 50.0, np.float32)
     for f in parts:
         sl = tuple(slice(int(np.searchsorted(ax, lo)), int(np.searchsorted(ax, hi)))
                    for ax, lo, hi in zip(axes, f.lo, f.hi))
         post[sl] = _smin(post[sl], f(P[sl]), 1.5)
     d = _smin(db, post, 1.5)
-    return (d if canal is None else np.maximum(d, -canal(P))), db
+    if canal is None:
+        return d, db
+    # the canal is a vertical cylinder: one slice of it serves every height
+    return np.maximum(d, -(canal(P) if sh is NEUTRAL else canal(P[:, :, :1]))), db
 
 
 def procedural_vertebra(level: str, *, voxel_mm: float = 0.9) -> Vertebra:
@@ -345,6 +465,146 @@ def procedural_vertebra(level: str, *, voxel_mm: float = 0.9) -> Vertebra:
         mesh.invert()
     return Vertebra(level, np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64),
                     m.vbh, m.disc)
+
+
+def realistic_vertebra(level: str, morph: Morphometry, shape: Shape, *, voxel_mm: float = 0.9) -> Vertebra:
+    """A vertebra of one simulated patient: ``morph`` and ``shape`` (see :func:`patient_anatomy`).
+
+    The same construction as :func:`procedural_vertebra` (a smooth union of parts,
+    meshed by marching cubes) with a shaped body (waist, rounded rims, wedge, heart
+    shape, concave posterior wall) and the details of :func:`_parts`, in the anatomical
+    local frame (origin at the body centroid). Also returns the cancellous core's
+    surface (``inner``, ``shape.cortex_mm`` inside) and the rib joints and transverse
+    tips (``landmarks``).
+    """
+    from skimage.measure import marching_cubes
+
+    if voxel_mm <= 0:
+        raise ValueError(f"voxel_mm must be positive, got {voxel_mm}")
+    m = morph
+    half = np.array([m.tpw / 2 * max(shape.process, 1.0) + 8, m.epd / 2 + 8, m.vbh / 2 + m.disc + 8])
+    spl = m.spl * shape.process
+    back = m.epd / 2 + m.scd + spl + 14
+    lo = np.array([-half[0], -back, -m.vbh / 2 - 12 - spl * np.sin(np.radians(m.sp_angle + shape.sp_deg))])
+    lo = lo - 0.01371
+    hi = np.array([half[0], half[1], half[2]])
+    n = np.ceil((hi - lo) / voxel_mm).astype(int) + 1
+    axes = [(lo[k] + voxel_mm * np.arange(n[k])).astype(np.float32) for k in range(3)]
+    P = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
+    marks: dict = {}
+    d, db = _field(axes, P, m, level, shape, marks)
+    d = d.astype(np.float32)
+    d[0], d[-1], d[:, 0], d[:, -1], d[:, :, 0], d[:, :, -1] = 1, 1, 1, 1, 1, 1
+    import trimesh
+
+    def mesh(level_set):
+        V, F, _, _ = marching_cubes(d, level=level_set, spacing=(voxel_mm,) * 3)
+        return V + lo, F[:, ::-1]
+
+    V, F = mesh(0.0)
+    inbody = (db < 0) & (d < 0)
+    c = P[inbody].mean(axis=0).astype(np.float64)
+    solid = trimesh.Trimesh(V - c, F, process=True)
+    parts = solid.split(only_watertight=True)
+    if not parts:
+        raise RuntimeError(f"realistic {level} is not a closed surface")
+    solid = max(parts, key=lambda t: t.volume)
+    if solid.volume < 0:
+        solid.invert()
+    inner = None
+    if (d < -shape.cortex_mm).any():
+        Vi, Fi = mesh(-shape.cortex_mm)
+        core = trimesh.Trimesh(Vi - c, Fi, process=True)
+        pieces = core.split(only_watertight=True)
+        for q in pieces:
+            if q.volume < 0:
+                q.invert()
+        pieces = [q for q in pieces if q.volume > 1.0]
+        if pieces:
+            core = trimesh.util.concatenate(pieces)
+            inner = (np.asarray(core.vertices, float), np.asarray(core.faces, np.int64))
+    marks = {k: np.asarray(v, float) - c for k, v in marks.items()}
+    return Vertebra(level, np.asarray(solid.vertices, float), np.asarray(solid.faces, np.int64),
+                    m.vbh, m.disc, inner, marks)
+
+
+def patient_anatomy(rng, levels=PROCEDURAL_LEVELS) -> dict:
+    """Morphometry and shape of every level of one simulated patient.
+
+    The published means (:func:`morphometry`) are scaled per patient (stature: one
+    factor, SD 5 %), per dimension (SD 4 %, shared by all levels) and per level (SD
+    2 %, smooth along the spine: each level's factor pulled half-way toward its
+    neighbour's); the shape (:class:`Shape`) varies per level around the region's
+    typical form.
+
+    Returns
+    -------
+    dict level -> (Morphometry, Shape)
+    """
+    names = [lv for lv in LEVELS if lv in set(levels)]
+    stature = float(np.exp(rng.normal(0.0, 0.05)))
+    dims = [f for f in Morphometry.__dataclass_fields__]
+    per_dim = np.exp(rng.normal(0.0, 0.04, len(dims)))
+    walk = np.zeros(len(dims))
+    out = {}
+    for lv in LEVELS:                                     # every level draws, whichever are kept
+        walk = 0.5 * walk + rng.normal(0.0, 0.02, len(dims))
+        base = morphometry(lv)
+        vals = {}
+        for k, f in enumerate(dims):
+            v = getattr(base, f)
+            if f == "sp_angle":
+                vals[f] = v + rng.normal(0.0, 4.0)
+            elif f == "disc":
+                vals[f] = v * stature * float(np.exp(rng.normal(0.0, 0.08)))
+            else:
+                vals[f] = v * stature * per_dim[k] * float(np.exp(walk[k]))
+        cervical, thoracic = lv.startswith("C"), lv.startswith("T")
+        i_t = level_index(lv) - level_index("T1")
+        shape = Shape(
+            waist=float(rng.uniform(0.05, 0.12)),
+            rim_mm=float(rng.uniform(1.2, 2.2)),
+            concavity_mm=float(rng.uniform(0.5, 1.5) if cervical else rng.uniform(1.0, 2.5) if thoracic
+                               else rng.uniform(2.0, 4.0)),
+            heart=float(rng.uniform(0.10, 0.22)) if thoracic and 2 <= i_t <= 9 else float(rng.uniform(0.0, 0.05)),
+            wedge=float(rng.normal(-0.06, 0.02) if thoracic else rng.normal(0.05, 0.02) if lv in ("L4", "L5")
+                        else rng.normal(0.0, 0.02)),
+            sp_deg=0.0, tp_tilt=float(rng.normal(0.0, 0.06)),
+            process=float(np.exp(rng.normal(0.0, 0.07))), lamina=float(np.exp(rng.normal(0.0, 0.08))),
+            cortex_mm=float(rng.uniform(0.8, 1.3)))
+        if lv in names:
+            out[lv] = (Morphometry(**vals), shape)
+    return out
+
+
+def varied_mean_lumbar(rng, base: dict | None = None) -> dict:
+    """The real mean L2-L5 shapes, varied for one patient.
+
+    Each level is scaled along its own axes (width, depth, height: a shared factor, SD
+    5 %, times each axis's, SD 3 %) and bent by a smooth random displacement (four
+    Gaussian bumps of 25 mm, displacements SD 0.6 mm); the body's front half keeps its
+    mean where the scaling puts it (the origin stays near the body centroid). The cancellous core's surface (``inner``) is the surface moved 1 mm in
+    along its vertex normals.
+    """
+    import trimesh
+
+    base = base if base is not None else mean_lumbar_vertebrae()
+    shared = float(np.exp(rng.normal(0.0, 0.05)))
+    out = {}
+    for lv in MEAN_LUMBAR_LEVELS:
+        v = base[lv]
+        V = v.vertices * shared * np.exp(rng.normal(0.0, 0.03, 3))
+        centres = V[rng.choice(len(V), 4, replace=False)]
+        disp = rng.normal(0.0, 0.6, (4, 3))
+        w = np.exp(-((V[:, None, :] - centres[None]) ** 2).sum(-1) / (2 * 25.0 ** 2))
+        V = V + w @ disp
+        body = (np.abs(v.vertices[:, 0]) < 12.0) & (v.vertices[:, 1] > 0.0)
+        V = V - V[body].mean(axis=0) + (v.vertices[body].mean(axis=0) * shared)
+        mesh = trimesh.Trimesh(V, v.faces, process=False)
+        Vi = V - 1.0 * np.asarray(mesh.vertex_normals)
+        m = morphometry(lv)
+        out[lv] = Vertebra(lv, V, v.faces, m.vbh * shared, m.disc * shared, (Vi, v.faces), None)
+    return out
 
 
 def _mean_shape_file(directory, stem: str):

@@ -8,7 +8,10 @@ Each pixel's value is the line integral of the linear attenuation coefficient
   trilinear interpolation of ``mu = mu_water * (HU - hu_soft) / 1000`` (the bone's excess
   over the soft tissue it displaces);
 * analytic solids (:class:`Solid`): vertical elliptic cylinders capped in Z (torso,
-  neck), ellipsoids (head, lungs with a negative excess, steel balls), exact chords.
+  neck), ellipsoids (head, lungs with a negative excess, steel balls), exact chords;
+* closed triangle meshes (:func:`add_mesh`): the exact length of each pixel's ray
+  inside the mesh, found row by row (every image row is a plane through the source, in
+  both camera models), so the cost is the mesh's projected area, not the image's.
 
 Rays come from the cameras of :mod:`spinereport.geometry` and follow the contract:
 
@@ -31,7 +34,7 @@ import numpy as np
 from ..geometry import EOSView, PinholeView
 
 __all__ = ["MU_WATER_PER_MM", "Solid", "RayGeometry", "ray_geometry", "line_integrals",
-           "add_solids", "add_volume", "radiograph"]
+           "add_solids", "add_volume", "add_mesh", "crop_camera", "upsample", "radiograph"]
 
 #: Linear attenuation of water at an effective energy of about 60 keV, 1/mm.
 MU_WATER_PER_MM = 0.0206
@@ -305,6 +308,181 @@ def add_volume(image, camera, mu, affine, world_from_volume, *, step_mm: float =
     # step in index units along a unit world ray is step_mm (W2I has the scale)
     _march(g.mode, g.par, g.minv, g.centre, *bb, np.ascontiguousarray(mu, np.float32),
            W2I, float(step_mm), image)
+
+
+@numba.njit(cache=True)
+def _mesh_rows(V, F, a_row, b_row, a_col, b_col, src0, zr_a, zr_b, rows_lo, rows_hi, weights, out):
+    """Signed ray lengths of a closed, outward-oriented mesh, row by row.
+
+    Row ``r`` is the plane ``a_row . X~ - r b_row . X~ = 0`` through the row's source
+    ``src0 + (zr_a + zr_b r) e_z``; a triangle meets it in a segment whose ends lie on
+    two of its edges, each computed from the edge's lower-numbered vertex so that
+    neighbouring triangles share them exactly. The column ``c`` (pixel centre) of the
+    segment's ray is where ``a_col . X~ - c b_col . X~`` vanishes; its distance from
+    the source is added where the ray leaves the mesh and subtracted where it enters.
+    Columns are taken half-open, ``[min, max)``, so shared ends are counted once.
+    ``out`` is ``(channels, H, W)``; channel ``k`` receives ``weights[k]`` times the length.
+    """
+    nch, H, W = out.shape
+    n = V.shape[0]
+    ar = np.empty(n)
+    br = np.empty(n)
+    ac = np.empty(n)
+    bc = np.empty(n)
+    for k in range(n):
+        ar[k] = a_row[0] * V[k, 0] + a_row[1] * V[k, 1] + a_row[2] * V[k, 2] + a_row[3]
+        br[k] = b_row[0] * V[k, 0] + b_row[1] * V[k, 1] + b_row[2] * V[k, 2] + b_row[3]
+        ac[k] = a_col[0] * V[k, 0] + a_col[1] * V[k, 1] + a_col[2] * V[k, 2] + a_col[3]
+        bc[k] = b_col[0] * V[k, 0] + b_col[1] * V[k, 1] + b_col[2] * V[k, 2] + b_col[3]
+    ends = np.empty((2, 3))
+    endc = np.empty(2)
+    for t in range(F.shape[0]):
+        r0, r1 = rows_lo[t], rows_hi[t]
+        if r1 < r0:
+            continue
+        i0, i1, i2 = F[t, 0], F[t, 1], F[t, 2]
+        # outward normal (unnormalised)
+        ux, uy, uz = V[i1, 0] - V[i0, 0], V[i1, 1] - V[i0, 1], V[i1, 2] - V[i0, 2]
+        vx, vy, vz = V[i2, 0] - V[i0, 0], V[i2, 1] - V[i0, 1], V[i2, 2] - V[i0, 2]
+        nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+        for r in range(r0, r1 + 1):
+            zr = zr_a + zr_b * r
+            sx, sy, sz = src0[0], src0[1], src0[2] + zr
+            facing = nx * (V[i0, 0] - sx) + ny * (V[i0, 1] - sy) + nz * (V[i0, 2] - sz)
+            if facing == 0.0:
+                continue
+            sign = 1.0 if facing > 0.0 else -1.0
+            m = 0
+            for e in range(3):
+                a = F[t, e]
+                b = F[t, (e + 1) % 3]
+                if a > b:
+                    a, b = b, a
+                sa = ar[a] - r * br[a]
+                sb = ar[b] - r * br[b]
+                if (sa >= 0.0) == (sb >= 0.0):
+                    continue
+                lam = sa / (sa - sb)
+                if m < 2:
+                    for q in range(3):
+                        ends[m, q] = V[a, q] + lam * (V[b, q] - V[a, q])
+                    ga = ac[a] + lam * (ac[b] - ac[a])
+                    gb = bc[a] + lam * (bc[b] - bc[a])
+                    endc[m] = ga / gb
+                m += 1
+            if m != 2:
+                continue
+            lo, hi = (0, 1) if endc[0] <= endc[1] else (1, 0)
+            c0 = max(int(np.ceil(endc[lo])), 0)
+            c1 = min(int(np.ceil(endc[hi])) - 1, W - 1)
+            if c1 < c0 or r < 0 or r >= H:
+                continue
+            # column function along the segment, linear in the homogeneous coordinates
+            pa0 = a_col[0] * ends[0, 0] + a_col[1] * ends[0, 1] + a_col[2] * ends[0, 2] + a_col[3]
+            pb0 = a_col[0] * ends[1, 0] + a_col[1] * ends[1, 1] + a_col[2] * ends[1, 2] + a_col[3]
+            qa0 = b_col[0] * ends[0, 0] + b_col[1] * ends[0, 1] + b_col[2] * ends[0, 2] + b_col[3]
+            qb0 = b_col[0] * ends[1, 0] + b_col[1] * ends[1, 1] + b_col[2] * ends[1, 2] + b_col[3]
+            for c in range(c0, c1 + 1):
+                ga = pa0 - c * qa0
+                gb = pb0 - c * qb0
+                den = ga - gb
+                if den == 0.0:
+                    continue
+                lam = ga / den
+                px = ends[0, 0] + lam * (ends[1, 0] - ends[0, 0]) - sx
+                py = ends[0, 1] + lam * (ends[1, 1] - ends[0, 1]) - sy
+                pz = ends[0, 2] + lam * (ends[1, 2] - ends[0, 2]) - sz
+                length = sign * np.sqrt(px * px + py * py + pz * pz)
+                for k in range(nch):
+                    out[k, r, c] += weights[k] * length
+
+
+def _row_planes(camera):
+    """``(a_row, b_row, a_col, b_col, src0, zr_a, zr_b)`` of a camera for :func:`_mesh_rows`."""
+    A, B = camera.rational()
+    if isinstance(camera, EOSView):
+        d = camera.source_to_isocenter_mm
+        src0 = np.array([0.0, -d, 0.0]) if camera.view == "frontal" else np.array([-d, 0.0, 0.0])
+        s_row = camera.spacing_mm[0]
+        zr_a, zr_b = (camera.height - 1) * s_row, -s_row
+    elif isinstance(camera, PinholeView):
+        src0 = np.asarray(camera.center, float)
+        zr_a = zr_b = 0.0
+    else:
+        raise ValueError(f"unsupported camera {type(camera).__name__}")
+    return (np.ascontiguousarray(A[1], float), np.ascontiguousarray(B[1], float),
+            np.ascontiguousarray(A[0], float), np.ascontiguousarray(B[0], float), src0, float(zr_a), float(zr_b))
+
+
+def add_mesh(image, camera, vertices, faces, *, weight=1.0) -> None:
+    """Add ``weight`` × the length (mm) of each pixel's ray inside a closed mesh (in place).
+
+    Exact for a closed, consistently outward-oriented triangle mesh (a ray's entries and
+    exits pair up); each pixel is sampled at its centre.
+
+    Parameters
+    ----------
+    image : (H, W) or (channels, H, W) float64
+    camera : EOSView or PinholeView
+        The case's camera model (world mm -> pixels).
+    vertices : (n, 3) array
+        World mm.
+    faces : (m, 3) int array
+        Outward-oriented triangles.
+    weight : float or (channels,) array
+        Factor on the ray length (an attenuation or a density), per channel.
+    """
+    V = np.ascontiguousarray(vertices, dtype=np.float64)
+    F = np.ascontiguousarray(faces, dtype=np.int64)
+    if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3:
+        raise ValueError("vertices must be (n, 3) and faces (m, 3)")
+    if image.dtype != np.float64 or image.ndim not in (2, 3) or not image.flags.c_contiguous:
+        raise ValueError("image must be a C-contiguous (H, W) or (channels, H, W) float64 array")
+    out = image[None] if image.ndim == 2 else image
+    w = np.atleast_1d(np.asarray(weight, dtype=np.float64))
+    if w.shape != (out.shape[0],):
+        raise ValueError(f"weight must be a number or one per channel ({out.shape[0]}), got {w.shape}")
+    if len(F) == 0:
+        return
+    H = out.shape[1]
+    rows = camera.project(V)[:, 1]
+    rt = rows[F]
+    lo = np.clip(np.ceil(rt.min(axis=1)), 0, H).astype(np.int64)
+    hi = np.clip(np.floor(rt.max(axis=1)), -1, H - 1).astype(np.int64)
+    a_row, b_row, a_col, b_col, src0, zr_a, zr_b = _row_planes(camera)
+    _mesh_rows(V, F, a_row, b_row, a_col, b_col, src0, zr_a, zr_b, lo, hi, w, out)
+
+
+def crop_camera(camera, row0: float, col0: float, *, factor: int = 1):
+    """The camera of a sub-grid of ``camera``'s pixels: its pixel ``[j, i]`` (column,
+    row) is ``camera``'s ``[col0 + factor * j, row0 + factor * i]``."""
+    f = int(factor)
+    if f < 1:
+        raise ValueError("factor must be at least 1")
+    if isinstance(camera, EOSView):
+        s_row, s_col = camera.spacing_mm
+        return EOSView(camera.view, camera.source_to_detector_mm, camera.source_to_isocenter_mm,
+                       (camera.center_column - col0) / f, (camera.height - 1 - row0) / f + 1,
+                       (s_row * f, s_col * f))
+    if isinstance(camera, PinholeView):
+        T = np.array([[1.0 / f, 0.0, -col0 / f], [0.0, 1.0 / f, -row0 / f], [0.0, 0.0, 1.0]])
+        return PinholeView(T @ camera.P)
+    raise ValueError(f"unsupported camera {type(camera).__name__}")
+
+
+def upsample(coarse, shape, factor: int) -> np.ndarray:
+    """Bilinear values at every pixel of a ``shape`` grid from samples ``coarse`` taken
+    at every ``factor``-th pixel (``coarse[i, j]`` at row ``factor * i``, column
+    ``factor * j``); float32."""
+    import cv2
+
+    f = int(factor)
+    src = np.ascontiguousarray(coarse, dtype=np.float32)
+    if f == 1:
+        return src[:shape[0], :shape[1]].copy()
+    M = np.array([[1.0 / f, 0.0, 0.0], [0.0, 1.0 / f, 0.0]])
+    return cv2.warpAffine(src, M, (int(shape[1]), int(shape[0])), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REPLICATE)
 
 
 def radiograph(line_integral, spacing_mm, *, rng, blur_mm: float = 0.3,

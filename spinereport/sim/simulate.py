@@ -68,6 +68,9 @@ CONVENTIONAL_DEFAULTS = dict(source_to_detector_mm=2000.0, table_axis_to_detecto
 #: Version of the simulator's output; demo cases written by another version are remade.
 SIM_VERSION = 4
 
+#: The simulated worlds: today's kind one, and one as hard as the clinic (:mod:`.clinic`).
+WORLDS = ("clean", "clinic")
+
 MU_W = 0.0206              # water, 1/mm (see drr.MU_WATER_PER_MM)
 HU_SOFT, HU_LUNG = 40.0, -800.0
 MU_STEEL = 0.30            # 1/mm
@@ -231,7 +234,9 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
                   marker_noise_px: float = 0.3, detections: bool = True,
                   anatomy: str = "procedural", n_contour: int = 20, pixel_mm: float | None = None,
                   ct_noise_hu: float = 15.0, threshold_hu: float = 400.0, step_mm: float = 0.5, name: str | None = None,
-                  write_ct: bool = False, overwrite: bool = False, verbose: bool = False) -> Path:
+                  write_ct: bool = False, overwrite: bool = False, verbose: bool = False,
+                  world: str = "clean", operators: int = 1, rig: str | None = None,
+                  arms: str | None = None) -> Path:
     """Write a simulated case with ground truth.
 
     Parameters
@@ -285,6 +290,26 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
         input for ``spinereport models`` (about 30-60 MB for a full spine).
     overwrite : bool
         Replace an existing ``out_dir``.
+    world : {"clean", "clinic"}
+        ``clean``: today's kind world (the caricature vertebrae, an analytic torso, a
+        monochromatic beam, clicks on the true outline). ``clinic``: a world as hard as
+        the clinic (:mod:`.clinic`): every level C1-L5 of one simulated patient
+        (:func:`~spinereport.sim.anatomy.patient_anatomy`; the varied real mean shapes
+        for L2-L5 with ``anatomy="mean-lumbar"``), a torso with ribs, shoulders, arms,
+        pelvis and organs (:mod:`.torso`), the clinic's beam and detector
+        (:mod:`.detector`), a user's marker rig (:mod:`.rigs`) and operators who pick
+        what they see (:mod:`.operator`). The contour and centre noise arguments are
+        the clean world's; the clinic's operators have their own.
+    operators : int
+        Clinic world: how many operators pick the case; the first one's points are
+        ``points.json``, the others' ``operators/points-02.json``, ... (same format).
+    rig : str, optional
+        Clinic world, rotating table: one of :data:`~spinereport.sim.rigs.RIGS`
+        (default ``"oblique"``, the clean world's panels), built as a user would from
+        the seed.
+    arms : {"forward", "clavicles"}, optional
+        Clinic world: the standing arm position (default: drawn from the seed; the
+        rotating table's subject holds the clavicles).
 
     Returns
     -------
@@ -313,6 +338,20 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
         raise ValueError("scoliosis_deg must be within ±45 and axial_rotation_deg within ±30")
     if n_contour < 6:
         raise ValueError("n_contour must be at least 6")
+    if world not in WORLDS:
+        raise ValueError(f"world must be one of {WORLDS}, got {world!r}")
+    if not (isinstance(operators, (int, np.integer)) and operators >= 1):
+        raise ValueError(f"operators must be a positive integer, got {operators!r}")
+    if world == "clean" and (operators != 1 or rig is not None or arms is not None):
+        raise ValueError("operators, rig and arms belong to the clinic world (world='clinic')")
+    if world == "clinic":
+        from .rigs import RIGS
+        from .torso import ARM_POSITIONS
+
+        if rig is not None and rig not in RIGS:
+            raise ValueError(f"rig must be one of {RIGS}, got {rig!r}")
+        if arms is not None and arms not in ARM_POSITIONS:
+            raise ValueError(f"arms must be one of {ARM_POSITIONS}, got {arms!r}")
     out = Path(out_dir)
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists (use overwrite=True)")
@@ -322,10 +361,15 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
                   contour_noise_mm=float(contour_noise_mm), centre_noise_mm=float(centre_noise_mm),
                   marker_noise_px=float(marker_noise_px), detections=bool(detections),
                   anatomy=anatomy, n_contour=int(n_contour), pixel_mm=pixel_mm,
-                  ct_noise_hu=float(ct_noise_hu), threshold_hu=float(threshold_hu), step_mm=float(step_mm))
+                  ct_noise_hu=float(ct_noise_hu), threshold_hu=float(threshold_hu), step_mm=float(step_mm),
+                  world=world, operators=int(operators), rig=rig, arms=arms)
     streams = np.random.SeedSequence(int(seed)).spawn(8)
     rng_post, rng_place, rng_ct, rng_cam, rng_img, rng_pick, rng_mark, _ = (
         np.random.default_rng(s) for s in streams)
+    clinic_rngs = None
+    if world == "clinic":       # the clinic's own streams, spawned from the one the clean world leaves unused
+        clinic_rngs = dict(zip(("patient", "torso", "detector", "operators", "rig"),
+                               (np.random.default_rng(q) for q in streams[7].spawn(5))))
     times = {}
 
     def log(msg):
@@ -334,7 +378,14 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
 
     # 1. anatomy --------------------------------------------------------------
     t = time.perf_counter()
-    verts = _anatomy(lv_names, anatomy)
+    all_verts = None
+    if world == "clean":
+        verts = _anatomy(lv_names, anatomy)
+    else:
+        from .clinic import patient_vertebrae
+
+        all_verts = patient_vertebrae(lv_names, anatomy, rng=clinic_rngs["patient"])
+        verts = {lv: all_verts[lv] for lv in lv_names}
     times["anatomy_s"] = time.perf_counter() - t
     log("anatomy")
 
@@ -346,13 +397,18 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
     else:
         ct_posture = _jitter(replace(SUPINE, scoliosis_deg=0.6 * scoliosis_deg,
                                      axial_rotation_deg=0.7 * axial_rotation_deg), rng_post, 2.0)
-    S_ct = spine_poses(verts, ct_posture)
-    S_st = spine_poses(verts, standing)
+    stack = verts if all_verts is None else all_verts         # the clinic stacks the patient's own levels
+    S_ct = {lv: T for lv, T in spine_poses(stack, ct_posture).items() if lv in verts}
+    S_st = {lv: T for lv, T in spine_poses(stack, standing).items() if lv in verts}
     # CT placement: spine along the CT z axis around z = 0
     zmid = np.mean([S_ct[lv][2, 3] for lv in lv_names])
     G_ct = _rigid([0.0, 0.0, 0.0], [0.0, -30.0, -zmid + 0.0])
     A = {lv: G_ct @ S_ct[lv] for lv in lv_names}                 # anatomical local -> CT
     d = CONVENTIONAL_DEFAULTS if modality == "conventional" else EOS_DEFAULTS
+    if world == "clinic":
+        from .clinic import CLINIC_PLACEMENT
+
+        d = dict(d, **CLINIC_PLACEMENT[modality])
     ymean = np.mean([S_st[lv][1, 3] for lv in lv_names])
     rot = rng_place.normal(0.0, [1.0, 1.0, 2.5])
     G_w = _rigid(rot, [rng_place.normal(0, 3.0), d["spine_y_mm"] - ymean + rng_place.normal(0, 3.0),
@@ -399,50 +455,74 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
             table_axis_to_detector_mm=d["table_axis_to_detector_mm"],
             detector_centre_height_mm=d["detector_centre_height_mm"])
         markers = marker_panels()
-    # the torso follows the whole C1-L5 spine of the standing posture, whatever is simulated
-    from .anatomy import morphometry
+    if world == "clinic":
+        from . import clinic
 
-    chain = {lv: verts.get(lv) or Vertebra(lv, None, None, morphometry(lv).vbh, morphometry(lv).disc)
-             for lv in PROCEDURAL_LEVELS}
-    S_chain = spine_poses(chain, standing)
-    spine_world = {lv: (G_w @ S_chain[lv])[:3, 3] for lv in PROCEDURAL_LEVELS}
-    solids = torso_solids(spine_world)
-    t = time.perf_counter()
-    images = {}
-    for view, cam in cams.items():
-        img = drr.line_integrals((Hd, Wd))
-        drr.add_solids(img, cam, solids)
-        for lv in lv_names:
-            sv = subvols[lv]
-            mu = np.maximum(sv.hu - HU_SOFT, 0.0) * (MU_W / 1000.0)
-            drr.add_volume(img, cam, mu, sv.affine, W[lv] @ np.linalg.inv(A[lv]), step_mm=step_mm)
-        if markers:
-            balls = [drr.Solid("ellipsoid", tuple(c), (BALL_RADIUS_MM,) * 3, MU_STEEL) for c in markers.values()]
-            drr.add_solids(img, cam, balls, supersample=4)
-        images[view] = drr.radiograph(img, spacing, rng=rng_img, blur_mm=d["blur_mm"], photons=d["photons"])
-        log(f"DRR {view}")
-    times["drr_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        shot = clinic.radiographs(
+            cams, (Hd, Wd), spacing, modality=modality, levels=lv_names, all_vertebrae=all_verts,
+            standing=standing, G_w=G_w, W=W, A=A, subvols=subvols, step_mm=step_mm, rig=rig, arms=arms,
+            rngs=clinic_rngs, log=log)
+        images, markers = shot.images, shot.markers
+        times["drr_s"] = time.perf_counter() - t
+    else:
+        # the torso follows the whole C1-L5 spine of the standing posture, whatever is simulated
+        from .anatomy import morphometry
+
+        chain = {lv: verts.get(lv) or Vertebra(lv, None, None, morphometry(lv).vbh, morphometry(lv).disc)
+                 for lv in PROCEDURAL_LEVELS}
+        S_chain = spine_poses(chain, standing)
+        spine_world = {lv: (G_w @ S_chain[lv])[:3, 3] for lv in PROCEDURAL_LEVELS}
+        solids = torso_solids(spine_world)
+        t = time.perf_counter()
+        images = {}
+        for view, cam in cams.items():
+            img = drr.line_integrals((Hd, Wd))
+            drr.add_solids(img, cam, solids)
+            for lv in lv_names:
+                sv = subvols[lv]
+                mu = np.maximum(sv.hu - HU_SOFT, 0.0) * (MU_W / 1000.0)
+                drr.add_volume(img, cam, mu, sv.affine, W[lv] @ np.linalg.inv(A[lv]), step_mm=step_mm)
+            if markers:
+                balls = [drr.Solid("ellipsoid", tuple(c), (BALL_RADIUS_MM,) * 3, MU_STEEL) for c in markers.values()]
+                drr.add_solids(img, cam, balls, supersample=4)
+            images[view] = drr.radiograph(img, spacing, rng=rng_img, blur_mm=d["blur_mm"], photons=d["photons"])
+            log(f"DRR {view}")
+        times["drr_s"] = time.perf_counter() - t
 
     # 5. the operator -------------------------------------------------------
     points = {}
-    for lv in lv_names:
-        v = verts[lv]
-        Vw = v.vertices @ W[lv][:3, :3].T + W[lv][:3, 3]
-        e = mesh_edges(v.faces)
-        points[lv] = {}
-        for view, cam in cams.items():
-            uv = cam.project(Vw)
-            cont = pick_contour(uv, v.faces, spacing, rng=rng_pick, n_points=n_contour,
-                                noise_mm=contour_noise_mm, edges=e)
-            cen = pick_centre(cam, W[lv][:3, 3], spacing, rng=rng_pick, noise_mm=centre_noise_mm)
-            points[lv][view] = {"center": [float(x) for x in cen],
-                                "contour": [[float(a), float(b)] for a, b in cont]}
+    extra_points, operator_params = [], []
+    if world == "clinic":
+        t = time.perf_counter()
+        draws = clinic.operator_points(shot, cams, spacing, levels=lv_names, W=W, verts=verts, n=operators,
+                                       rng=clinic_rngs["operators"])
+        points = draws[0].points
+        extra_points = [dr.points for dr in draws[1:]]
+        operator_params = [dr.operator.to_json() for dr in draws]
+        times["operators_s"] = time.perf_counter() - t
+    else:
+        for lv in lv_names:
+            v = verts[lv]
+            Vw = v.vertices @ W[lv][:3, :3].T + W[lv][:3, 3]
+            e = mesh_edges(v.faces)
+            points[lv] = {}
+            for view, cam in cams.items():
+                uv = cam.project(Vw)
+                cont = pick_contour(uv, v.faces, spacing, rng=rng_pick, n_points=n_contour,
+                                    noise_mm=contour_noise_mm, edges=e)
+                cen = pick_centre(cam, W[lv][:3, 3], spacing, rng=rng_pick, noise_mm=centre_noise_mm)
+                points[lv][view] = {"center": [float(x) for x in cen],
+                                    "contour": [[float(a), float(b)] for a, b in cont]}
     calibration = None
     if modality == "conventional":
         calibration = {"markers": markers}
         if detections:
             for view, cam in cams.items():
                 calibration[view] = detect_markers(cam, markers, rng=rng_mark, noise_px=marker_noise_px)
+                if world == "clinic":     # a user's rig can reach beyond the image
+                    calibration[view] = {k: c for k, c in calibration[view].items()
+                                         if 0 <= c[0] <= Wd - 1 and 0 <= c[1] <= Hd - 1}
 
     # 6. write ------------------------------------------------------------------
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -459,6 +539,10 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
         _dump(tmp / "frames.json", {lv: F.tolist() for lv, F in frames.items()})
         _dump(tmp / "truth.json", {lv: T.tolist() for lv, T in truth.items()})
         _dump(tmp / "points.json", points)
+        if extra_points:
+            (tmp / "operators").mkdir()
+            for k, pts in enumerate(extra_points, start=2):
+                _dump(tmp / "operators" / f"points-{k:02d}.json", pts)
         if calibration is not None:
             _dump(tmp / "calibration.json", calibration)
         (tmp / "case.toml").write_text(_case_toml(name or out.name, modality, spacing, d, mode))
@@ -468,7 +552,9 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
             "standing_posture": asdict(standing), "ct_posture": asdict(ct_posture),
             "image_shape": [Hd, Wd], "cameras": cam_desc, "seconds": times,
             "anatomical_pose_world": {lv: W[lv].tolist() for lv in lv_names},
-            "anatomical_pose_ct": {lv: A[lv].tolist() for lv in lv_names}})
+            "anatomical_pose_ct": {lv: A[lv].tolist() for lv in lv_names},
+            **({"world": "clinic", "clinic": {**shot.description, "operators": operator_params}}
+               if world == "clinic" else {})})
         if out.exists():
             shutil.rmtree(out)
         os.replace(tmp, out)
@@ -563,6 +649,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--contour-points", type=int, default=20)
     parser.add_argument("--pixel-mm", type=float, default=None,
                         help="detector pixel size (default the paper's); coarser is faster")
+    parser.add_argument("--world", choices=WORLDS, default="clean",
+                        help="clean: the kind world of caricature anatomy and exact clicks; clinic: ribs, "
+                             "organs, the clinic's beam, detector, rigs and operators")
+    parser.add_argument("--operators", type=int, default=1,
+                        help="clinic world: operators picking the case (points.json, operators/points-NN.json)")
+    parser.add_argument("--rig", default=None, help="clinic world, rotating table: the marker rig "
+                                                    "(oblique, facing-edge-on, corner, cage)")
+    parser.add_argument("--arms", default=None, choices=("forward", "clavicles"),
+                        help="clinic world: the standing arm position (default drawn from the seed)")
     parser.add_argument("--write-ct", action="store_true",
                         help="also write the simulated CT and its labels (ct/*.nii.gz) into the case")
     parser.add_argument("--overwrite", action="store_true")
@@ -578,7 +673,8 @@ def run(args) -> int:
             contour_noise_mm=args.contour_noise_mm, centre_noise_mm=args.centre_noise_mm,
             marker_noise_px=args.marker_noise_px, detections=not args.no_detections,
             anatomy=args.anatomy, n_contour=args.contour_points, pixel_mm=args.pixel_mm,
-            write_ct=args.write_ct, overwrite=args.overwrite, verbose=not args.quiet)
+            write_ct=args.write_ct, overwrite=args.overwrite, verbose=not args.quiet,
+            world=args.world, operators=args.operators, rig=args.rig, arms=args.arms)
     except (ValueError, FileExistsError) as exc:
         print(f"spinereport simulate: {exc}", file=sys.stderr)
         return 2
@@ -597,7 +693,7 @@ def main(argv=None) -> int:
 
 _DEMO_KEYS = {"modality", "levels", "seed", "mode", "scoliosis_deg", "axial_rotation_deg",
               "contour_noise_mm", "centre_noise_mm", "marker_noise_px", "detections", "anatomy",
-              "n_contour", "pixel_mm"}
+              "n_contour", "pixel_mm", "world", "operators", "rig", "arms"}
 
 
 def ensure_demo_cases(cases_dir, *, recipe_file=None, verbose: bool = False) -> list[Path]:
