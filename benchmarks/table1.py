@@ -1,18 +1,28 @@
 #!/usr/bin/env python3
-"""Table 1 of the paper from simulated phantom cases, beside the paper's values.
+"""Table 1 of the paper from simulated patients and several operators' draws each.
 
-For each modality (EOS and the conventional system with rotating table) and each seed, a
-phantom case (``mode="phantom"``, the CT's relative positions are the truth) is
-simulated and fitted with :func:`spinereport.pipeline.run_case`. The per-level errors
-(estimate - truth of the relative pose, ``CaseResult.errors[level]``: rx, ry, rz in
-degrees, tx, ty, tz in mm) are **pooled across seeds** per region (cervical C3-C6 against
-C7, thoracic T1-T11 against T12, lumbar L1-L4 against L5), and the mean, SD (n - 1) and
-RMSE of the pooled errors are printed in the layout of the paper's Table 1, each of ours
-followed by the paper's value in brackets.
+For each system (EOS and the conventional system with rotating table) and each patient
+(one seed each), a case is simulated once (:func:`spinereport.sim.simulate.simulate_case`,
+``mode="phantom"``: the CT's relative positions are the truth) with ``--draws`` sets of
+picked points (``points.json`` and ``operators/points-NN.json``): in the clinic world,
+so many operators, each with habits of their own; in the clean world, so many draws of
+its one operator. Every draw is fitted (:func:`spinereport.pipeline.fit_case`) by the
+paper's method alone (``--no-image-contours``) and with the image contours, unless
+``--methods`` says otherwise.
 
-usage: benchmarks/table1.py [--seeds 3] [--first-seed 1000] [--levels C3-L5]
-                            [--work out/table1] [--pixel-mm MM] [--json OUT.json]
-                            [--no-image-contours]
+Per region (cervical C3-C6 against C7, thoracic T1-T11 against T12, lumbar L1-L4 against
+L5), system, method and component (rx, ry, rz in degrees, tx, ty, tz in mm), it prints
+
+* the mean, SD (n - 1) and RMSE of the errors pooled over every patient and draw, each
+  beside the paper's value in brackets;
+* their spread across draws: the statistic of each draw (pooled over the patients),
+  as ``±SD`` after the pooled value and the lowest-highest on the next line;
+* for the image-contour method, the share of levels the image stage refined.
+
+usage: benchmarks/table1.py [--world clinic|clean] [--patients 3] [--draws 5]
+                            [--first-seed 2000] [--levels C3-L5] [--pixel-mm MM]
+                            [--methods both|plain|image] [--systems eos,conventional]
+                            [--rig RIG] [--work out/table1] [--json OUT.json] [--quick]
 """
 from __future__ import annotations
 
@@ -20,6 +30,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +44,7 @@ from spinereport.sim.simulate import simulate_case  # noqa: E402
 REGIONS = ("cervical", "thoracic", "lumbar")
 STATS = ("mean", "sd", "rmse")
 COMPONENTS = ("x (°)", "y (°)", "z (°)", "x (mm)", "y (mm)", "z (mm)")
+METHODS = {"plain": False, "image": True}
 # Paper, Table 1: region -> modality -> stat -> rx, ry, rz, tx, ty, tz
 PAPER = {
     "cervical": {"eos": {"mean": [0.0, 0.5, -0.6, -0.8, 0.1, 0.0], "sd": [0.3, 0.3, 0.4, 0.2, 0.3, 0.2],
@@ -73,82 +85,178 @@ def region_levels(result, region: str) -> list:
     return [lv for lv in LV[region] if lv != DEFAULT_REFERENCES[region] and lv in result.errors]
 
 
-def run_benchmark(work: Path, *, seeds, levels: str, pixel_mm=None, log=print, image_contours=True) -> dict:
-    """Simulate and fit every case; return pooled stats region -> modality -> stats."""
-    from spinereport.pipeline import RunOptions, run_case
+@dataclass
+class Cell:
+    """The errors of one region, system and method, by draw; and which levels were refined."""
 
-    pooled = {r: {m: [] for m in LABEL} for r in REGIONS}
-    timing = []
-    for modality in LABEL:
+    by_draw: dict = field(default_factory=dict)        # draw -> list of (6,) errors
+    refined: list = field(default_factory=list)        # one bool per level fitted
+
+    def summary(self) -> dict:
+        all_e = [e for es in self.by_draw.values() for e in es]
+        out = pooled_stats(all_e)
+        per = [pooled_stats(es) for _, es in sorted(self.by_draw.items()) if es]
+        for st in STATS:
+            vals = np.array([p[st] for p in per]) if per else np.zeros((0, 6))
+            out[st + "_draws"] = vals
+        out["draws"] = len(per)
+        out["refined"] = float(np.mean(self.refined)) if self.refined else float("nan")
+        return out
+
+
+def _draw_points(case_dir: Path, draw: int):
+    """The picks of draw ``draw`` (1: points.json) as read_case holds them."""
+    if draw == 1:
+        return None
+    return json.loads((case_dir / "operators" / f"points-{draw:02d}.json").read_text())
+
+
+def _with_points(case, raw):
+    """``case`` with its picks replaced by ``raw`` (points.json's content)."""
+    from dataclasses import replace
+
+    from spinereport.case import _read_picks
+
+    if raw is None:
+        return case
+    points, problems = {}, {lv: p for lv, p in case.level_problems.items()}
+    for lv in case.models:
+        picks, problem = _read_picks(case, lv, raw.get(lv))
+        if picks:
+            points[lv] = picks
+        if problem:
+            problems[lv] = problem
+    return replace(case, points=points, level_problems=problems)
+
+
+def run_benchmark(work: Path, *, world: str, seeds, draws: int, levels: str, pixel_mm=None,
+                  methods=("plain", "image"), systems=("eos", "conventional"), rig=None, log=print) -> dict:
+    """Simulate, fit every draw of every patient; return region -> system -> method -> summary."""
+    from spinereport.calibration import build_cameras
+    from spinereport.case import read_case
+    from spinereport.pipeline import RunOptions, fit_case
+
+    cells = {r: {m: {meth: Cell() for meth in methods} for m in systems} for r in REGIONS}
+    for modality in systems:
         for seed in seeds:
-            case_dir = work / f"{modality}-{seed}"
+            case_dir = work / f"{world}-{modality}-{seed}"
             if not (case_dir / "case.toml").is_file():
                 t = time.perf_counter()
+                kw = dict(world=world, operators=draws)
+                if world == "clinic" and modality == "conventional" and rig:
+                    kw["rig"] = rig
                 simulate_case(case_dir, modality=modality, levels=levels, seed=seed, mode="phantom",
-                              pixel_mm=pixel_mm, overwrite=True)
+                              pixel_mm=pixel_mm, overwrite=True, **kw)
                 log(f"simulated {case_dir.name} in {time.perf_counter() - t:.0f} s")
-            t = time.perf_counter()
-            out = run_case(case_dir, options=RunOptions(image_contours=image_contours, report=False))
-            result = getattr(out, "result", out)
-            dt = time.perf_counter() - t
-            timing.append((case_dir.name, dt))
-            failed = [lv for lv, r in result.levels.items() if r.status != "ok"]
-            log(f"fitted {case_dir.name} in {dt:.0f} s" + (f"; failed: {failed}" if failed else ""))
-            for region in REGIONS:
-                for lv in region_levels(result, region):
-                    e = result.errors.get(lv)
-                    if e is not None:
-                        pooled[region][modality].append(np.asarray(e, float))
-    return {r: {m: pooled_stats(pooled[r][m]) for m in LABEL} for r in REGIONS}
+            case = read_case(case_dir)
+            acq = build_cameras(case)
+            for d in range(1, draws + 1):
+                c = _with_points(case, _draw_points(case_dir, d))
+                for meth in methods:
+                    t = time.perf_counter()
+                    result = fit_case(c, acq, options=RunOptions(image_contours=METHODS[meth], report=False))
+                    failed = [lv for lv, r in result.levels.items() if r.status != "ok"]
+                    log(f"{case_dir.name} draw {d} {meth}: {time.perf_counter() - t:.0f} s"
+                        + (f"; failed: {failed}" if failed else ""))
+                    for region in REGIONS:
+                        cell = cells[region][modality][meth]
+                        for lv in region_levels(result, region):
+                            e = result.errors.get(lv)
+                            if e is not None:
+                                cell.by_draw.setdefault(d, []).append(np.asarray(e, float))
+                                cell.refined.append(bool(result.levels[lv].image_refined))
+    return {r: {m: {meth: cells[r][m][meth].summary() for meth in methods} for m in systems} for r in REGIONS}
 
 
-def format_table(stats: dict) -> str:
-    """The paper's Table 1 layout; each cell ``ours [paper]``."""
-    w = 13
-    head = f"{'':9s}{'':9s}{'':6s}" + "".join(f"{c:>{w}s}" for c in COMPONENTS)
-    lines = ["Mean, SD and RMSE of the 6-DOF relative-pose errors: ours [paper]",
-             f"{'':24s}{'Rotation':^{3 * w}s}{'Translation':^{3 * w}s}", head]
+def format_table(stats: dict, *, method: str, title: str) -> str:
+    """The paper's Table 1 layout for one method: ``ours ±SD over draws [paper]``, and
+    the lowest-highest over draws below each statistic."""
+    w = 17
+    lines = [title, f"{'':24s}{'Rotation':^{3 * w}s}{'Translation':^{3 * w}s}",
+             f"{'':9s}{'':9s}{'':6s}" + "".join(f"{c:>{w}s}" for c in COMPONENTS)]
     for region in REGIONS:
         for m in LABEL:
-            s = stats[region][m]
+            if m not in stats[region]:
+                continue
+            s = stats[region][m][method]
             for k, stat in enumerate(STATS):
-                first = f"{region.capitalize() if m == 'eos' and k == 0 else '':9s}"
+                first = f"{region.capitalize() if k == 0 else '':9s}"
                 second = f"{LABEL[m] if k == 0 else '':9s}"
-                cells = "".join(
-                    f"{_fmt(s[stat][i]) + ' [' + _fmt(PAPER[region][m][stat][i]) + ']':>{w}s}" for i in range(6))
-                lines.append(f"{first}{second}{stat.upper() if stat != 'mean' else 'Mean':6s}{cells}")
-            lines.append(f"{'':18s}(n = {s['n']} level errors pooled over seeds)")
-    lines.append("*Conv: conventional x-ray system and rotating table.")
+                per = s[stat + "_draws"]
+                cells = []
+                for i in range(6):
+                    sd = f"±{np.std(per[:, i], ddof=1):.2f}" if len(per) > 1 else ""
+                    cells.append(f"{_fmt(s[stat][i])}{sd} [{PAPER[region][m][stat][i]:.1f}]")
+                lines.append(f"{first}{second}{stat.upper() if stat != 'mean' else 'Mean':6s}"
+                             + "".join(f"{c:>{w}s}" for c in cells))
+                if len(per) > 1:
+                    rng = "".join(f"{_fmt(per[:, i].min()) + '-' + _fmt(per[:, i].max()):>{w}s}" for i in range(6))
+                    lines.append(f"{'':18s}{'draws':6s}{rng}")
+            ref = "" if method == "plain" else f"; image stage refined {100 * s['refined']:.0f} % of levels"
+            lines.append(f"{'':18s}(n = {s['n']} level errors pooled over {s['draws']} draws{ref})")
+    lines.append("*Conv: conventional x-ray system and rotating table. ±: SD of the statistic across draws.")
     return "\n".join(lines)
 
 
 def _fmt(x) -> str:
-    return "  nan" if not np.isfinite(x) else f"{x:5.1f}"
+    return " nan" if not np.isfinite(x) else f"{x:.2f}"
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    return x
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--seeds", type=int, default=3, help="number of seeds per modality")
-    ap.add_argument("--first-seed", type=int, default=1000)
+    ap.add_argument("--world", choices=("clinic", "clean"), default="clinic",
+                    help="the simulated world (clean: the kind world of before, for comparison)")
+    ap.add_argument("--patients", type=int, default=3, help="simulated patients (seeds) per system")
+    ap.add_argument("--draws", type=int, default=5, help="operators' click draws per patient (at least 1)")
+    ap.add_argument("--first-seed", type=int, default=2000)
     ap.add_argument("--levels", default="C3-L5")
-    ap.add_argument("--work", type=Path, default=ROOT / "out" / "table1",
-                    help="where the simulated cases are kept (reused when present)")
     ap.add_argument("--pixel-mm", type=float, default=None, help="detector pixel (default the paper's)")
-    ap.add_argument("--json", type=Path, default=None, help="also write the pooled statistics here")
-    ap.add_argument("--no-image-contours", action="store_true", help="the paper's method alone")
+    ap.add_argument("--methods", choices=("both", "plain", "image"), default="both",
+                    help="plain: the paper's method (--no-image-contours); image: with image contours")
+    ap.add_argument("--systems", default="eos,conventional", help="comma-separated: eos, conventional")
+    ap.add_argument("--rig", default=None, help="clinic world: the rotating table's marker rig")
+    ap.add_argument("--work", type=Path, default=None,
+                    help="where the simulated cases are kept and reused (default out/table1-<world>)")
+    ap.add_argument("--json", type=Path, default=None, help="also write the statistics here")
+    ap.add_argument("--quick", action="store_true",
+                    help="for development: one patient, two draws, T10-L5 at 0.5 mm")
     a = ap.parse_args(argv)
-    if a.seeds < 1:
-        ap.error("--seeds must be at least 1")
-    a.work.mkdir(parents=True, exist_ok=True)
-    seeds = list(range(a.first_seed, a.first_seed + a.seeds))
-    stats = run_benchmark(a.work, seeds=seeds, levels=a.levels, pixel_mm=a.pixel_mm,
-                          log=lambda m: print(m, file=sys.stderr, flush=True),
-                          image_contours=not a.no_image_contours)
-    print(format_table(stats))
+    if a.quick:
+        a.patients, a.draws, a.levels = 1, 2, "T10-L5"
+        a.pixel_mm = a.pixel_mm or 0.5
+    if a.patients < 1 or a.draws < 1:
+        ap.error("--patients and --draws must be at least 1")
+    systems = tuple(x.strip() for x in a.systems.split(",") if x.strip())
+    if not systems or set(systems) - set(LABEL):
+        ap.error(f"--systems takes eos and/or conventional, got {a.systems!r}")
+    methods = ("plain", "image") if a.methods == "both" else (a.methods,)
+    work = a.work or ROOT / "out" / (f"table1-{a.world}" + ("-quick" if a.quick else ""))
+    work.mkdir(parents=True, exist_ok=True)
+    seeds = list(range(a.first_seed, a.first_seed + a.patients))
+    t0 = time.perf_counter()
+    stats = run_benchmark(work, world=a.world, seeds=seeds, draws=a.draws, levels=a.levels, pixel_mm=a.pixel_mm,
+                          methods=methods, systems=systems, rig=a.rig,
+                          log=lambda m: print(m, file=sys.stderr, flush=True))
+    head = (f"world {a.world}: {a.patients} patient(s) x {a.draws} draw(s) per system, seeds {seeds[0]}-{seeds[-1]}, "
+            f"levels {a.levels}, pixel {str(a.pixel_mm) + ' mm' if a.pixel_mm else 'the paper' + chr(39) + 's'}")
+    for meth in methods:
+        name = ("the paper's method (--no-image-contours)" if meth == "plain" else "with image contours")
+        print(format_table(stats, method=meth, title=f"{head}\nMean, SD and RMSE of the 6-DOF relative-pose errors, "
+                                                       f"{name}: ours ±draws [paper]"))
+        print()
+    print(f"({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
     if a.json:
-        a.json.write_text(json.dumps(
-            {r: {m: {k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in s.items()}
-                 for m, s in ms.items()} for r, ms in stats.items()}, indent=1))
+        a.json.write_text(json.dumps(_jsonable({"world": a.world, "seeds": seeds, "draws": a.draws,
+                                                "levels": a.levels, "pixel_mm": a.pixel_mm, "stats": stats}),
+                                     indent=1))
     return 0
 
 

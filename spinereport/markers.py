@@ -17,11 +17,14 @@ Detection (:func:`detect_blobs`)
 Identification
     Which blob is which ball, against the 3D layout of ``markers``. Starting cameras
     come from the nominal geometry: the source ``SDD - table_axis_to_detector_mm``
-    before the table axis (× 0.5-2, since the hints may be wrong), the beam along world
+    before the markers' centroid, the middle of their extent or the table frame's
+    vertical axis (× 0.5-2, since the hints may be wrong), the beam along world
     +Y in the frontal view and -X in the lateral view (the table turned 90°), columns
     along +X resp. +Y, rows down; also the opposite beam sense and a mirrored image.
     For each, with rolls up to ±6°, the magnification (1-2.2) and image offset are
-    found by voting over all blob/marker pairs. The best starts are refined by
+    found by voting over all blob/marker pairs; and, with the central ray at the
+    image's centre, the source's place across the beam (which puts panels far apart
+    along the beam in their places together). The best starts are refined by
     alternating a gated one-to-one assignment (Hungarian) with a least-squares fit of
     a 9-parameter pinhole (pose, source-detector distance, principal point), then by
     the same alternation with the DLT of :func:`spinereport.geometry.dlt`, dropping
@@ -418,22 +421,61 @@ def _refine_dlt(X, blobs, marker_idx, blob_idx, *, gate_px, max_rms_px, inside):
     return _Identification(marker_idx, blobs[blob_idx], res)
 
 
+def _peaks(t, bin_size):
+    """The two bins most voted for at each magnification (at least 4 votes each).
+
+    ``t`` is ``(k, n, 2)``: ``n`` two-dimensional votes at each of ``k`` magnifications.
+    Returns ``(magnification index (p,), mean vote of the bin (p, 2))``.
+    """
+    big = np.int64(1 << 20)
+    k = t.shape[0]
+    key = np.floor(t / bin_size).astype(np.int64) + big // 2
+    lin = ((np.arange(k, dtype=np.int64)[:, None] * big + key[..., 0]) * big + key[..., 1]).ravel()
+    srt = np.sort(lin)
+    starts = np.r_[0, np.nonzero(srt[1:] != srt[:-1])[0] + 1]
+    vals = srt[starts]
+    counts = np.diff(np.r_[starts, len(srt)])
+    mag_of = vals // (big * big)
+    order = np.lexsort((-counts, mag_of))        # by magnification, most votes first
+    first = np.r_[True, mag_of[order][1:] != mag_of[order][:-1]]
+    second = np.r_[False, first[:-1]] & ~first
+    pick = order[(first | second) & (counts[order] >= 4)]
+    if len(pick) == 0:
+        return np.zeros(0, int), np.zeros((0, 2))
+    member = np.isin(lin, vals[pick])
+    which = np.searchsorted(vals[pick], lin[member], sorter=np.argsort(vals[pick]))
+    which = np.argsort(vals[pick])[which]
+    flat_t = t.reshape(-1, 2)[member]
+    sx = np.bincount(which, weights=flat_t[:, 0], minlength=len(pick))
+    sy = np.bincount(which, weights=flat_t[:, 1], minlength=len(pick))
+    return mag_of[pick].astype(int), np.c_[sx, sy] / counts[pick, None]
+
+
+def _scored(thetas, hyp, spacing_mm, X, tree, gate, inside):
+    """``(score, theta)`` per start: how many projected markers have a blob within ``gate``."""
+    out = []
+    for theta in thetas:
+        pred = _project(theta, hyp, spacing_mm, X)
+        dd, _ = tree.query(pred, distance_upper_bound=gate)
+        out.append((int((np.isfinite(dd) & inside(pred)).sum()), theta))
+    return out
+
+
 def _vote(X, blobs, tree, hyp, *, spacing_mm, dist0, mags, bin_px, gate, inside,
           dist_factors=(1.0, 0.7, 0.5, 1.4, 2.0), rolls_deg=(0.0, -3.0, 3.0, -6.0, 6.0)):
     """Starting cameras for one hypothesis, by voting for the image offset.
 
-    For each source distance (``dist_factors`` × ``dist0``), roll about the beam and
-    magnification, every blob/marker pair votes for the image offset that would put
+    For each line of the central ray (:func:`_central_lines`), source distance
+    (``dist_factors`` × ``dist0``), roll about the beam and magnification, every
+    blob/marker pair votes for the image offset (the principal point) that would put
     that marker on that blob; the two offsets most voted for at each magnification are
-    scored by how many projected markers then have a blob within ``gate``.
-    Returns a list of ``(score, theta)``.
+    scored by how many projected markers then have a blob within ``gate``. Returns a
+    list of ``(score, theta)``.
     """
     beam = hyp.R0[2]
-    centre = X.mean(axis=0)
     nm, nb = len(X), len(blobs)
-    big = np.int64(1 << 20)
     out = []
-    for factor in dist_factors:
+    for centre, factor in ((c, f) for c in _central_lines(X, beam) for f in dist_factors):
         dist = factor * dist0
         source = centre - (centre @ beam) * beam - dist * beam
         for roll_deg in rolls_deg:
@@ -442,37 +484,64 @@ def _vote(X, blobs, tree, hyp, *, spacing_mm, dist0, mags, bin_px, gate, inside,
             if not np.isfinite(u).all():
                 continue
             f = mags * dist                                               # (k,)
-            t = blobs[None, :, None, :] - f[:, None, None, None] * u[None, None, :, :]
-            t = t.reshape(len(f), nb * nm, 2)
-            key = np.floor(t / bin_px).astype(np.int64) + big // 2
-            lin = (np.arange(len(f), dtype=np.int64)[:, None] * big + key[..., 0]) * big + key[..., 1]
-            lin = lin.ravel()
-            srt = np.sort(lin)
-            starts = np.r_[0, np.nonzero(srt[1:] != srt[:-1])[0] + 1]
-            vals = srt[starts]
-            counts = np.diff(np.r_[starts, len(srt)])
-            mag_of = vals // (big * big)
-            order = np.lexsort((-counts, mag_of))        # by magnification, most votes first
-            first = np.r_[True, mag_of[order][1:] != mag_of[order][:-1]]
-            second = np.r_[False, first[:-1]] & ~first
-            pick = order[(first | second) & (counts[order] >= 4)]
-            if len(pick) == 0:
-                continue
-            # the mean offset of the votes in each chosen bin
-            member = np.isin(lin, vals[pick])
-            which = np.searchsorted(vals[pick], lin[member], sorter=np.argsort(vals[pick]))
-            which = np.argsort(vals[pick])[which]
-            flat_t = t.reshape(-1, 2)[member]
-            sx = np.bincount(which, weights=flat_t[:, 0], minlength=len(pick))
-            sy = np.bincount(which, weights=flat_t[:, 1], minlength=len(pick))
-            t_hat = np.c_[sx, sy] / counts[pick, None]
-            f_pick = f[mag_of[pick]]
-            pred = f_pick[:, None, None] * u[None] + t_hat[:, None, :]  # (p, nm, 2)
-            flat = pred.reshape(-1, 2)
-            dd, _ = tree.query(flat, distance_upper_bound=gate)
-            hit = (np.isfinite(dd) & inside(flat)).reshape(len(pick), nm).sum(axis=1)
-            for k in range(len(pick)):
-                out.append((int(hit[k]), np.r_[omega, source, f_pick[k], t_hat[k]]))
+            t = (blobs[None, :, None, :] - f[:, None, None, None] * u[None, None, :, :]).reshape(len(f), nb * nm, 2)
+            mag_idx, t_hat = _peaks(t, bin_px)
+            out += _scored([np.r_[omega, source, f[m], th] for m, th in zip(mag_idx, t_hat)],
+                           hyp, spacing_mm, X, tree, gate, inside)
+    return out
+
+
+def _vote_source(X, blobs, tree, hyp, *, spacing_mm, dist0, mags, bin_px, gate, inside, principal,
+                 dist_factors=(1.0, 0.7, 1.4)):
+    """Starting cameras for one hypothesis whose central ray meets the image at
+    ``principal`` (the detector's centre), by voting for the source's sideways place.
+
+    With the principal point fixed, a source moved across the beam by ``(a, b)`` (mm,
+    along the camera's column and row axes) moves each marker's image by an amount
+    that falls with its depth: panels far apart along the beam (one near the source,
+    one near the detector) then fit together, which no offset of the whole image can
+    make them do. Every blob/marker pair votes for the ``(a, b)`` that puts that
+    marker on that blob, at each source distance and magnification.
+    """
+    beam = hyp.R0[2]
+    nm, nb = len(X), len(blobs)
+    s_row, s_col = spacing_mm
+    pc, pr = principal
+    out = []
+    centre = _central_lines(X, beam)[-1]          # through the table frame's axis
+    for factor in dist_factors:
+        dist = factor * dist0
+        S0 = centre - (centre @ beam) * beam - dist * beam
+        q = (X - S0) @ hyp.R0.T                   # (m, 3) camera coordinates
+        if (q[:, 2] <= 0).any():
+            continue
+        f = mags * dist                           # SDD per magnification (k,)
+        a = q[None, None, :, 0] - (blobs[None, :, None, 0] - pc) * q[None, None, :, 2] * s_col / (
+            hyp.mirror * f[:, None, None])
+        b = q[None, None, :, 1] - (blobs[None, :, None, 1] - pr) * q[None, None, :, 2] * s_row / f[:, None, None]
+        t = np.stack([a, b], axis=-1).reshape(len(f), nb * nm, 2)
+        bin_mm = bin_px * s_col * float(np.median(q[:, 2])) / float(np.median(f))
+        mag_idx, ab = _peaks(t, bin_mm)
+        thetas = [np.r_[0.0, 0.0, 0.0, S0 + ab_[0] * hyp.R0[0] + ab_[1] * hyp.R0[1], f[m], pc, pr]
+                  for m, ab_ in zip(mag_idx, ab)]
+        out += _scored(thetas, hyp, spacing_mm, X, tree, gate, inside)
+    return out
+
+
+def _central_lines(X, beam, *, apart_mm: float = 20.0):
+    """Points the central ray may pass through, at the markers' mean height: their
+    centroid, the middle of their extent and the table frame's vertical axis (where
+    rigs are usually measured from). Panels far apart along the beam make the source's
+    sideways place matter: through the wrong one, the perspective puts a near and a far
+    panel tens of pixels apart from where the offset that fits one puts the other."""
+    z = float(X[:, 2].mean())
+    cands = [X.mean(axis=0), 0.5 * (X.min(axis=0) + X.max(axis=0)), np.array([0.0, 0.0, z])]
+    out = []
+    for c in cands:
+        c = np.array([c[0], c[1], z])
+        perp = c - (c @ beam) * beam
+        if all(np.linalg.norm(perp - (o - (o @ beam) * beam)) > apart_mm for o in out):
+            out.append(c)
     return out
 
 
@@ -608,15 +677,19 @@ def _identify(X, blobs, judge: _Judge, *, sdd, table_to_det, refine_per_hypothes
             break  # the wider search is for when the first found nothing good
         cands = _vote(X, blobs, tree, hyp, spacing_mm=spacing_mm, dist0=dist0, mags=mags,
                       bin_px=bin_px, gate=gate0, inside=judge.inside, **stage)
+        if stage is stages[0]:
+            cands += _vote_source(X, blobs, tree, hyp, spacing_mm=spacing_mm, dist0=dist0, mags=mags,
+                                  bin_px=bin_px, gate=gate0, inside=judge.inside,
+                                  principal=((judge.w - 1) / 2, (judge.h - 1) / 2))
         cands.sort(key=lambda c: -c[0])
         tried = []
         for score, theta0 in cands:
             if len(tried) >= refine_per_hypothesis or score < judge.min_markers:
                 break
-            if any(np.abs(theta0[7:] - t0[7:]).max() < gate0 and abs(theta0[6] / t0[6] - 1) < 0.05
-                   for t0 in tried):
+            pred0 = _project(theta0, hyp, spacing_mm, X)
+            if any(np.median(np.linalg.norm(pred0 - p0, axis=1)) < gate0 for p0 in tried):
                 continue
-            tried.append(theta0)
+            tried.append(pred0)
             theta = theta0.copy()
             mi = bj = np.zeros(0, int)
             for gate in (gate0, gate0, 0.6 * gate0, 0.4 * gate0, 0.4 * gate0):

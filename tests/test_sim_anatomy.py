@@ -64,3 +64,46 @@ def test_spine_curves():
     assert np.allclose([P[lv][0, 3] for lv in PROCEDURAL_LEVELS], 0.0)
     S = spine_poses(chain, Posture(scoliosis_deg=30.0, axial_rotation_deg=15.0))
     assert max(abs(S[lv][0, 3]) for lv in PROCEDURAL_LEVELS) > 20.0
+
+
+# ---------------------------------------------------------------- the clinic world's patients
+
+def test_patients_differ_and_repeat():
+    from spinereport.sim.anatomy import patient_anatomy
+
+    a = patient_anatomy(np.random.default_rng(1))
+    b = patient_anatomy(np.random.default_rng(1))
+    c = patient_anatomy(np.random.default_rng(2))
+    assert a == b and a["T6"] != c["T6"]
+    w = np.array([[patient_anatomy(np.random.default_rng(s))[lv][0].epw for lv in ("C4", "T6", "L3")]
+                  for s in range(20)])
+    ref = np.array([morphometry(lv).epw for lv in ("C4", "T6", "L3")])
+    assert np.allclose(w.mean(0), ref, rtol=0.05) and 0.03 < (w / ref).std() < 0.12
+
+
+@pytest.mark.parametrize("level", ["C4", "T6", "L2"])
+def test_realistic_vertebra(level):
+    from spinereport.sim.anatomy import patient_anatomy, realistic_vertebra
+
+    m, sh = patient_anatomy(np.random.default_rng(3))[level]
+    v = realistic_vertebra(level, m, sh, voxel_mm=1.2)
+    mesh = trimesh.Trimesh(v.vertices, v.faces)
+    assert mesh.is_watertight and mesh.volume > 0
+    core = trimesh.Trimesh(*v.inner)
+    assert 0 < core.volume < mesh.volume
+    inside = voxelise(v.vertices, v.faces, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), (1, 1, 1))[0, 0, 0]
+    assert inside == 1                                      # origin in the body
+    tip, head = v.landmarks["tp_tip_r"], v.landmarks["rib_head_r"]
+    assert tip[0] > 15 and tip[1] < head[1] + 5 and v.landmarks["tp_tip_l"][0] == pytest.approx(-tip[0], abs=0.3)
+    assert 0 < head[0] < tip[0]
+
+
+def test_varied_mean_lumbar_is_near_the_mean():
+    from spinereport.sim.anatomy import varied_mean_lumbar
+
+    base = mean_lumbar_vertebrae()
+    v = varied_mean_lumbar(np.random.default_rng(5), base)
+    for lv in ("L2", "L5"):
+        d = np.linalg.norm(v[lv].vertices - base[lv].vertices, axis=1)
+        assert 0.3 < np.median(d) < 4.0
+        assert np.array_equal(v[lv].faces, base[lv].faces)

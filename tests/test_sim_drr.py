@@ -122,3 +122,53 @@ def test_torso_slabs_do_not_overlap():
     cyl = sorted((s.z_range for s in torso_solids(spine) if s.kind == "cylinder"))
     for (a0, a1), (b0, b1) in zip(cyl, cyl[1:]):
         assert b0 >= a1 - 1e-9
+
+
+# ---------------------------------------------------------------- meshes (the clinic world)
+
+@pytest.mark.parametrize("kind", ["eos-frontal", "eos-lateral", "pinhole-frontal", "pinhole-lateral"])
+def test_mesh_line_integral_is_the_chord(kind, pinholes):
+    """A sphere's mesh gives its chords (to the facets' sagitta), nothing beyond it, no seams."""
+    import trimesh
+
+    if kind.startswith("eos"):
+        cam, shape, c = EOSView(kind.split("-")[1], 1300.0, 987.0, 149.5, 300, (0.5, 0.5)), (300, 300), (4.0, 8.0, 70.0)
+    else:
+        H, W = 600, 500
+        cams, _ = conventional_cameras(np.random.default_rng(3), (H, W), 0.5)
+        cam, shape, c = cams[kind.split("-")[1]], (H, W), (4.0, 8.0, 1250.0)
+    m = trimesh.creation.icosphere(subdivisions=4, radius=25.0)
+    m.apply_translation(c)
+    img = drr.line_integrals(shape)
+    drr.add_mesh(img, cam, m.vertices, m.faces)
+    ref = drr.line_integrals(shape)
+    drr.add_solids(ref, cam, [drr.Solid("ellipsoid", c, (25.0, 25.0, 25.0), 1.0)])
+    assert img.min() > -1e-9                          # a closed mesh: entries and exits pair up
+    assert np.abs(img - ref)[ref > 5.0].max() < 0.5   # facets of ~2 mm
+    assert (img[ref == 0] == 0).all()
+    # several channels at once, each with its weight
+    three = np.zeros((3, *shape))
+    drr.add_mesh(three, cam, m.vertices, m.faces, weight=[1.0, -0.5, 2.0])
+    assert np.allclose(three[1], -0.5 * img) and np.allclose(three[2], 2.0 * img)
+
+
+def test_mesh_orientation_and_shape_are_checked():
+    cam = EOSView("frontal", 1300.0, 987.0, 49.5, 100, (1.0, 1.0))
+    with pytest.raises(ValueError, match="vertices must be"):
+        drr.add_mesh(drr.line_integrals((100, 100)), cam, np.zeros((3, 2)), np.zeros((1, 3), int))
+    with pytest.raises(ValueError, match="weight"):
+        drr.add_mesh(np.zeros((2, 100, 100)), cam, np.zeros((3, 3)), np.array([[0, 1, 2]]), weight=[1.0, 2.0, 3.0])
+
+
+@pytest.mark.parametrize("factor", [1, 2, 3])
+def test_crop_camera_and_upsample(pinholes, factor):
+    """A sub-grid's camera puts points where the full camera does; upsampling is bilinear
+    between the sub-grid's samples."""
+    X = np.array([[10.0, 20.0, 1300.0], [-60.0, 35.0, 1100.0]])
+    for cam in (pinholes["lateral"], EOSView("frontal", 1300.0, 987.0, 950.0, 5431, (0.1786, 0.1786))):
+        Y = X if isinstance(cam, PinholeView) else X - [0.0, 0.0, 900.0]
+        sub = drr.crop_camera(cam, 17, 23, factor=factor)
+        assert np.allclose(sub.project(Y) * factor + [23, 17], cam.project(Y), atol=1e-7)
+    coarse = np.arange(20.0).reshape(4, 5)
+    up = drr.upsample(coarse, (7, 9), 2)
+    assert up[2, 4] == pytest.approx(coarse[1, 2]) and up[1, 1] == pytest.approx(coarse[:2, :2].mean())

@@ -171,3 +171,80 @@ def test_written_ct_gives_the_models_back(tmp_path):
     frames = json.loads((case / "frames.json").read_text())
     for lv, b in built.items():
         assert np.linalg.norm(b.frame[:3, 3] - np.asarray(frames[lv])[:3, 3]) < 1.0
+
+
+# ---------------------------------------------------------------- the clinic world
+
+@pytest.fixture(scope="module")
+def clinic_case(tmp_path_factory):
+    """A rotating-table clinic case on the rig of issue 16 (one panel facing the frontal
+    beam, two edge-on to it, a chest behind them), three operators, small and coarse."""
+    root = tmp_path_factory.mktemp("clinic")
+    return simulate_case(root / "conv", modality="conventional", levels="T6-T7", seed=3, world="clinic",
+                         operators=3, rig="facing-edge-on", pixel_mm=0.5)
+
+
+def test_clinic_case_keeps_the_contract(clinic_case):
+    r = subprocess.run([sys.executable, str(CHECK), str(clinic_case)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "0 problem(s)" in r.stdout
+    case = read_case(clinic_case)
+    assert case.levels == ["T6", "T7"] and not case.level_problems
+    sim = json.loads((clinic_case / "simulation.json").read_text())
+    assert sim["world"] == "clinic" and sim["recipe"]["rig"] == "facing-edge-on"
+    assert len(sim["clinic"]["operators"]) == 3 and sim["clinic"]["torso_parts"] > 150
+    # every operator picks every level, each in their own way
+    draws = [json.loads((clinic_case / "points.json").read_text())] + [
+        json.loads((clinic_case / "operators" / f"points-{k:02d}.json").read_text()) for k in (2, 3)]
+    for d in draws:
+        assert set(d) == {"T6", "T7"} and 18 <= len(d["T6"]["frontal"]["contour"]) <= 24
+    assert draws[0]["T6"]["frontal"]["center"] != draws[1]["T6"]["frontal"]["center"]
+
+
+def test_clinic_radiographs_show_the_chest(clinic_case):
+    """Ribs, lungs and arms are in the picture: the lung fields beside the spine are darker than
+    the mediastinum, and the image's range is wide."""
+    case = read_case(clinic_case)
+    img = case.images["frontal"].astype(float)
+    cam_row = int(np.mean([p.center[1] for p in case.points["T6"].values()][:1]))
+    col = int(case.points["T6"]["frontal"].center[0])
+    row = img[cam_row]
+    lung = row[col - 160:col - 80].mean()           # 40-80 mm to the side (0.5 mm pixels)
+    assert lung < row[col - 10:col + 10].mean() - 500
+    assert np.percentile(img, 99) - np.percentile(img, 1) > 5000
+
+
+def test_clinic_rig_markers_are_found_without_detections(clinic_case):
+    """Issue 16: on one panel facing the frontal beam and two edge-on to it, with a chest
+    behind them, the finder identifies the balls of both views."""
+    from spinereport.markers import find_markers
+
+    cal = json.loads((clinic_case / "calibration.json").read_text())
+    case = read_case(clinic_case)
+    for view in ("frontal", "lateral"):
+        found = find_markers(case.images[view], case.markers, spacing_mm=case.spacing_mm, view=view,
+                             hints=case.calibration_hints)
+        assert len(found) >= 0.7 * len(cal[view]), view
+        d = np.array([np.linalg.norm(found[i] - np.asarray(cal[view][i])) for i in found])
+        assert np.median(d) < 0.8 and d.max() < 2.0, (view, np.median(d), d.max())
+
+
+def test_clean_world_draws_leave_points_json_alone(tmp_path, cases):
+    more = simulate_case(tmp_path / "eos", modality="eos", seed=5, operators=3, **SMALL)
+    assert (more / "points.json").read_bytes() == (cases["eos"] / "points.json").read_bytes()
+    a = json.loads((more / "operators" / "points-02.json").read_text())
+    b = json.loads((more / "operators" / "points-03.json").read_text())
+    assert a["C6"]["frontal"]["contour"] != b["C6"]["frontal"]["contour"]
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(world="dream"), "world must be"),
+    (dict(world="clinic", rig="tripod"), "rig must be"),
+    (dict(world="clinic", arms="up"), "arms must be"),
+    (dict(rig="corner"), "clinic world"),
+    (dict(world="clinic", operators=0), "operators"),
+])
+def test_clinic_arguments_are_checked(tmp_path, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        simulate_case(tmp_path / "x", modality="conventional", seed=1, **SMALL, **kwargs)
+    assert not (tmp_path / "x").exists()

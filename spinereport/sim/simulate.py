@@ -301,8 +301,10 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
         what they see (:mod:`.operator`). The contour and centre noise arguments are
         the clean world's; the clinic's operators have their own.
     operators : int
-        Clinic world: how many operators pick the case; the first one's points are
-        ``points.json``, the others' ``operators/points-02.json``, ... (same format).
+        How many operators (clinic world) or draws of the one operator (clean world)
+        pick the case; the first one's points are ``points.json`` (in the clean world
+        exactly as with one), the others' ``operators/points-02.json``, ... (same
+        format).
     rig : str, optional
         Clinic world, rotating table: one of :data:`~spinereport.sim.rigs.RIGS`
         (default ``"oblique"``, the clean world's panels), built as a user would from
@@ -342,8 +344,8 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
         raise ValueError(f"world must be one of {WORLDS}, got {world!r}")
     if not (isinstance(operators, (int, np.integer)) and operators >= 1):
         raise ValueError(f"operators must be a positive integer, got {operators!r}")
-    if world == "clean" and (operators != 1 or rig is not None or arms is not None):
-        raise ValueError("operators, rig and arms belong to the clinic world (world='clinic')")
+    if world == "clean" and (rig is not None or arms is not None):
+        raise ValueError("rig and arms belong to the clinic world (world='clinic')")
     if world == "clinic":
         from .rigs import RIGS
         from .torso import ARM_POSITIONS
@@ -514,6 +516,11 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
                 cen = pick_centre(cam, W[lv][:3, 3], spacing, rng=rng_pick, noise_mm=centre_noise_mm)
                 points[lv][view] = {"center": [float(x) for x in cen],
                                     "contour": [[float(a), float(b)] for a, b in cont]}
+        if operators > 1:
+            # more draws of the same operator, from a stream of their own (points.json stays as it was)
+            extra_points = _clean_draws(verts, W, cams, spacing, lv_names, operators - 1, streams[7],
+                                        n_contour=n_contour, contour_noise_mm=contour_noise_mm,
+                                        centre_noise_mm=centre_noise_mm)
     calibration = None
     if modality == "conventional":
         calibration = {"markers": markers}
@@ -562,6 +569,29 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     log("written")
+    return out
+
+
+def _clean_draws(verts, W, cams, spacing, levels, n, stream, *, n_contour, contour_noise_mm, centre_noise_mm):
+    """``n`` more draws of the clean world's operator (for Table 1 over draws)."""
+    from ..models import mesh_edges
+    from .operator import pick_centre, pick_contour
+
+    rng = np.random.default_rng(np.random.SeedSequence(stream.entropy, spawn_key=(*stream.spawn_key, 5)))
+    out = []
+    for _ in range(n):
+        pts = {}
+        for lv in levels:
+            v = verts[lv]
+            Vw = v.vertices @ W[lv][:3, :3].T + W[lv][:3, 3]
+            e = mesh_edges(v.faces)
+            pts[lv] = {}
+            for view, cam in cams.items():
+                cont = pick_contour(cam.project(Vw), v.faces, spacing, rng=rng, n_points=n_contour,
+                                    noise_mm=contour_noise_mm, edges=e)
+                cen = pick_centre(cam, W[lv][:3, 3], spacing, rng=rng, noise_mm=centre_noise_mm)
+                pts[lv][view] = {"center": [float(x) for x in cen], "contour": [[float(a), float(b)] for a, b in cont]}
+        out.append(pts)
     return out
 
 
@@ -653,7 +683,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="clean: the kind world of caricature anatomy and exact clicks; clinic: ribs, "
                              "organs, the clinic's beam, detector, rigs and operators")
     parser.add_argument("--operators", type=int, default=1,
-                        help="clinic world: operators picking the case (points.json, operators/points-NN.json)")
+                        help="operators (clinic) or draws of the operator (clean) picking the case: "
+                             "points.json, operators/points-NN.json")
     parser.add_argument("--rig", default=None, help="clinic world, rotating table: the marker rig "
                                                     "(oblique, facing-edge-on, corner, cage)")
     parser.add_argument("--arms", default=None, choices=("forward", "clavicles"),
