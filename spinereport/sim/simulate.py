@@ -20,6 +20,12 @@
 5. the operator (:mod:`.operator`): ~20 contour points per view per level on the outline
    of the *true* surface at its true pose, body centres and marker detections, all noisy.
 
+This is the clean world (``world="clean"``, the default). With ``world="clinic"``
+(:mod:`.clinic`) steps 1, 4 and 5 are the clinic's: every level C1-L5 of one patient
+with realistic shapes, a torso of ribs, shoulders, arms, pelvis and organs, the clinic's
+beam and detector and a user's marker rig, and operators who pick what the radiograph
+shows (``operators`` of them: ``points.json``, ``operators/points-NN.json``).
+
 Frames (``frames.json``, local -> CT RAS) have the RAS axes of the CT and their origin at
 the true body centroid; ``truth.json`` gives the true standing pose of that same local
 frame. The case directory is written atomically (a temporary directory, then a rename).

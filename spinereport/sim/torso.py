@@ -794,14 +794,20 @@ def _soft(sp: _Spine, hab, hips, arm_soft, z_bottom, z_top):
     """Skin, fat and muscle of the body, neck, arms and head."""
     parts = []
     hips_z = float(np.mean([h[2] for h in hips.values()]))
-    zz = np.arange(z_bottom, sp.z("C1") + 10.0, 8.0)
+    # the head: an ellipsoid above the height where its section covers the neck's, so
+    # that neck and head meet without overlapping
+    hc = sp.world("C1", [0.0, 28.0, 70.0])
+    hr = np.array([78.0, 100.0, 112.0]) * hab["size"]
+    z_neck = float(hc[2] - 0.6 * hr[2])
+    zz = np.r_[np.arange(z_bottom, z_neck, 8.0), z_neck]
     skin = [(z, *map(float, _section(sp, z, hab, hips=hips, fat=True))) for z in zz]
     musc = [(z, *map(float, _section(sp, z, hab, hips=hips, fat=False))) for z in zz]
     parts.append(_mesh_part("body-fat", "fat", _loft(skin), increments("fat", "air")))
     parts.append(_mesh_part("body-muscle", "muscle", _loft(musc), increments("muscle", "fat")))
-    c1 = sp.world("C1", [0.0, 20.0, 70.0])
-    head = ellipsoid_mesh(c1 + [0, 8.0, 0], np.array([78.0, 100.0, 112.0]) * hab["size"], n=20)
-    parts.append(_mesh_part("head", "head", head, increments("muscle", "air")))
+    t = np.linspace(-0.6, 0.995, 40)
+    head = [(float(hc[2] + u * hr[2]), float(hc[0]), float(hc[1]), float(hr[0] * np.sqrt(1 - u * u)),
+             float(hr[1] * np.sqrt(1 - u * u))) for u in t]
+    parts.append(_mesh_part("head", "head", _loft(head, p_exp=2.0), increments("muscle", "air")))
     for a, b, r, name in arm_soft:
         path = np.linspace(a, b, 10)
         parts.append(_mesh_part(name + "-fat", "fat", sweep(path, r + hab["fat_mm"] * 0.4, r + hab["fat_mm"] * 0.4,
