@@ -221,17 +221,34 @@ def detect_blobs(image, *, spacing_mm, ball_sigma_mm=None, min_snr: float = 5.0,
     Blob
         Centroids ``[column, row]`` in pixels, most salient first.
     """
+    img = _as_image(image)
+    s = float(min(spacing_mm))
+    scales = [ball_sigma_mm] if ball_sigma_mm is not None else list(BLOB_SCALES_MM)
+    cands = _scale_candidates(img, s, scales, min_snr=min_snr, max_candidates=max_candidates)
+    if not cands or cands[0][0] == 0:
+        return Blob(np.zeros((0, 2)), np.zeros(0), float("nan"))
+    return _blobs_at(img, *cands[0][1:], max_candidates=max_candidates)
+
+
+#: The Gaussian scales (mm at the detector) among which the balls' is sought.
+BLOB_SCALES_MM = (0.35, 0.5, 0.7, 1.0, 1.4)
+
+
+def _as_image(image) -> np.ndarray:
     img = np.asarray(image, dtype=np.float32)
     if img.ndim != 2:
         raise ValueError(f"image must be (H, W), got shape {img.shape}")
     if min(img.shape) < 16:
         raise ValueError(f"image is too small to hold markers: {img.shape}")
-    s = float(min(spacing_mm))
     if not np.isfinite(img).all():
         img = np.nan_to_num(img, nan=float(np.nanmedian(img)), posinf=0.0, neginf=0.0)
-    empty = Blob(np.zeros((0, 2)), np.zeros(0), float("nan"))
-    scales = [ball_sigma_mm] if ball_sigma_mm is not None else [0.35, 0.5, 0.7, 1.0, 1.4]
-    best = None
+    return img
+
+
+def _scale_candidates(img, s, scales, *, min_snr, max_candidates):
+    """Per scale (mm), the peaks of a difference of Gaussians that stand out of a
+    Gaussian-plus-plane fit: ``[(count, sigma px, rows, columns, snr)]``, most first."""
+    out = []
     for sig_mm in scales:
         sig = max(sig_mm / s, 0.7)
         dog = cv2.GaussianBlur(img, (0, 0), sig) - cv2.GaussianBlur(img, (0, 0), 3.0 * sig)
@@ -248,11 +265,14 @@ def detect_blobs(image, *, spacing_mm, ball_sigma_mm=None, min_snr: float = 5.0,
             rr, cc = rr[keep], cc[keep]
         amp, snr = _template_snr(img, rr, cc, sig)
         good = (snr > min_snr) & (amp > 0)
-        if best is None or good.sum() > best[0]:
-            best = (int(good.sum()), sig, rr[good], cc[good], snr[good])
-    if best is None or best[0] == 0:
-        return empty
-    _, sig, rr, cc, snr = best
+        out.append((int(good.sum()), sig, rr[good], cc[good], snr[good]))
+    out.sort(key=lambda c: -c[0])        # stable: between equal counts the smaller scale
+    return out
+
+
+def _blobs_at(img, sig, rr, cc, snr, *, max_candidates) -> Blob:
+    """Sub-pixel, round, alike blobs from the candidates of one scale (see detect_blobs)."""
+    empty = Blob(np.zeros((0, 2)), np.zeros(0), float("nan"))
     order = np.argsort(-snr)[:max_candidates]
     rr, cc, snr = rr[order], cc[order], snr[order]
     pts = np.c_[cc, rr].astype(np.float64)
@@ -508,7 +528,7 @@ def _vote_source(X, blobs, tree, hyp, *, spacing_mm, dist0, mags, bin_px, gate, 
     s_row, s_col = spacing_mm
     pc, pr = principal
     out = []
-    centre = _central_lines(X, beam)[-1]          # through the table frame's axis
+    centre = _central_lines(X, beam)[-1]          # the table frame's axis (or a line within 20 mm of it)
     for factor in dist_factors:
         dist = factor * dist0
         S0 = centre - (centre @ beam) * beam - dist * beam
@@ -741,23 +761,45 @@ def _translations(X, *, tol_mm: float, min_support: int, most: int = 24) -> np.n
     return V[keep]
 
 
-def _hops(ident, X, blobs, judge: _Judge, shifts):
+def _hops(ident, X, blobs, judge: _Judge, shifts, *, tol_mm: float = 0.5):
     """The labellings next to ``ident`` under the layout's translations ``shifts``.
 
-    A labelling shifted by a translation ``v`` of the layout has a camera ``P(X + v)``;
-    the labelling it stands for has ``P(X - v)``: the markers are assigned afresh to the
-    blobs nearest those predictions and refined as every identification is.
+    For a translation ``v``, each matched marker ``m`` whose ``m + v`` is a matched
+    marker takes the blob of ``m + v``; the markers that ``v`` does not move (no marker
+    at ``m + v``, none at ``m - v``) keep theirs. So a panel of its own (a column of an
+    edge-on panel one step along) moves while the others stay, and a step of the whole
+    layout moves it all. From those pairs a DLT, then the assignment and refinement
+    every identification has.
     """
+    from scipy.spatial import cKDTree as _Tree
+
     s = float(min(judge.spacing_mm))
-    gate = max(2.0, 0.8 / s, 4.0 * ident.rms)
+    tree = _Tree(X)
+    blob_of = {int(m): xy for m, xy in zip(ident.marker_idx, ident.xy)}
     out = []
     for v in shifts:
-        pred = ident.result.camera.project(X - v)
-        vis = np.nonzero(judge.inside(pred))[0]
-        mi, bj = _assign(pred[vis], blobs, gate)
+        d_next, j_next = tree.query(X + v)
+        d_prev, _ = tree.query(X - v)
+        mi, xy = [], []
+        for m in range(len(X)):
+            if d_next[m] < tol_mm:
+                if int(j_next[m]) in blob_of:
+                    mi.append(m)
+                    xy.append(blob_of[int(j_next[m])])
+            elif d_prev[m] >= tol_mm and m in blob_of:
+                mi.append(m)
+                xy.append(blob_of[m])
         if len(mi) < judge.min_markers:
             continue
-        alt = _refine_dlt(X, blobs, vis[mi], bj, gate_px=max(2.0, 0.8 / s), max_rms_px=judge.max_rms_px,
+        res = _dlt_or_none(X[mi], np.array(xy))
+        if res is None:
+            continue
+        pred = res.camera.project(X)
+        vis = np.nonzero(judge.inside(pred))[0]
+        a, b = _assign(pred[vis], blobs, max(2.0, 0.8 / s, 4.0 * res.rms_px))
+        if len(a) < judge.min_markers:
+            continue
+        alt = _refine_dlt(X, blobs, vis[a], b, gate_px=max(2.0, 0.8 / s), max_rms_px=judge.max_rms_px,
                           inside=judge.inside)
         if alt.result is not None:
             out.append(judge.judge(alt))
@@ -765,12 +807,13 @@ def _hops(ident, X, blobs, judge: _Judge, shifts):
 
 
 def _same_labelling(a, b, judge: _Judge, gate_px: float) -> bool:
-    """Whether two identifications put most markers at the same place in the image."""
-    pa, pb = a.result.camera.project(judge.X), b.result.camera.project(judge.X)
-    both = judge.inside(pa) | judge.inside(pb)
-    if not both.any():
-        return True
-    return bool(np.mean(np.linalg.norm(pa[both] - pb[both], axis=1) < gate_px) >= 0.8)
+    """Whether two identifications label the balls alike: each camera puts most of the
+    other's matched markers on the blobs the other matched them to."""
+    def agrees(p, q):
+        pred = q.result.camera.project(judge.X[p.marker_idx])
+        return np.mean(np.linalg.norm(pred - p.xy, axis=1) < gate_px) >= 0.8
+
+    return bool(agrees(a, b) or agrees(b, a))
 
 
 def _margin(n: int) -> int:
@@ -966,7 +1009,29 @@ def find_markers(image, markers, *, spacing_mm, view, hints=None,
                           f"source_to_detector_mm ({sdd:g}); check case.toml [conventional]")
     spacing = (float(sp[0]), float(sp[1]))
 
-    blobs = detect_blobs(img, spacing_mm=spacing)
+    # The balls' scale is the one at which most blobs stand out; where anatomy and noise
+    # outnumber the balls there, the other scales are tried too, in that order.
+    cands = _scale_candidates(_as_image(img), float(min(spacing)), BLOB_SCALES_MM, min_snr=5.0, max_candidates=400)
+    first_error = None
+    for cand in [c for c in cands if c[0] > 0] or [None]:
+        blobs = (_blobs_at(img, *cand[1:], max_candidates=400) if cand is not None
+                 else Blob(np.zeros((0, 2)), np.zeros(0), float("nan")))
+        try:
+            return _find_in(img, X, ids, blobs, view=view, spacing=spacing, hints=hints, sdd=sdd, t2d=t2d,
+                            max_rms_px=max_rms_px, min_markers=min_markers)
+        except _Ambiguous as exc:          # the layout's doing, not the scale's
+            raise MarkerError(str(exc)) from None
+        except MarkerError as exc:
+            first_error = first_error or exc
+    raise first_error
+
+
+class _Ambiguous(MarkerError):
+    """Two labellings explain the balls almost equally well."""
+
+
+def _find_in(img, X, ids, blobs: Blob, *, view, spacing, hints, sdd, t2d, max_rms_px, min_markers):
+    """The identified markers among ``blobs`` (see :func:`find_markers`), or a MarkerError."""
     nb = len(blobs.xy)
     if nb == 0:
         raise MarkerError(f"no ball-like blobs found in the {view} radiograph; check that it shows "
@@ -985,7 +1050,7 @@ def find_markers(image, markers, *, spacing_mm, view, hints=None,
     found = _identify(X, used, judge, sdd=sdd, table_to_det=t2d)
     best, rival = _choose(img, X, found, blobs, used, judge)
     if best is None:
-        closest = max(found, key=lambda f: (f.n, -f.rms), default=None)
+        closest = max(found, key=lambda f: (f.ok, f.n, -f.rms), default=None)
         what = (f"no candidate camera matched {min_markers} or more of them in more than one plane"
                 if closest is None else
                 f"the best identification matched {closest.summary}; it needs at least "
@@ -997,13 +1062,13 @@ def find_markers(image, markers, *, spacing_mm, view, hints=None,
                           "(source_to_detector_mm, table_axis_to_detector_mm), or give the "
                           f"{view} detections in calibration.json")
     if rival is not None and best.score - rival.score < _margin(best.n):
-        raise MarkerError(f"{nb} ball-like blobs found in the {view} radiograph for {len(ids)} "
-                          f"markers, and two labellings of them fit almost equally well: "
-                          f"{best.summary}, and {rival.summary}, their cameras "
-                          f"{_apart(best, rival, judge):.0f} px apart. The marker layout repeats "
-                          "itself where this image shows it, so which ball is which cannot be "
-                          f"told; give the {view} detections in calibration.json (or make the "
-                          "panels' layout irregular)")
+        raise _Ambiguous(f"{nb} ball-like blobs found in the {view} radiograph for {len(ids)} "
+                         f"markers, and two labellings of them fit almost equally well: "
+                         f"{best.summary}, and {rival.summary}, their cameras "
+                         f"{_apart(best, rival, judge):.0f} px apart. The marker layout repeats "
+                         "itself where this image shows it, so which ball is which cannot be "
+                         f"told; give the {view} detections in calibration.json (or make the "
+                         "panels' layout irregular)")
     return {ids[k]: best.xy[n].copy() for n, k in sorted(enumerate(best.marker_idx), key=lambda t: ids[t[1]])}
 
 
