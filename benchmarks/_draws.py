@@ -1,103 +1,194 @@
-"""Click draws for the benchmarks: the same simulated case picked again by another operator.
+"""Click draws on simulated patients, shared by ``clinical.py`` and ``uncertainty.py``.
 
-:func:`redraw_case` writes a copy of a simulated case (every file hard-linked but
-``points.json``) whose picks are drawn anew from the simulation's true surfaces and
-poses (``simulation.json``): about ``n_contour`` contour points per view on the true
-outline with isotropic noise (``noise_mm`` RMS), an operator's bias (the whole outline
-picked ``bias_mm`` outside, or inside when negative, drawn per draw from
-``±bias_range_mm``), occasional slips (``slip_rate`` of the points moved 2-4 mm), and
-body centres with ``centre_noise_mm`` SD per image axis. ``centres_only=True`` keeps the
-centres and drops every contour point (centre-only mode).
+Each patient is a case simulated once (``mode="posture"``: a supine CT, a standing
+spine with its own lordosis, kyphosis and optional scoliosis; explicit truth) under
+``--work``. Each draw redraws the operator's clicks on the same radiographs
+(:func:`spinereport.sim.redraw.redraw_points`, draw ``k`` deterministic), fits the case
+in memory (:func:`spinereport.pipeline.fit_case`, as ``spinereport run`` does without
+the report) with the true anatomical frames of the simulation (``simulation.json``; the
+simulated frames.json has the CT's axes), and keeps a compact record of the errors and
+SDs (``draws-<contours>/<k>.json`` beside the case, reused on the next run).
 """
 from __future__ import annotations
 
 import json
-import os
-import shutil
+import sys
+import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
-__all__ = ["redraw_case"]
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))            # the package of this tree
 
 
-def _link_tree(src: Path, dst: Path, skip=()):
-    dst.mkdir(parents=True)
-    for p in src.rglob("*"):
-        rel = p.relative_to(src)
-        if str(rel) in skip:
+@dataclass(frozen=True)
+class Patient:
+    name: str
+    modality: str
+    seed: int
+    scoliosis_deg: float = 0.0
+    axial_rotation_deg: float = 0.0
+
+    @property
+    def kind(self) -> str:
+        return "scoliotic" if self.scoliosis_deg else "normal"
+
+
+#: The simulated patients: normal and scoliotic spines, both systems.
+PATIENTS = (
+    Patient("normal-eos-a", "eos", 3101),
+    Patient("scoliosis-eos-a", "eos", 3102, 25.0, 12.0),
+    Patient("scoliosis-eos-b", "eos", 3103, 40.0, 20.0),
+    Patient("normal-eos-b", "eos", 3104),
+    Patient("normal-conv-a", "conventional", 3201),
+    Patient("scoliosis-conv-a", "conventional", 3202, 30.0, 15.0),
+    Patient("scoliosis-conv-b", "conventional", 3203, 45.0, 22.0),
+    Patient("normal-conv-b", "conventional", 3204),
+)
+
+
+def add_arguments(ap):
+    ap.add_argument("--work", type=Path, default=ROOT / "out" / "clinical-bench",
+                    help="where the simulated patients and their draws are kept (reused)")
+    ap.add_argument("--patients", default="all",
+                    help="comma-separated names (or prefixes) of PATIENTS, or 'all'")
+    ap.add_argument("--levels", default="T1-L5")
+    ap.add_argument("--pixel-mm", type=float, default=None, help="detector pixel (default the systems')")
+    ap.add_argument("--no-image-contours", action="store_true", help="the picked points alone")
+    ap.add_argument("--first-draw", type=int, default=0)
+    ap.add_argument("--recompute", action="store_true",
+                    help="recompute the SDs and parameters from the stored fits (no refitting)")
+
+
+def chosen(spec: str):
+    if spec == "all":
+        return list(PATIENTS)
+    want = [s.strip() for s in spec.split(",") if s.strip()]
+    out = [p for p in PATIENTS if any(p.name.startswith(w) for w in want)]
+    if not out:
+        raise SystemExit(f"no patient matches {spec!r}; known: {', '.join(p.name for p in PATIENTS)}")
+    return out
+
+
+def case_dir(work: Path, p: Patient, levels: str, pixel_mm) -> Path:
+    from spinereport.sim.simulate import simulate_case
+
+    tag = f"{p.name}-{levels}" + (f"-px{pixel_mm:g}" if pixel_mm else "")
+    d = work / tag
+    if not (d / "case.toml").is_file():
+        t = time.perf_counter()
+        simulate_case(d, modality=p.modality, levels=levels, seed=p.seed, mode="posture",
+                      scoliosis_deg=p.scoliosis_deg, axial_rotation_deg=p.axial_rotation_deg,
+                      pixel_mm=pixel_mm, overwrite=True)
+        print(f"simulated {d.name} in {time.perf_counter() - t:.0f} s", file=sys.stderr, flush=True)
+    return d
+
+
+def pose_error(T, T_true) -> np.ndarray:
+    """``(6,)`` error of a pose in the fit's parameters: turns about the world axes (deg,
+    x first) and the translation (mm)."""
+    dR = np.asarray(T)[:3, :3] @ np.asarray(T_true)[:3, :3].T
+    return np.r_[Rotation.from_matrix(dR).as_euler("xyz", degrees=True), np.asarray(T)[:3, 3] - T_true[:3, 3]]
+
+
+def _record(case, result) -> dict:
+    from spinereport.clinical import scalar_parameters
+
+    rec = {"seconds": result.seconds, "levels": {}, "relative": {}, "clinical": {}, "ends": {}}
+    for lv, r in result.levels.items():
+        if r.status != "ok":
             continue
-        if p.is_dir():
-            (dst / rel).mkdir(exist_ok=True)
-        else:
-            try:
-                os.link(p, dst / rel)
-            except OSError:
-                shutil.copy2(p, dst / rel)
+        rec["levels"][lv] = {"err": pose_error(r.pose, case.truth[lv]).tolist(), "sd": r.pose_sd.tolist(),
+                             "refined": bool(r.image_refined),
+                             "scale": (r.uncertainty.image_scale.tolist() if r.uncertainty is not None else None)}
+    for lv, rp in result.relative.items():
+        if lv in result.errors:
+            rec["relative"][lv] = {"err": np.asarray(result.errors[lv]).tolist(), "sd": rp.sd.tolist()}
+    c = result.clinical
+    if c is not None and c.truth is not None:
+        est = scalar_parameters(c.standing)
+        for k, e in c.errors.items():
+            rec["clinical"][k] = [est[k].deg, est[k].sd, e]
+        for who, sp in (("estimate", c.standing), ("truth", c.truth)):
+            rec["ends"][who] = [sp.cobb.upper, sp.cobb.lower, sp.cobb.apex, sp.cobb.side]
+    return rec
 
 
-def redraw_case(case_dir, out_dir, *, draw: int, noise_mm: float = 0.5, bias_range_mm: float = 0.5,
-                slip_rate: float = 1 / 40, centre_noise_mm: float = 2.0, n_contour: int = 20,
-                centres_only: bool = False) -> Path:
-    """Write ``out_dir``: ``case_dir`` with picks of draw number ``draw`` (see the module
-    docstring). The picks are drawn through the simulation's true cameras."""
-    from spinereport.geometry import EOSView, PinholeView
-    from spinereport.models import mesh_edges
-    from spinereport.sim.operator import outline_points
-    from spinereport.sim.simulate import _anatomy
+def _fits(result) -> dict:
+    """What a draw's fits were (poses, refined or not, image contour points), to redo
+    everything after the fits without fitting again."""
+    out = {}
+    for lv, r in result.levels.items():
+        out[lv] = {"status": r.status, "reason": r.reason}
+        if r.status == "ok":
+            out[lv].update({"pose": np.asarray(r.pose).tolist(), "refined": bool(r.image_refined),
+                            "picked_pose": None if r.picked_pose is None else np.asarray(r.picked_pose).tolist(),
+                            "image_px": {v: np.asarray(p).tolist() for v, p in r.image_contour_px.items()},
+                            "d_mean_mm": r.d_mean_mm, "seconds": r.seconds})
+    return out
 
-    src, dst = Path(case_dir), Path(out_dir)
-    sim = json.loads((src / "simulation.json").read_text())
-    rec = sim["recipe"]
-    if dst.exists():
-        shutil.rmtree(dst)
-    _link_tree(src, dst, skip=("points.json",))
-    verts = _anatomy(rec["levels"], rec["anatomy"])
-    H, W = sim["image_shape"]
-    toml = (src / "case.toml").read_text()
-    import tomllib
 
-    cfg = tomllib.loads(toml)
-    spacing = tuple(cfg["images"]["pixel_spacing_mm"])
-    if rec["modality"] == "eos":
-        e = cfg["eos"]
-        cams = {v: EOSView(v, e["source_to_detector_mm"], e["source_to_isocenter_mm"], (W - 1) / 2, H, spacing)
-                for v in ("frontal", "lateral")}
-    else:
-        cams = {v: PinholeView(np.array(sim["cameras"][v]["P"])) for v in ("frontal", "lateral")}
-    rng = np.random.default_rng([int(rec["seed"]), 7919, int(draw)])
-    bias = rng.uniform(-bias_range_mm, bias_range_mm)
-    mm = np.array([spacing[1], spacing[0]])
-    points = {}
-    for lv in rec["levels"]:
-        v = verts[lv]
-        Wp = np.array(sim["anatomical_pose_world"][lv])
-        Vw = v.vertices @ Wp[:3, :3].T + Wp[:3, 3]
-        e = mesh_edges(v.faces)
-        points[lv] = {}
-        for view, cam in cams.items():
-            uv = cam.project(Vw)
-            dense = outline_points(uv, v.faces, edges=e)
-            if centres_only:
-                cont = np.zeros((0, 2))
+def _refit_free(case, acq, fits, options):
+    """The case result from stored fits (:func:`spinereport.pipeline.case_result`)."""
+    from spinereport.pipeline import case_result
+    from spinereport.results import LevelResult
+
+    levels = {}
+    for lv, f in fits.items():
+        if f["status"] != "ok":
+            levels[lv] = LevelResult(lv, "failed", reason=f["reason"])
+            continue
+        levels[lv] = LevelResult(lv, "ok", pose=np.asarray(f["pose"]), d_mean_mm=f["d_mean_mm"],
+                                 seconds=f["seconds"], image_refined=f["refined"],
+                                 picked_pose=None if f.get("picked_pose") is None else np.asarray(f["picked_pose"]),
+                                 image_contour_px={v: np.asarray(p) for v, p in f["image_px"].items()})
+    return case_result(case, acq, levels, options=options)
+
+
+def run_draws(work: Path, patients, *, draws: int, levels: str, pixel_mm=None, image_contours=True,
+              first_draw: int = 0, recompute: bool = False, log=None):
+    """Records ``(patient, draw, record)`` of every patient and draw (computed or reused;
+    with ``recompute``, what follows the fits is computed again from the stored fits)."""
+    from spinereport.calibration import build_cameras
+    from spinereport.case import VIEWS, Picks, read_case
+    from spinereport.pipeline import RunOptions, fit_case
+    from spinereport.sim.redraw import redraw_points, true_anatomical_frames
+
+    log = log or (lambda m: print(m, file=sys.stderr, flush=True))
+    out = []
+    options = RunOptions(image_contours=image_contours, report=False)
+    for p in patients:
+        d = case_dir(work, p, levels, pixel_mm)
+        store = d.parent / f"{d.name}-draws-{'image' if image_contours else 'clicks'}"
+        store.mkdir(exist_ok=True)
+        case = acq = None
+        for k in range(first_draw, first_draw + draws):
+            f = store / f"{k}.json"
+            stored = json.loads(f.read_text()) if f.is_file() else None
+            if stored is not None and not (recompute and "fits" in stored):
+                out.append((p, k, stored))
+                continue
+            if case is None:
+                case = read_case(d)
+                acq = build_cameras(case)
+                case.anatomical = true_anatomical_frames(d)
+            pts = redraw_points(d, seed=k)
+            for lv, byv in pts.items():
+                case.points[lv] = {v: Picks(np.asarray(byv[v]["center"], float), np.asarray(byv[v]["contour"], float))
+                                   for v in VIEWS}
+            t = time.perf_counter()
+            if stored is not None:
+                res = _refit_free(case, acq, stored["fits"], options)
+                res.seconds = stored["seconds"]
             else:
-                chosen = [int(rng.integers(len(dense)))]
-                d = np.linalg.norm(dense - dense[chosen[0]], axis=1)
-                for _ in range(n_contour - 1):
-                    k = int(np.argmax(d))
-                    chosen.append(k)
-                    d = np.minimum(d, np.linalg.norm(dense - dense[k], axis=1))
-                pts = dense[chosen] * mm
-                centre = dense.mean(0) * mm
-                out = pts - centre
-                out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-9)
-                pts = pts + bias * out + rng.normal(0.0, noise_mm / np.sqrt(2.0), pts.shape)
-                slips = rng.random(len(pts)) < slip_rate
-                ang = rng.uniform(0, 2 * np.pi, slips.sum())
-                pts[slips] += rng.uniform(2.0, 4.0, slips.sum())[:, None] * np.c_[np.cos(ang), np.sin(ang)]
-                cont = pts / mm
-                cont = np.clip(cont, [0, 0], [W - 1, H - 1])
-            c = cam.project(Wp[:3, 3][None])[0] + rng.normal(0.0, centre_noise_mm, 2) / mm
-            points[lv][view] = {"center": [float(x) for x in c], "contour": [[float(a), float(b)] for a, b in cont]}
-    (dst / "points.json").write_text(json.dumps(points))
-    return dst
+                res = fit_case(case, acq, options=options)
+                log(f"{d.name} draw {k}: {time.perf_counter() - t:.1f} s")
+            rec = _record(case, res)
+            rec["fits"] = stored["fits"] if stored is not None else _fits(res)
+            f.write_text(json.dumps(rec))
+            out.append((p, k, rec))
+    return out

@@ -1,27 +1,35 @@
 #!/usr/bin/env python3
-"""Image matching (issue 17) on simulated cases, pooled over click draws.
+"""The image stages on simulated cases, pooled over click draws.
 
 For each system (EOS, the rotating table), spine (normal, scoliotic: Cobb 40°, apical
-axial rotation 20°) and patient (seed), a case is simulated once (with its CT), then
-picked again by ``--draws`` operators (:mod:`_draws`: noise, a per-operator bias, slips;
-centre-only draws keep the body centres alone), and each draw is fitted by each method:
+axial rotation 20°) and patient (seed), a case is simulated once in ``--world`` and
+picked by ``--draws`` operators, and each draw is fitted by each method. In the *clinic*
+world (the default: realistic anatomy, torso, beam and detector) the operators are the
+simulator's own (``simulate_case(operators=N)``: ``points.json`` and
+``operators/points-NN.json``, each operator with a bias, noise, slips, corners and centre
+errors of their own); in the *clean* world they are :mod:`_redraw`'s (noise, a
+per-operator bias, slips) on a case written with its CT. Centre-only draws keep each
+operator's body centres alone. The methods:
 
 * ``paper`` — the picked points alone (``--no-image-contours``);
 * ``edges`` — the edge-contour stage (``--image-method edges``);
 * ``intensity`` — the intensity match (the default);
-* ``intensity-ct`` — the intensity match with the case's CT in ``[ct]``.
+* ``intensity-ct`` — the intensity match with the case's CT in ``[ct]`` (clean world).
 
 The per-level errors of the relative poses (rx, ry, rz in degrees; tx, ty, tz in mm) are
 pooled over patients and draws per region, and printed as RMSE, mean and SD, with the
 spread of the per-draw RMSE (min-max), the share of levels the image stage refined,
-the doubtful ones, and the image stage's CPU seconds per level. ``--clutter S`` draws
-ribs, a diaphragm, a heart, scatter and noise on the radiographs (:mod:`spinereport.sim.clutter`,
+the doubtful ones, and the image stage's CPU seconds per level (the stage functions
+of :mod:`spinereport.refine` timed with ``time.process_time``, over the levels of the
+case), then the same pooled over the systems. ``--clutter S`` (clean world) draws ribs, a
+diaphragm, a heart, scatter and noise on the radiographs (:mod:`spinereport.sim.clutter`,
 strength ``S``).
 
-usage: benchmarks/matching.py [--systems eos,conventional] [--spines normal,scoliotic]
-       [--patients 1] [--first-seed 2000] [--draws 5] [--levels T1-L5]
-       [--modes clicks,centres] [--methods paper,edges,intensity,intensity-ct]
-       [--clutter 0] [--work out/matching] [--json OUT] [--quick]
+usage: benchmarks/matching.py [--world clinic|clean] [--systems eos,conventional]
+       [--spines normal,scoliotic] [--patients 1] [--first-seed 2000] [--draws 5]
+       [--levels T1-L5] [--pixel-mm MM] [--modes clicks,centres]
+       [--methods paper,edges,intensity,intensity-ct] [--clutter 0] [--work DIR]
+       [--json OUT] [--quick]
 """
 from __future__ import annotations
 
@@ -38,7 +46,8 @@ for p in (ROOT, ROOT / "benchmarks"):
     if str(p) not in sys.path:
         sys.path.insert(0, str(p))
 
-from _draws import redraw_case  # noqa: E402
+from _redraw import redraw_case  # noqa: E402
+from table1 import _draw_points, _with_points  # noqa: E402
 
 REGIONS = ("cervical", "thoracic", "lumbar")
 COMPONENTS = ("rx", "ry", "rz", "tx", "ty", "tz")
@@ -62,6 +71,54 @@ def _case(work: Path, system: str, spine: str, seed: int, levels: str, clutter: 
             clutter_case(base, cl, seed=seed, strength=clutter)
         return cl
     return base
+
+
+def _clinic_case(work: Path, system: str, spine: str, seed: int, levels: str, operators: int, pixel_mm, log) -> Path:
+    from spinereport.sim.simulate import simulate_case
+
+    base = work / (f"clinic-{system}-{spine}-{seed}" + (f"-px{pixel_mm:g}" if pixel_mm else ""))
+    if not (base / "case.toml").is_file() or not (
+            operators < 2 or (base / "operators" / f"points-{operators:02d}.json").is_file()):
+        t = time.perf_counter()
+        simulate_case(base, modality=system, levels=levels, seed=seed, world="clinic", operators=operators,
+                      pixel_mm=pixel_mm, overwrite=True, **SPINES[spine])
+        log(f"simulated {base.name} in {time.perf_counter() - t:.0f} s")
+    return base
+
+
+def _centres_only(raw: dict) -> dict:
+    """An operator's picks (points.json's content) with the contour points dropped."""
+    return {lv: {v: {"center": p["center"], "contour": []} for v, p in byv.items()} for lv, byv in raw.items()}
+
+
+class _StageClock:
+    """CPU seconds spent in the image stages of :mod:`spinereport.pipeline` (its
+    ``refine_with_edges``, ``refine_with_intensity`` and ``polish_unrefined`` wrapped)."""
+
+    NAMES = ("refine_with_edges", "refine_with_intensity", "polish_unrefined")
+
+    def __init__(self):
+        import spinereport.pipeline as pl
+
+        self.pl, self.seconds, self._orig = pl, 0.0, {n: getattr(pl, n) for n in self.NAMES}
+
+    def __enter__(self):
+        for n, f in self._orig.items():
+            setattr(self.pl, n, self._timed(f))
+        return self
+
+    def __exit__(self, *exc):
+        for n, f in self._orig.items():
+            setattr(self.pl, n, f)
+
+    def _timed(self, f):
+        def g(*a, **k):
+            t = time.process_time()
+            try:
+                return f(*a, **k)
+            finally:
+                self.seconds += time.process_time() - t
+        return g
 
 
 def _set_toml(case_dir: Path, text: str) -> None:
@@ -88,49 +145,86 @@ def _options(method: str):
     return RunOptions(report=False, image_method="intensity")
 
 
-def run_benchmark(args, log=print) -> dict:
-    from spinereport.pipeline import run_case
+def _draws(args, system, spine, seed, mode, log):
+    """``(name, run)`` of each draw, ``run(options)`` fitting it (a CaseResult)."""
+    from spinereport.calibration import build_cameras
+    from spinereport.case import read_case
+    from spinereport.pipeline import fit_case, run_case
 
     work = args.work
-    work.mkdir(parents=True, exist_ok=True)
+    if args.world == "clinic":
+        base = _clinic_case(work, system, spine, seed, args.levels, args.draws, args.pixel_mm, log)
+        case = read_case(base)
+        acq = build_cameras(case)
+        for draw in range(1, args.draws + 1):
+            raw = _draw_points(base, draw)
+            if mode == "centres":
+                raw = _centres_only(raw if raw is not None else json.loads((base / "points.json").read_text()))
+            c = _with_points(case, raw)
+            yield f"{base.name}-{mode}-{draw}", (lambda o, c=c: fit_case(c, acq, options=o))
+        return
+    base = _case(work, system, spine, seed, args.levels, args.clutter, log)
+    for draw in range(args.draws):
+        d = redraw_case(base, work / "draws" / f"{base.name}-{mode}-{draw}", draw=draw,
+                        centres_only=mode == "centres")
+
+        def run(o, d=d):
+            _with_ct(d, o is _CT)
+            return run_case(d, options=_options("intensity") if o is _CT else o).result
+        yield d.name, run
+
+
+_CT = object()          # the options of method intensity-ct: the intensity match with [ct]
+
+
+def run_benchmark(args, log=print) -> dict:
+    args.work.mkdir(parents=True, exist_ok=True)
     rows = {}
     for system in args.systems:
         for spine in args.spines:
             for seed in range(args.first_seed, args.first_seed + args.patients):
-                base = _case(work, system, spine, seed, args.levels, args.clutter, log)
                 for mode in args.modes:
-                    for draw in range(args.draws):
-                        d = redraw_case(base, work / "draws" / f"{base.name}-{mode}-{draw}", draw=draw,
-                                        centres_only=mode == "centres")
+                    for name, fit in _draws(args, system, spine, seed, mode, log):
                         for method in args.methods:
                             if mode == "centres" and method in ("paper", "edges"):
                                 continue
-                            _with_ct(d, method == "intensity-ct")
+                            if method == "intensity-ct" and args.world == "clinic":
+                                continue
                             t = time.perf_counter()
-                            res = run_case(d, options=_options(method)).result
+                            with _StageClock() as clock:
+                                res = fit(_CT if method == "intensity-ct" else _options(method))
                             dt = time.perf_counter() - t
-                            key = (system, spine, mode, method)
-                            row = rows.setdefault(key, {"errors": {r: [] for r in REGIONS}, "per_draw": [],
-                                                        "levels": 0, "refined": 0, "doubtful": 0, "failed": 0,
-                                                        "match_cpu": [], "wall": []})
-                            draw_err = {r: [] for r in REGIONS}
-                            for region, st in res.regions.items():
-                                for lv in st.levels:
-                                    e = res.errors.get(lv)
-                                    if e is not None and np.all(np.isfinite(e)):
-                                        row["errors"][region].append(np.asarray(e, float))
-                                        draw_err[region].append(np.asarray(e, float))
-                            row["per_draw"].append({r: _rmse(v) for r, v in draw_err.items() if v})
-                            for lv, lr in res.levels.items():
-                                row["levels"] += 1
-                                row["failed"] += lr.status != "ok"
-                                row["refined"] += bool(lr.image_refined)
-                                row["doubtful"] += bool(lr.doubtful)
-                                if lr.image_match is not None and np.isfinite(lr.image_match.seconds):
-                                    row["match_cpu"].append(lr.image_match.seconds)
-                            row["wall"].append(dt / max(len(res.levels), 1))
-                            log(f"{d.name} {method}: {dt:.0f} s")
-    return rows
+                            row = {}
+                            for key in ((system, spine, mode, method), ("all", spine, mode, method)):
+                                row = rows.setdefault(key, {"errors": {r: [] for r in REGIONS}, "per_draw": [],
+                                                            "levels": 0, "refined": 0, "doubtful": 0, "failed": 0,
+                                                            "match_cpu": [], "wall": [], "stage_cpu": []})
+                                _add(row, res, dt, clock.seconds)
+                            log(f"{name} {method}: {dt:.0f} s, image stage {clock.seconds:.0f} s CPU; "
+                                f"refined {sum(r.image_refined for r in res.levels.values())}/{len(res.levels)}")
+    # the pooled rows last
+    return {k: rows[k] for k in sorted(rows, key=lambda k: k[0] == "all")}
+
+
+def _add(row, res, dt, stage_cpu) -> None:
+    """One draw's result into a row of the table."""
+    draw_err = {r: [] for r in REGIONS}
+    for region, st in res.regions.items():
+        for lv in st.levels:
+            e = res.errors.get(lv)
+            if e is not None and np.all(np.isfinite(e)):
+                row["errors"][region].append(np.asarray(e, float))
+                draw_err[region].append(np.asarray(e, float))
+    row["per_draw"].append({r: _rmse(v) for r, v in draw_err.items() if v})
+    for lv, lr in res.levels.items():
+        row["levels"] += 1
+        row["failed"] += lr.status != "ok"
+        row["refined"] += bool(lr.image_refined)
+        row["doubtful"] += bool(lr.doubtful)
+        if lr.image_match is not None and np.isfinite(lr.image_match.seconds):
+            row["match_cpu"].append(lr.image_match.seconds)
+    row["wall"].append(dt / max(len(res.levels), 1))
+    row["stage_cpu"].append(stage_cpu / max(len(res.levels), 1))
 
 
 def _rmse(E):
@@ -161,25 +255,30 @@ def format_rows(rows) -> str:
         cpu = np.asarray(row["match_cpu"], float)
         out.append(" " * 44 + f"levels {row['levels']}, refined {row['refined']}, doubtful {row['doubtful']}, "
                    f"failed {row['failed']}; image stage CPU per level median {np.median(cpu) if len(cpu) else float('nan'):.2f} s "
-                   f"(max {cpu.max() if len(cpu) else float('nan'):.2f}); run wall per level {np.mean(row['wall']):.2f} s")
+                   f"(max {cpu.max() if len(cpu) else float('nan'):.2f}); image stages CPU per level "
+                   f"{np.mean(row['stage_cpu']):.2f} s; run wall per level {np.mean(row['wall']):.2f} s")
     return "\n".join(out)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--world", choices=("clinic", "clean"), default="clinic",
+                    help="the simulated world (clean: the kind world, whose draws come from _redraw)")
     ap.add_argument("--systems", default="eos,conventional")
     ap.add_argument("--spines", default="normal,scoliotic")
     ap.add_argument("--patients", type=int, default=1)
     ap.add_argument("--first-seed", type=int, default=2000)
     ap.add_argument("--draws", type=int, default=5)
     ap.add_argument("--levels", default="T1-L5")
+    ap.add_argument("--pixel-mm", type=float, default=None, help="clinic world: detector pixel (default the systems')")
     ap.add_argument("--modes", default="clicks,centres")
     ap.add_argument("--methods", default="paper,edges,intensity,intensity-ct")
     ap.add_argument("--clutter", type=float, default=0.0, help="clutter strength (0: none)")
-    ap.add_argument("--work", type=Path, default=ROOT / "out" / "matching")
+    ap.add_argument("--work", type=Path, default=None, help="where the cases are kept (default out/matching-<world>)")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--quick", action="store_true", help="EOS, normal spine, T8-L5, 2 draws (development)")
     a = ap.parse_args(argv)
+    a.work = a.work or ROOT / "out" / f"matching-{a.world}"
     for k in ("systems", "spines", "modes", "methods"):
         setattr(a, k, [x for x in getattr(a, k).split(",") if x])
     if a.quick:
@@ -189,7 +288,7 @@ def main(argv=None) -> int:
     if a.json:
         a.json.write_text(json.dumps({" ".join(k): {"errors": {r: np.asarray(v).tolist() for r, v in row["errors"].items()},
                                                     **{x: row[x] for x in ("levels", "refined", "doubtful", "failed")},
-                                                    "match_cpu": row["match_cpu"]}
+                                                    "match_cpu": row["match_cpu"], "stage_cpu": row["stage_cpu"]}
                                       for k, row in rows.items()}, indent=1))
     return 0
 

@@ -5,8 +5,9 @@ Usage::
     PYOPENGL_PLATFORM=osmesa .venv/bin/python benchmarks/report_speed.py [--out DIR] [--repeat N]
     PYOPENGL_PLATFORM=osmesa .venv/bin/python benchmarks/report_speed.py --case CASE_DIR
 
-Without ``--case`` it synthesises a case in memory: copies of the shared mean lumbar models
-(L2–L5 of ``../shared/examples/lumbar-eos``, scaled down cranially) placed along a spine
+Without ``--case`` it synthesises a case in memory: copies of the mean lumbar shapes L2–L5
+that ship in the package (``spinereport.sim.anatomy.mean_lumbar_vertebrae``, scaled down
+cranially) placed along a spine
 with a kyphosis and a lordosis, C1 to L5, on a full-size EOS pair (1904 × 5432 px, 0.1786
 mm) of blank-ish noise; contour points sampled on the true outlines; the "fit" is the
 truth moved slightly. With ``--case`` it reads a case that has a truth.json (e.g. a
@@ -34,19 +35,19 @@ sys.path.insert(0, str(HERE.parent))                # the package of this tree, 
 import numpy as np  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
-SHARED = HERE.parent.parent / "shared"
-
 
 def synthetic_case(*, seed: int = 0):
     """A 24-level EOS Case and Acquisition (in memory), with truth and picks."""
     from spinereport.calibration import build_cameras
-    from spinereport.case import VIEWS, Case, Picks, read_case
+    from spinereport.case import VIEWS, Case, Picks
     from spinereport.levels import LEVELS
     from spinereport.models import VertebraModel
     from spinereport.silhouette import outer_segments
 
     rng = np.random.default_rng(seed)
-    src = read_case(SHARED / "examples" / "lumbar-eos")
+    from spinereport.sim.anatomy import mean_lumbar_vertebrae
+
+    src = mean_lumbar_vertebrae()
     H, W, s = 5432, 1904, 0.1786
     eos = {"source_to_detector_mm": 1300.0, "source_to_isocenter_mm": 987.0,
            "frontal_center_column": (W - 1) / 2, "lateral_center_column": (W - 1) / 2}
@@ -62,7 +63,7 @@ def synthetic_case(*, seed: int = 0):
     z = 120.0
     for i, lv in enumerate(LEVELS):
         scale = 0.45 + 0.55 * i / 23
-        donor = src.models[donors[i % 4]]
+        donor = src[donors[i % 4]]
         model = VertebraModel(lv, donor.vertices * scale, donor.faces, np.eye(4))
         # kyphosis (thoracic) and lordosis (lumbar) as a sagittal angle; a small scoliosis
         t = i / 23

@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from .interrupt import reraise_if_stopping
-from .levels import DEFAULT_REFERENCES, LEVELS, REGIONS, level_index, sort_levels
-from .models import LPS_TO_RAS, MeshError, VertebraModel, body_frame, load_mesh, scale_problem
+from .levels import DEFAULT_REFERENCES, LEVELS, REGIONS, sort_levels
+from .models import LPS_TO_RAS, MeshError, VertebraModel, body_frame, load_mesh_with_edges, scale_problem
 
 __all__ = ["VIEWS", "MIN_CONTOUR_POINTS", "CaseError", "Picks", "Case", "read_case", "read_image"]
 
@@ -81,6 +81,15 @@ class Case:
         The case's CT cropped to each labelled level (``[ct]``; empty without it).
     ct_files : dict
         ``volume`` and ``labels`` paths of ``[ct]`` (empty without it).
+    frames_given : set of str
+        Levels whose frame came from frames.json.
+    anatomical : dict level -> (4, 4) float64
+        Anatomical local frames (X right, Y anterior, Z cranial of the vertebra itself,
+        origin at its body centroid) from frames.json's ``"anatomical"``: local-anatomical
+        → model (CT RAS; LPS files converted), for levels with a model; empty otherwise.
+    same_ct : bool
+        Whether every model is in one CT space (``[models] same_ct``, default true), so
+        that the models' frames are the supine spine.
     warnings : list of str
     """
 
@@ -104,6 +113,8 @@ class Case:
     ct: dict = field(default_factory=dict)
     ct_files: dict = field(default_factory=dict)
     frames_given: set = field(default_factory=set)
+    anatomical: dict = field(default_factory=dict)
+    same_ct: bool = True
     warnings: list = field(default_factory=list)
 
     @property
@@ -358,20 +369,36 @@ def read_case(root, *, compute_frame=body_frame) -> Case:
     if not isinstance(mcfg.get("dir", "models"), str):
         _fail("case.toml: models.dir", f"must be a directory name, got {mcfg['dir']!r}")
     models_dir = root / mcfg.get("dir", "models")
+    same_ct = mcfg.get("same_ct", True)
+    if not isinstance(same_ct, bool):
+        _fail("case.toml: models.same_ct", f"must be true or false, got {same_ct!r}")
+    case.same_ct = same_ct
 
     points = _load_json(root / "points.json", "points.json")
     if not isinstance(points, dict):
         _fail("points.json", "must be an object keyed by level name")
-    frames = {}
-    if (root / "frames.json").exists():
-        frames = _load_json(root / "frames.json", "frames.json")
+    frames, frames_name, frames_path = {}, "frames.json", root / "frames.json"
+    if not frames_path.exists() and (models_dir / "frames.json").is_file():
+        # as `spinereport models` writes it, beside the models
+        frames_path = models_dir / "frames.json"
+        frames_name = f"{mcfg.get('dir', 'models')}/frames.json"
+    if frames_path.exists():
+        frames = _load_json(frames_path, frames_name)
         if not isinstance(frames, dict):
-            _fail("frames.json", "must be an object keyed by level name")
+            _fail(frames_name, "must be an object keyed by level name")
+    frames = dict(frames)
+    anatomical_raw = frames.pop("anatomical", {})
+    if not isinstance(anatomical_raw, dict):
+        _fail(f"{frames_name}: anatomical", "must be an object keyed by level name")
+    for lv in anatomical_raw:
+        if lv not in LEVELS:
+            _fail(f"{frames_name}: anatomical", f"{lv!r} is not a level name (C1..C7, T1..T12, L1..L5)")
+    built = _read_models_json(models_dir)
 
     present = set()
     for lv in list(points) + list(frames):
         if lv not in LEVELS:
-            src = "points.json" if lv in points else "frames.json"
+            src = "points.json" if lv in points else frames_name
             _fail(src, f"{lv!r} is not a level name (C1..C7, T1..T12, L1..L5)")
     if models_dir.is_dir():
         for p in models_dir.iterdir():
@@ -388,7 +415,7 @@ def read_case(root, *, compute_frame=body_frame) -> Case:
     if val.get("truth"):
         if not isinstance(val["truth"], str):
             _fail("case.toml: validation.truth", f"must be a file name, got {val['truth']!r}")
-        truth_raw = _load_json(root / val["truth"], f"case.toml: validation.truth")
+        truth_raw = _load_json(root / val["truth"], "case.toml: validation.truth")
         if not isinstance(truth_raw, dict):
             _fail(str(val["truth"]), "must be an object keyed by level name")
     case.ct_is_truth = _bool(val.get("ct_is_truth", False), "case.toml: validation.ct_is_truth")
@@ -398,6 +425,18 @@ def read_case(root, *, compute_frame=body_frame) -> Case:
                              f"{mcfg.get('dir', 'models')}/")
     for lv in sort_levels(present):
         _read_level(case, lv, models_dir, space, points.get(lv), frames.get(lv), compute_frame)
+    for lv in sort_levels(anatomical_raw):
+        M = _matrix4(anatomical_raw[lv], f"{frames_name}: anatomical.{lv}")
+        if lv in case.models:
+            case.anatomical[lv] = LPS_TO_RAS @ M if space == "LPS" else M
+    for lv, entry in built.items():
+        if lv not in present:
+            continue
+        for w in entry["warnings"]:
+            case.warnings.append(f"{lv}: {w} ({models_dir.name}/models.json)")
+        if entry["status"] == "failed" and lv not in case.models:
+            case.level_problems[lv] = (f"{models_dir.name}/models.json: its model could not be made: "
+                                       f"{entry['reason']}")
     case.centre_only -= set(case.level_problems)
     _read_ct(cfg, case, space)
 
@@ -474,6 +513,28 @@ def _read_ct(cfg, case: Case, space: str):
                              f"their DRRs are made from their models")
     case.ct = {lv: levels[lv] for lv in on}
     case.ct_files = {k: str(c[k]) for k in paths}
+def _read_models_json(models_dir: Path) -> dict:
+    """Per-level status, reason and warnings from the ``models.json`` that ``spinereport
+    models`` writes beside the models; {} when there is none. A models.json that is not
+    one is ignored (it is not part of the case format)."""
+    path = models_dir / "models.json"
+    if not path.is_file():
+        return {}
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError):
+        return {}
+    if not isinstance(doc, dict) or doc.get("format") != "spinereport-models/1" or not isinstance(
+            doc.get("levels"), dict):
+        return {}
+    out = {}
+    for lv, e in doc["levels"].items():
+        if lv not in LEVELS or not isinstance(e, dict):
+            continue
+        warnings = [str(w) for w in e.get("warnings", []) if isinstance(w, str)] \
+            if isinstance(e.get("warnings"), list) else []
+        out[lv] = {"status": e.get("status"), "reason": str(e.get("reason", "")), "warnings": warnings}
+    return out
 
 
 def _read_eos(cfg, case: Case):
@@ -620,7 +681,7 @@ def _read_level(case: Case, lv, models_dir: Path, space, entry, frame_raw, compu
         return
     mpath = hits[0]
     try:
-        V, F = load_mesh(mpath)
+        V, F, edges = load_mesh_with_edges(mpath)
     except MeshError as exc:
         case.level_problems[lv] = f"model {models_dir.name}/{mpath.name}: {exc}"
         return
@@ -645,6 +706,8 @@ def _read_level(case: Case, lv, models_dir: Path, space, entry, frame_raw, compu
     inv = np.linalg.inv(Fm)
     local = V @ inv[:3, :3].T + inv[:3, 3]
     case.models[lv] = VertebraModel(lv, local, F, Fm)
+    if edges is not None:
+        case.models[lv].__dict__["edges"] = edges      # what its ``edges`` would compute again
     if problem:
         case.level_problems[lv] = problem
         case.centre_only.discard(lv)

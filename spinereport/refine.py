@@ -103,6 +103,7 @@ def refine_with_edges(ctx: StageContext, results: dict) -> None:
         return own.get(lv, {}).get(v, offsets[v])
 
     extra = {lv: [0, 0.0] for lv in ok}
+    used = {}                                         # level -> view -> the points of its last refit
     refs = set(case.references.values())
     own_offsets = _own_offsets(options.image_reference_own_offsets, case.modality)
 
@@ -183,6 +184,7 @@ def refine_with_edges(ctx: StageContext, results: dict) -> None:
                 notes[lv] = f"refinement failed: {type(exc).__name__}: {exc}"
                 continue
             poses[lv] = fit.pose
+            used[lv] = points[lv]
             extra[lv][0] += fit.evaluations
             extra[lv][1] += fit.seconds
     for lv, r in ok.items():
@@ -206,8 +208,10 @@ def refine_with_edges(ctx: StageContext, results: dict) -> None:
                             f"disagree with the picked contours")
             say(f"{lv}: {r.image_note}")
             continue
+        r.picked_pose = r.pose
         r.pose, r.d_mean_mm, r.d_mean_views_mm, r.image_refined = poses[lv], d, tuple(terms), True
         r.image_method = "edges"
+        r.image_contour_px = used[lv]
         say(f"{lv}: refined with {r.image_points['frontal']} + {r.image_points['lateral']} image contour points: "
             f"D_mean of the picked points {r.d_mean_picked_fit_mm:.3f} -> {d:.3f} mm")
 
@@ -502,8 +506,11 @@ class IntensityStage:
                          active_cache=ctx.caches[level] if ctx.caches else None).per_view(reg.pose)
         if not np.isfinite(r.d_mean_picked_fit_mm):
             r.d_mean_picked_fit_mm = r.d_mean_mm
+        if r.picked_pose is None:
+            r.picked_pose = base
         r.pose, r.d_mean_mm, r.d_mean_views_mm = reg.pose, float(sum(terms)), tuple(terms)
         r.image_refined, r.image_method = True, "intensity"
+        r.image_contour_px = {}                  # the pose is the match's, not an edge refit's
         ctx.say(f"{level}: matched to the radiographs ({match.source} DRR): similarity {reg.similarity_start:.3f} "
                 f"-> {reg.similarity:.3f}, picked points' χ² {rise:+.1f}, D_mean {r.d_mean_mm:.3f} mm")
 
@@ -513,6 +520,7 @@ class IntensityStage:
         match.similarity, match.similarity_start = reg.similarity, reg.similarity_start
         match.view_similarity = dict(reg.view_similarity)
         match.sd = tuple(float(x) for x in reg.sd)
+        match.curvature = np.asarray(reg.curvature, dtype=np.float64)
         match.centre_offset_mm = _centre_offset_mm(self.case, self.acq, level, reg.pose)
         match.seconds = (time.process_time() - t_cpu) + self._volume_cpu.pop(level, 0.0) + (
             earlier.seconds if earlier is not None else 0.0)

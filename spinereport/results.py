@@ -54,7 +54,11 @@ class ImageMatch:
     the fit to them alone, against ``click_chi2_limit``; ``click_points`` how many;
     ``centre_offset_mm``: the RMS distance, over both views, from the picked body
     centres to the projection of the fitted frame's origin. ``seconds``: CPU time of the
-    match. ``note``: why the match was not used, or why the level is doubtful."""
+    match. ``note``: why the match was not used, or why the level is doubtful.
+    ``curvature``: ``(6, 6)`` the image term's information matrix about the matched pose
+    (the inverse covariance behind ``sd``, per degree and mm squared), for the pose's
+    covariance (:func:`spinereport.uncertainty.level_uncertainties`); not written to
+    results.json."""
 
     source: str = ""
     refined: bool = False
@@ -69,6 +73,7 @@ class ImageMatch:
     centre_offset_mm: float = NAN
     seconds: float = NAN
     note: str = ""
+    curvature: np.ndarray | None = None
 
     def to_json(self) -> dict:
         return {"source": self.source, "refined": bool(self.refined), "similarity": _num(self.similarity),
@@ -119,6 +124,23 @@ class LevelResult:
     image_method: str = ""
     #: The intensity match (:mod:`spinereport.intensity`), when it ran for the level.
     image_match: ImageMatch | None = None
+    #: view -> ``(n, 2)`` pixels: the image contour points of the refit that gave the
+    #: pose (refined levels only; not written to results.json).
+    image_contour_px: dict = field(default_factory=dict)
+    #: The pose of the fit to the picked points alone, where an image stage refined it
+    #: (not written to results.json).
+    picked_pose: np.ndarray | None = None
+    #: The pose's covariance (:class:`spinereport.uncertainty.PoseUncertainty`), or None.
+    uncertainty: object = None
+    #: The anatomical frame, local-anatomical → model (4×4), and where it came from
+    #: (``"frames.json"``, ``"computed"`` or ``"local frame"``).
+    anatomical_frame: np.ndarray | None = None
+    anatomical_source: str = ""
+
+    @property
+    def pose_sd(self) -> np.ndarray:
+        """``(6,)`` SD of rx, ry, rz (deg), tx, ty, tz (mm); NaN when not estimated."""
+        return self.uncertainty.sd if self.uncertainty is not None else np.full(6, NAN)
 
     def to_json(self) -> dict:
         d = {"status": self.status}
@@ -136,7 +158,19 @@ class LevelResult:
                 "fit_mode": self.fit_mode,
                 "image_refined": bool(self.image_refined),
                 "image_method": self.image_method,
+                "pose_sd": _vec(self.pose_sd),
             })
+            if self.uncertainty is not None:
+                u = self.uncertainty
+                d["uncertainty"] = {"pose_covariance": [_vec(row) for row in u.cov],
+                                    "image_scale": _vec(u.image_scale),
+                                    "residual_sd_mm": {k: _num(x) for k, x in u.residual_sd_mm.items()},
+                                    "points": {k: int(n) for k, n in u.points.items()},
+                                    "design_effect": {k: _num(x) for k, x in u.design_effect.items()},
+                                    "parameters": {k: _num(x) for k, x in u.parameters.items()}}
+            if self.anatomical_frame is not None:
+                d["anatomical_frame"] = _mat(self.anatomical_frame)
+                d["anatomical_frame_source"] = self.anatomical_source
             if self.doubtful:
                 d["doubt_reason"] = self.doubt_reason
             if self.image_points or self.image_note:
@@ -164,6 +198,9 @@ class RelativePose:
     reference: str
     rotation_deg: np.ndarray
     translation_mm: np.ndarray
+    #: SDs of the components (NaN when not estimated).
+    rotation_sd_deg: np.ndarray = field(default_factory=lambda: np.full(3, NAN))
+    translation_sd_mm: np.ndarray = field(default_factory=lambda: np.full(3, NAN))
 
     @property
     def components(self) -> np.ndarray:
@@ -172,7 +209,13 @@ class RelativePose:
 
     def to_json(self) -> dict:
         return {"reference": self.reference, "rotation_deg": _vec(self.rotation_deg),
-                "translation_mm": _vec(self.translation_mm)}
+                "translation_mm": _vec(self.translation_mm), "rotation_sd_deg": _vec(self.rotation_sd_deg),
+                "translation_sd_mm": _vec(self.translation_sd_mm)}
+
+    @property
+    def sd(self) -> np.ndarray:
+        """``(6,)`` SDs in the order of :attr:`components`."""
+        return np.r_[self.rotation_sd_deg, self.translation_sd_mm]
 
 
 @dataclass
@@ -224,6 +267,8 @@ class CaseResult:
     created: str = ""                                 # ISO 8601, UTC
     seconds: float = NAN
     warnings: list = field(default_factory=list)
+    #: The clinical parameters (:class:`spinereport.clinical.ClinicalResult`), or None.
+    clinical: object = None
 
     @property
     def all_ok(self) -> bool:
@@ -244,6 +289,8 @@ class CaseResult:
         }
         if self.calibration:
             d["calibration"] = {v: c.to_json() for v, c in self.calibration.items()}
+        if self.clinical is not None:
+            d["clinical"] = self.clinical.to_json()
         if self.truth_source:
             d["truth"] = self.truth_source
             d["errors"] = {lv: {"rotation_deg": _vec(e[:3]), "translation_mm": _vec(e[3:])}

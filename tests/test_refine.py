@@ -44,7 +44,7 @@ def test_a_case_of_centres_only_is_fitted_from_the_images(lumbar_eos_dir, tmp_pa
     case = read_case(case_dir)
     assert case.centre_only == {"L2", "L3", "L4", "L5"} and not case.level_problems
     out = tmp_path / "out"
-    assert run_to_dir(case_dir, out, options=RunOptions(report=False)) == 0
+    assert run_to_dir(case_dir, out, options=RunOptions(report=False, image_method="intensity")) == 0
     data = json.loads((out / "results.json").read_text())
     for lv, r in data["levels"].items():
         assert r["status"] == "ok" and r["fit_mode"] == "centre-only" and r["image_method"] == "intensity"
@@ -52,6 +52,10 @@ def test_a_case_of_centres_only_is_fitted_from_the_images(lumbar_eos_dir, tmp_pa
         assert m["refined"] and m["source"] == "mesh" and m["similarity"] > 0.4
         assert len(m["sd"]["rotation_deg"]) == 3 and m["centre_offset_mm"] < 4.0
         assert (r["d_mean_mm"] is None) == (lv != "L4")
+        # the match's own curvature gives the pose its covariance, and the clinical
+        # parameters their SDs
+        assert all(s is not None and 0 < s < 5 for s in r["pose_sd"]), (lv, r["pose_sd"])
+        assert data["clinical"]["levels"][lv]["axial"]["sd"] > 0
     for lv in data["levels"]:
         P, T = np.array(data["levels"][lv]["pose"]), case.truth[lv]
         rot = Rotation.from_matrix(P[:3, :3] @ T[:3, :3].T).as_rotvec(degrees=True)
@@ -73,7 +77,7 @@ def test_a_level_the_images_cannot_decide_keeps_its_click_fit(lumbar_eos_dir, tm
     (case_dir / "lateral.png").unlink()
     cv2.imwrite(str(case_dir / "lateral.png"), rng.normal(30000, 800, img.shape).clip(0, 65535).astype(np.uint16))
     plain = run_case(case_dir, options=RunOptions(report=False, image_contours=False)).result
-    res = run_case(case_dir, options=RunOptions(report=False)).result
+    res = run_case(case_dir, options=RunOptions(report=False, image_method="intensity")).result
     for lv, r in res.levels.items():
         m = r.image_match
         assert r.status == "ok" and not r.image_refined and not m.refined
@@ -86,20 +90,23 @@ def test_a_level_the_images_cannot_decide_keeps_its_click_fit(lumbar_eos_dir, tm
 
 
 def test_contour_levels_are_refined_and_stay_with_their_clicks(lumbar_eos_dir, tmp_path):
-    res = run_case(lumbar_eos_dir, options=RunOptions(report=False)).result
+    res = run_case(lumbar_eos_dir, options=RunOptions(report=False, image_method="intensity")).result
     for lv, r in res.levels.items():
         m = r.image_match
         assert r.image_refined and r.image_method == "intensity" and m.refined, (lv, m.note)
         assert m.click_chi2_rise < m.click_chi2_limit and m.click_points == 40
         assert np.isfinite(r.d_mean_picked_fit_mm) and r.d_mean_mm < r.d_mean_picked_fit_mm + 0.3
         assert m.seconds < 10.0
+        # its covariance: the picked points' and the match's curvature (no edge points)
+        assert r.picked_pose is not None and not r.image_contour_px
+        assert np.isfinite(r.uncertainty.cov).all() and (r.pose_sd > 0).all()
 
 
 def test_the_case_ct_makes_the_drr(lumbar_eos_ct_dir, tmp_path):
     case_dir = _copy(lumbar_eos_ct_dir, tmp_path / "ct", ct=True)
     case = read_case(case_dir)
     assert sorted(case.ct) == ["L3", "L4", "L5"] and case.ct_files["labels"] == "ct/labels.nii.gz"
-    res = run_case(case_dir, options=RunOptions(report=False)).result
+    res = run_case(case_dir, options=RunOptions(report=False, image_method="intensity")).result
     truth_rel = {k: v for k, v in res.errors.items()}
     for lv, r in res.levels.items():
         assert r.image_match.source == "ct" and r.image_refined, (lv, r.image_match.note)

@@ -12,7 +12,12 @@
 3. the CT (:mod:`.volume`): each vertebra voxelised at 0.586 × 0.586 × 1.0 mm with a
    cortical shell and cancellous core, CT noise added; the models are made from it as
    the paper does, by a bone threshold and marching cubes
-   (:func:`spinereport.ctmodels.surface_from_volume`), so they carry segmentation error;
+   (:func:`spinereport.ctmodels.surface_from_volume`), so they carry segmentation error
+   (``models="threshold"``, the default). With ``models="ct"`` they are made instead as a
+   clinical case's are: from a clinical CT of protocol ``ct_protocol`` and bone
+   ``bone_density`` (:func:`.volume.clinical_ct`, thoracic rib heads included) and its
+   network-like labels, by ``spinereport models``'s own :func:`spinereport.ctmodels.build_level`;
+   ``models="true"`` writes the true surfaces (for benchmarks that compare with them);
 4. the radiographs (:mod:`.drr`): line integrals through the noise-free bone
    sub-volumes placed at their standing poses, an analytic torso (soft tissue 40 HU,
    lungs -800 HU, neck and head) and, for the conventional system, 54 steel balls on
@@ -20,9 +25,16 @@
 5. the operator (:mod:`.operator`): ~20 contour points per view per level on the outline
    of the *true* surface at its true pose, body centres and marker detections, all noisy.
 
+This is the clean world (``world="clean"``, the default). With ``world="clinic"``
+(:mod:`.clinic`) steps 1, 4 and 5 are the clinic's: every level C1-L5 of one patient
+with realistic shapes, a torso of ribs, shoulders, arms, pelvis and organs, the clinic's
+beam and detector and a user's marker rig, and operators who pick what the radiograph
+shows (``operators`` of them: ``points.json``, ``operators/points-NN.json``).
+
 Frames (``frames.json``, local -> CT RAS) have the RAS axes of the CT and their origin at
 the true body centroid; ``truth.json`` gives the true standing pose of that same local
-frame. The case directory is written atomically (a temporary directory, then a rename).
+frame. ``frames.json`` also holds, under ``"anatomical"``, each level's true anatomical
+frame (the vertebra's own axes, local-anatomical -> CT RAS). The case directory is written atomically (a temporary directory, then a rename).
 
 World frames: EOS as the contract says (isocentre at the height of the bottom image row);
 conventional: the table frame, origin on the table's rotation axis at the table top, +Z
@@ -66,7 +78,10 @@ CONVENTIONAL_DEFAULTS = dict(source_to_detector_mm=2000.0, table_axis_to_detecto
                              detector_centre_height_mm=1250.0, blur_mm=0.35, photons=2.0e4)
 
 #: Version of the simulator's output; demo cases written by another version are remade.
-SIM_VERSION = 4
+SIM_VERSION = 6
+
+#: The simulated worlds: today's kind one, and one as hard as the clinic (:mod:`.clinic`).
+WORLDS = ("clean", "clinic")
 
 MU_W = 0.0206              # water, 1/mm (see drr.MU_WATER_PER_MM)
 HU_SOFT, HU_LUNG = 40.0, -800.0
@@ -231,7 +246,10 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
                   marker_noise_px: float = 0.3, detections: bool = True,
                   anatomy: str = "procedural", n_contour: int = 20, pixel_mm: float | None = None,
                   ct_noise_hu: float = 15.0, threshold_hu: float = 400.0, step_mm: float = 0.5, name: str | None = None,
-                  write_ct: bool = False, overwrite: bool = False, verbose: bool = False) -> Path:
+                  models: str = "threshold", ct_protocol: str = "spine-1.0", bone_density: str = "adult",
+                  write_ct: bool = False, overwrite: bool = False, verbose: bool = False,
+                  world: str = "clean", operators: int = 1, rig: str | None = None,
+                  arms: str | None = None) -> Path:
     """Write a simulated case with ground truth.
 
     Parameters
@@ -279,12 +297,43 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
         DRR ray-marching step.
     name : str, optional
         Case name in case.toml (default the directory's name).
+    models : {"threshold", "ct", "true"}
+        How the case's models are made: the paper's threshold of the phantom CT, ``spinereport
+        models`` on the clinical CT, or the true surfaces.
+    ct_protocol : str
+        The clinical CT's protocol, a key of :data:`~spinereport.sim.volume.CT_PROTOCOLS`
+        (used by ``models="ct"`` and ``write_ct``).
+    bone_density : str
+        Its bone, a key of :data:`~spinereport.sim.volume.BONE_DENSITIES`: ``young``
+        (cancellous 250-300 HU), ``adult`` (150-200) or ``osteoporotic`` (60-120).
     write_ct : bool
-        Also write the simulated CT (``ct/ct.nii.gz``, int16 HU with noise, RAS affine) and
-        its label map (``ct/labels.nii.gz``, TotalSegmentator v2 values) into the case, as
-        input for ``spinereport models`` (about 30-60 MB for a full spine).
+        Also write the clinical CT (``ct/ct.nii.gz``, int16 HU, RAS affine) and its label map
+        (``ct/labels.nii.gz``, TotalSegmentator v2 values, ribs included) into the case, as
+        input for ``spinereport models`` (tens of MB for a full spine at thin slices).
     overwrite : bool
         Replace an existing ``out_dir``.
+    world : {"clean", "clinic"}
+        ``clean``: today's kind world (the caricature vertebrae, an analytic torso, a
+        monochromatic beam, clicks on the true outline). ``clinic``: a world as hard as
+        the clinic (:mod:`.clinic`): every level C1-L5 of one simulated patient
+        (:func:`~spinereport.sim.anatomy.patient_anatomy`; the varied real mean shapes
+        for L2-L5 with ``anatomy="mean-lumbar"``), a torso with ribs, shoulders, arms,
+        pelvis and organs (:mod:`.torso`), the clinic's beam and detector
+        (:mod:`.detector`), a user's marker rig (:mod:`.rigs`) and operators who pick
+        what they see (:mod:`.operator`). The contour and centre noise arguments are
+        the clean world's; the clinic's operators have their own.
+    operators : int
+        How many operators (clinic world) or draws of the one operator (clean world)
+        pick the case; the first one's points are ``points.json`` (in the clean world
+        exactly as with one), the others' ``operators/points-02.json``, ... (same
+        format).
+    rig : str, optional
+        Clinic world, rotating table: one of :data:`~spinereport.sim.rigs.RIGS`
+        (default ``"oblique"``, the clean world's panels), built as a user would from
+        the seed.
+    arms : {"forward", "clavicles"}, optional
+        Clinic world: the standing arm position (default: drawn from the seed; the
+        rotating table's subject holds the clavicles).
 
     Returns
     -------
@@ -298,7 +347,7 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
     from ..models import mesh_edges
     from . import drr
     from .operator import detect_markers, pick_centre, pick_contour
-    from .volume import vertebra_subvolume
+    from .volume import BONE_DENSITIES, CT_PROTOCOLS, vertebra_subvolume
 
     t_start = time.perf_counter()
     if modality not in ("eos", "conventional"):
@@ -313,6 +362,26 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
         raise ValueError("scoliosis_deg must be within ±45 and axial_rotation_deg within ±30")
     if n_contour < 6:
         raise ValueError("n_contour must be at least 6")
+    if models not in ("threshold", "ct", "true"):
+        raise ValueError(f"models must be 'threshold', 'ct' or 'true', got {models!r}")
+    if ct_protocol not in CT_PROTOCOLS:
+        raise ValueError(f"ct_protocol must be one of {sorted(CT_PROTOCOLS)}, got {ct_protocol!r}")
+    if bone_density not in BONE_DENSITIES:
+        raise ValueError(f"bone_density must be one of {sorted(BONE_DENSITIES)}, got {bone_density!r}")
+    if world not in WORLDS:
+        raise ValueError(f"world must be one of {WORLDS}, got {world!r}")
+    if not (isinstance(operators, (int, np.integer)) and operators >= 1):
+        raise ValueError(f"operators must be a positive integer, got {operators!r}")
+    if world == "clean" and (rig is not None or arms is not None):
+        raise ValueError("rig and arms belong to the clinic world (world='clinic')")
+    if world == "clinic":
+        from .rigs import RIGS
+        from .torso import ARM_POSITIONS
+
+        if rig is not None and rig not in RIGS:
+            raise ValueError(f"rig must be one of {RIGS}, got {rig!r}")
+        if arms is not None and arms not in ARM_POSITIONS:
+            raise ValueError(f"arms must be one of {ARM_POSITIONS}, got {arms!r}")
     out = Path(out_dir)
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists (use overwrite=True)")
@@ -322,19 +391,32 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
                   contour_noise_mm=float(contour_noise_mm), centre_noise_mm=float(centre_noise_mm),
                   marker_noise_px=float(marker_noise_px), detections=bool(detections),
                   anatomy=anatomy, n_contour=int(n_contour), pixel_mm=pixel_mm,
-                  ct_noise_hu=float(ct_noise_hu), threshold_hu=float(threshold_hu), step_mm=float(step_mm))
+                  ct_noise_hu=float(ct_noise_hu), threshold_hu=float(threshold_hu), step_mm=float(step_mm),
+                  models=models, ct_protocol=ct_protocol, bone_density=bone_density,
+                  world=world, operators=int(operators), rig=rig, arms=arms)
     streams = np.random.SeedSequence(int(seed)).spawn(8)
-    rng_post, rng_place, rng_ct, rng_cam, rng_img, rng_pick, rng_mark, _ = (
+    rng_post, rng_place, rng_ct, rng_cam, rng_img, rng_pick, rng_mark, rng_clinical = (
         np.random.default_rng(s) for s in streams)
+    clinic_rngs = None
+    if world == "clinic":       # the clinic's own streams, spawned from the one the clean world leaves unused
+        clinic_rngs = dict(zip(("patient", "torso", "detector", "operators", "rig"),
+                               (np.random.default_rng(q) for q in streams[7].spawn(5))))
     times = {}
 
     def log(msg):
         if verbose:
-            print(f"[{time.perf_counter() - t_start:6.1f} s] {msg}", file=sys.stderr)
+            print(f"[{time.perf_counter() - t_start:6.1f} s] {out.name}: {msg}", file=sys.stderr)
 
     # 1. anatomy --------------------------------------------------------------
     t = time.perf_counter()
-    verts = _anatomy(lv_names, anatomy)
+    all_verts = None
+    if world == "clean":
+        verts = _anatomy(lv_names, anatomy)
+    else:
+        from .clinic import patient_vertebrae
+
+        all_verts = patient_vertebrae(lv_names, anatomy, rng=clinic_rngs["patient"])
+        verts = {lv: all_verts[lv] for lv in lv_names}
     times["anatomy_s"] = time.perf_counter() - t
     log("anatomy")
 
@@ -346,13 +428,18 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
     else:
         ct_posture = _jitter(replace(SUPINE, scoliosis_deg=0.6 * scoliosis_deg,
                                      axial_rotation_deg=0.7 * axial_rotation_deg), rng_post, 2.0)
-    S_ct = spine_poses(verts, ct_posture)
-    S_st = spine_poses(verts, standing)
+    stack = verts if all_verts is None else all_verts         # the clinic stacks the patient's own levels
+    S_ct = {lv: T for lv, T in spine_poses(stack, ct_posture).items() if lv in verts}
+    S_st = {lv: T for lv, T in spine_poses(stack, standing).items() if lv in verts}
     # CT placement: spine along the CT z axis around z = 0
     zmid = np.mean([S_ct[lv][2, 3] for lv in lv_names])
     G_ct = _rigid([0.0, 0.0, 0.0], [0.0, -30.0, -zmid + 0.0])
     A = {lv: G_ct @ S_ct[lv] for lv in lv_names}                 # anatomical local -> CT
     d = CONVENTIONAL_DEFAULTS if modality == "conventional" else EOS_DEFAULTS
+    if world == "clinic":
+        from .clinic import CLINIC_PLACEMENT
+
+        d = dict(d, **CLINIC_PLACEMENT[modality])
     ymean = np.mean([S_st[lv][1, 3] for lv in lv_names])
     rot = rng_place.normal(0.0, [1.0, 1.0, 2.5])
     G_w = _rigid(rot, [rng_place.normal(0, 3.0), d["spine_y_mm"] - ymean + rng_place.normal(0, 3.0),
@@ -370,16 +457,24 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
 
     # 3. CT and models --------------------------------------------------------
     t = time.perf_counter()
-    subvols, models, noisy_ct = {}, {}, {}
+    subvols, model_meshes, true_ct = {}, {}, {}
     for lv in lv_names:
         v = verts[lv]
         Vct = v.vertices @ A[lv][:3, :3].T + A[lv][:3, 3]
+        true_ct[lv] = (Vct, v.faces)
         sv = vertebra_subvolume(lv, Vct, v.faces)
-        noisy = sv.hu + rng_ct.normal(0.0, ct_noise_hu, sv.hu.shape).astype(np.float32)
-        models[lv] = surface_from_volume(noisy, sv.affine, threshold=threshold_hu)
+        if models == "threshold":
+            noisy = sv.hu + rng_ct.normal(0.0, ct_noise_hu, sv.hu.shape).astype(np.float32)
+            model_meshes[lv] = surface_from_volume(noisy, sv.affine, threshold=threshold_hu)
+        elif models == "true":
+            model_meshes[lv] = (Vct, v.faces)
         subvols[lv] = sv
-        if write_ct:
-            noisy_ct[lv] = noisy
+    clinical = None
+    if models == "ct" or write_ct:
+        clinical = _clinical_ct(true_ct, A, CT_PROTOCOLS[ct_protocol], BONE_DENSITIES[bone_density], rng_clinical)
+        log(f"clinical CT ({ct_protocol}, {bone_density} bone)")
+    if models == "ct":
+        model_meshes = _models_from_ct(clinical, lv_names)
     times["ct_and_models_s"] = time.perf_counter() - t
     log("CT and models")
 
@@ -399,50 +494,79 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
             table_axis_to_detector_mm=d["table_axis_to_detector_mm"],
             detector_centre_height_mm=d["detector_centre_height_mm"])
         markers = marker_panels()
-    # the torso follows the whole C1-L5 spine of the standing posture, whatever is simulated
-    from .anatomy import morphometry
+    if world == "clinic":
+        from . import clinic
 
-    chain = {lv: verts.get(lv) or Vertebra(lv, None, None, morphometry(lv).vbh, morphometry(lv).disc)
-             for lv in PROCEDURAL_LEVELS}
-    S_chain = spine_poses(chain, standing)
-    spine_world = {lv: (G_w @ S_chain[lv])[:3, 3] for lv in PROCEDURAL_LEVELS}
-    solids = torso_solids(spine_world)
-    t = time.perf_counter()
-    images = {}
-    for view, cam in cams.items():
-        img = drr.line_integrals((Hd, Wd))
-        drr.add_solids(img, cam, solids)
-        for lv in lv_names:
-            sv = subvols[lv]
-            mu = np.maximum(sv.hu - HU_SOFT, 0.0) * (MU_W / 1000.0)
-            drr.add_volume(img, cam, mu, sv.affine, W[lv] @ np.linalg.inv(A[lv]), step_mm=step_mm)
-        if markers:
-            balls = [drr.Solid("ellipsoid", tuple(c), (BALL_RADIUS_MM,) * 3, MU_STEEL) for c in markers.values()]
-            drr.add_solids(img, cam, balls, supersample=4)
-        images[view] = drr.radiograph(img, spacing, rng=rng_img, blur_mm=d["blur_mm"], photons=d["photons"])
-        log(f"DRR {view}")
-    times["drr_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        shot = clinic.radiographs(
+            cams, (Hd, Wd), spacing, modality=modality, levels=lv_names, all_vertebrae=all_verts,
+            standing=standing, G_w=G_w, W=W, A=A, subvols=subvols, step_mm=step_mm, rig=rig, arms=arms,
+            rngs=clinic_rngs, log=log)
+        images, markers = shot.images, shot.markers
+        times["drr_s"] = time.perf_counter() - t
+    else:
+        # the torso follows the whole C1-L5 spine of the standing posture, whatever is simulated
+        from .anatomy import morphometry
+
+        chain = {lv: verts.get(lv) or Vertebra(lv, None, None, morphometry(lv).vbh, morphometry(lv).disc)
+                 for lv in PROCEDURAL_LEVELS}
+        S_chain = spine_poses(chain, standing)
+        spine_world = {lv: (G_w @ S_chain[lv])[:3, 3] for lv in PROCEDURAL_LEVELS}
+        solids = torso_solids(spine_world)
+        t = time.perf_counter()
+        images = {}
+        for view, cam in cams.items():
+            img = drr.line_integrals((Hd, Wd))
+            drr.add_solids(img, cam, solids)
+            for lv in lv_names:
+                sv = subvols[lv]
+                mu = np.maximum(sv.hu - HU_SOFT, 0.0) * (MU_W / 1000.0)
+                drr.add_volume(img, cam, mu, sv.affine, W[lv] @ np.linalg.inv(A[lv]), step_mm=step_mm)
+            if markers:
+                balls = [drr.Solid("ellipsoid", tuple(c), (BALL_RADIUS_MM,) * 3, MU_STEEL) for c in markers.values()]
+                drr.add_solids(img, cam, balls, supersample=4)
+            images[view] = drr.radiograph(img, spacing, rng=rng_img, blur_mm=d["blur_mm"], photons=d["photons"])
+            log(f"DRR {view}")
+        times["drr_s"] = time.perf_counter() - t
 
     # 5. the operator -------------------------------------------------------
     points = {}
-    for lv in lv_names:
-        v = verts[lv]
-        Vw = v.vertices @ W[lv][:3, :3].T + W[lv][:3, 3]
-        e = mesh_edges(v.faces)
-        points[lv] = {}
-        for view, cam in cams.items():
-            uv = cam.project(Vw)
-            cont = pick_contour(uv, v.faces, spacing, rng=rng_pick, n_points=n_contour,
-                                noise_mm=contour_noise_mm, edges=e)
-            cen = pick_centre(cam, W[lv][:3, 3], spacing, rng=rng_pick, noise_mm=centre_noise_mm)
-            points[lv][view] = {"center": [float(x) for x in cen],
-                                "contour": [[float(a), float(b)] for a, b in cont]}
+    extra_points, operator_params = [], []
+    if world == "clinic":
+        t = time.perf_counter()
+        draws = clinic.operator_points(shot, cams, spacing, levels=lv_names, W=W, verts=verts, n=operators,
+                                       rng=clinic_rngs["operators"])
+        points = draws[0].points
+        extra_points = [dr.points for dr in draws[1:]]
+        operator_params = [dr.operator.to_json() for dr in draws]
+        times["operators_s"] = time.perf_counter() - t
+    else:
+        for lv in lv_names:
+            v = verts[lv]
+            Vw = v.vertices @ W[lv][:3, :3].T + W[lv][:3, 3]
+            e = mesh_edges(v.faces)
+            points[lv] = {}
+            for view, cam in cams.items():
+                uv = cam.project(Vw)
+                cont = pick_contour(uv, v.faces, spacing, rng=rng_pick, n_points=n_contour,
+                                    noise_mm=contour_noise_mm, edges=e)
+                cen = pick_centre(cam, W[lv][:3, 3], spacing, rng=rng_pick, noise_mm=centre_noise_mm)
+                points[lv][view] = {"center": [float(x) for x in cen],
+                                    "contour": [[float(a), float(b)] for a, b in cont]}
+        if operators > 1:
+            # more draws of the same operator, from a stream of their own (points.json stays as it was)
+            extra_points = _clean_draws(verts, W, cams, spacing, lv_names, operators - 1, streams[7],
+                                        n_contour=n_contour, contour_noise_mm=contour_noise_mm,
+                                        centre_noise_mm=centre_noise_mm)
     calibration = None
     if modality == "conventional":
         calibration = {"markers": markers}
         if detections:
             for view, cam in cams.items():
                 calibration[view] = detect_markers(cam, markers, rng=rng_mark, noise_px=marker_noise_px)
+                if world == "clinic":     # a user's rig can reach beyond the image
+                    calibration[view] = {k: c for k, c in calibration[view].items()
+                                         if 0 <= c[0] <= Wd - 1 and 0 <= c[1] <= Hd - 1}
 
     # 6. write ------------------------------------------------------------------
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -450,15 +574,20 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
     try:
         (tmp / "models").mkdir()
         if write_ct:
-            _write_ct(tmp / "ct", subvols, noisy_ct, rng_ct, ct_noise_hu)
-        for lv, (V, F) in models.items():
+            _write_ct(tmp / "ct", clinical)
+        for lv, (V, F) in model_meshes.items():
             trimesh.Trimesh(V, F, process=False).export(str(tmp / "models" / f"{lv}.stl"))
         for view, im in images.items():
             if not cv2.imwrite(str(tmp / f"{view}.png"), im):
                 raise OSError(f"cannot write {view}.png")
-        _dump(tmp / "frames.json", {lv: F.tolist() for lv, F in frames.items()})
+        _dump(tmp / "frames.json", {**{lv: F.tolist() for lv, F in frames.items()},
+                                    "anatomical": {lv: A[lv].tolist() for lv in lv_names}})
         _dump(tmp / "truth.json", {lv: T.tolist() for lv, T in truth.items()})
         _dump(tmp / "points.json", points)
+        if extra_points:
+            (tmp / "operators").mkdir()
+            for k, pts in enumerate(extra_points, start=2):
+                _dump(tmp / "operators" / f"points-{k:02d}.json", pts)
         if calibration is not None:
             _dump(tmp / "calibration.json", calibration)
         (tmp / "case.toml").write_text(_case_toml(name or out.name, modality, spacing, d, mode))
@@ -468,7 +597,9 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
             "standing_posture": asdict(standing), "ct_posture": asdict(ct_posture),
             "image_shape": [Hd, Wd], "cameras": cam_desc, "seconds": times,
             "anatomical_pose_world": {lv: W[lv].tolist() for lv in lv_names},
-            "anatomical_pose_ct": {lv: A[lv].tolist() for lv in lv_names}})
+            "anatomical_pose_ct": {lv: A[lv].tolist() for lv in lv_names},
+            **({"world": "clinic", "clinic": {**shot.description, "operators": operator_params}}
+               if world == "clinic" else {})})
         if out.exists():
             shutil.rmtree(out)
         os.replace(tmp, out)
@@ -479,36 +610,69 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
     return out
 
 
-def _write_ct(directory: Path, subvols: dict, noisy: dict, rng, noise_hu: float, *,
-              hu_soft: float = HU_SOFT):
-    """One CT volume holding every vertebra's window, and its label map (NIfTI, RAS).
+def _clean_draws(verts, W, cams, spacing, levels, n, stream, *, n_contour, contour_noise_mm, centre_noise_mm):
+    """``n`` more draws of the clean world's operator (for Table 1 over draws)."""
+    from ..models import mesh_edges
+    from .operator import pick_centre, pick_contour
 
-    Bone voxels carry the very noisy values the case's models were segmented from;
-    the soft tissue around them gets its own noise.
-    """
+    rng = np.random.default_rng(np.random.SeedSequence(stream.entropy, spawn_key=(*stream.spawn_key, 5)))
+    out = []
+    for _ in range(n):
+        pts = {}
+        for lv in levels:
+            v = verts[lv]
+            Vw = v.vertices @ W[lv][:3, :3].T + W[lv][:3, 3]
+            e = mesh_edges(v.faces)
+            pts[lv] = {}
+            for view, cam in cams.items():
+                cont = pick_contour(cam.project(Vw), v.faces, spacing, rng=rng, n_points=n_contour,
+                                    noise_mm=contour_noise_mm, edges=e)
+                cen = pick_centre(cam, W[lv][:3, 3], spacing, rng=rng, noise_mm=centre_noise_mm)
+                pts[lv][view] = {"center": [float(x) for x in cen], "contour": [[float(a), float(b)] for a, b in cont]}
+        out.append(pts)
+    return out
+
+
+
+def _clinical_ct(true_ct: dict, A: dict, protocol, density, rng):
+    """The clinical CT of the whole spine (:func:`.volume.clinical_ct`), with the thoracic
+    rib heads and necks placed by each level's anatomical pose ``A`` (local -> CT)."""
+    from ..ctmodels import TOTALSEGMENTATOR_V2_INV
+    from .anatomy import rib_capsules
+    from .volume import clinical_ct
+
+    ribs = {}
+    for lv in true_ct:
+        R, t = A[lv][:3, :3], A[lv][:3, 3]
+        ribs[lv] = [(R @ a + t, R @ b + t, r) for a, b, r in rib_capsules(lv)]
+    return clinical_ct(true_ct, protocol=protocol, density=density, rng=rng,
+                       label_values={lv: TOTALSEGMENTATOR_V2_INV[lv] for lv in true_ct}, ribs=ribs)
+
+
+def _models_from_ct(clinical, lv_names) -> dict:
+    """Every level's model from the clinical CT and its labels, as ``spinereport models``
+    makes it (default options)."""
+    from ..ctmodels import TOTALSEGMENTATOR_V2_INV, build_level
+
+    out = {}
+    labelled = clinical.labels > 0
+    for lv in lv_names:
+        mask = clinical.labels == TOTALSEGMENTATOR_V2_INV[lv]
+        res = build_level(clinical.hu, clinical.affine, mask, lv, others=labelled & ~mask)
+        if res.status != "ok":
+            raise RuntimeError(f"simulated {lv}: spinereport models failed: {res.reason}")
+        out[lv] = (res.vertices, res.faces)
+    return out
+
+
+def _write_ct(directory: Path, clinical):
+    """The clinical CT (int16 HU) and its label map (uint8, TotalSegmentator v2 values), NIfTI."""
     import nibabel as nib
 
-    from ..ctmodels import TOTALSEGMENTATOR_V2_INV
-
     directory.mkdir()
-    first = next(iter(subvols.values()))
-    spacing = np.diag(first.affine)[:3]
-    lo = np.min([sv.affine[:3, 3] for sv in subvols.values()], axis=0)
-    hi = np.max([sv.affine[:3, 3] + (np.array(sv.hu.shape) - 1) * spacing for sv in subvols.values()], axis=0)
-    shape = tuple(np.round((hi - lo) / spacing).astype(int) + 1)
-    hu = (hu_soft + rng.normal(0.0, noise_hu, shape)).astype(np.float32)
-    lab = np.zeros(shape, np.uint8)
-    for lv, sv in subvols.items():
-        o = np.round((sv.affine[:3, 3] - lo) / spacing).astype(int)
-        sl = tuple(slice(a, a + n) for a, n in zip(o, sv.hu.shape))
-        bone = sv.hu > hu_soft + 1.0
-        hu[sl][bone] = noisy[lv][bone]
-        lab[sl][sv.hu > hu_soft + 60.0] = TOTALSEGMENTATOR_V2_INV[lv]
-    A = np.eye(4)
-    A[:3, :3] = np.diag(spacing)
-    A[:3, 3] = lo
-    nib.save(nib.Nifti1Image(np.clip(np.rint(hu), -1024, 3071).astype(np.int16), A), str(directory / "ct.nii.gz"))
-    nib.save(nib.Nifti1Image(lab, A), str(directory / "labels.nii.gz"))
+    hu = np.clip(np.rint(clinical.hu), -1024, 3071).astype(np.int16)
+    nib.save(nib.Nifti1Image(hu, clinical.affine), str(directory / "ct.nii.gz"))
+    nib.save(nib.Nifti1Image(clinical.labels, clinical.affine), str(directory / "labels.nii.gz"))
 
 
 def _dump(path, data):
@@ -563,8 +727,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--contour-points", type=int, default=20)
     parser.add_argument("--pixel-mm", type=float, default=None,
                         help="detector pixel size (default the paper's); coarser is faster")
+    parser.add_argument("--models", choices=("threshold", "ct", "true"), default="threshold",
+                        help="threshold: the paper's bone threshold of a phantom CT (default); ct: "
+                             "spinereport models on the clinical CT; true: the true surfaces")
+    parser.add_argument("--ct-protocol", default="spine-1.0",
+                        help="clinical CT protocol: thin-0.6, spine-1.0, iso-1.5, chest-2.5, abdomen-3.0")
+    parser.add_argument("--bone-density", choices=("young", "adult", "osteoporotic"), default="adult",
+                        help="cancellous bone of the clinical CT")
+    parser.add_argument("--world", choices=WORLDS, default="clean",
+                        help="clean: the kind world of caricature anatomy and exact clicks; clinic: ribs, "
+                             "organs, the clinic's beam, detector, rigs and operators")
+    parser.add_argument("--operators", type=int, default=1,
+                        help="operators (clinic) or draws of the operator (clean) picking the case: "
+                             "points.json, operators/points-NN.json")
+    parser.add_argument("--rig", default=None, help="clinic world, rotating table: the marker rig "
+                                                    "(oblique, facing-edge-on, corner, cage)")
+    parser.add_argument("--arms", default=None, choices=("forward", "clavicles"),
+                        help="clinic world: the standing arm position (default drawn from the seed)")
     parser.add_argument("--write-ct", action="store_true",
-                        help="also write the simulated CT and its labels (ct/*.nii.gz) into the case")
+                        help="also write the clinical CT and its labels (ct/*.nii.gz) into the case")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--quiet", action="store_true")
 
@@ -578,7 +759,9 @@ def run(args) -> int:
             contour_noise_mm=args.contour_noise_mm, centre_noise_mm=args.centre_noise_mm,
             marker_noise_px=args.marker_noise_px, detections=not args.no_detections,
             anatomy=args.anatomy, n_contour=args.contour_points, pixel_mm=args.pixel_mm,
-            write_ct=args.write_ct, overwrite=args.overwrite, verbose=not args.quiet)
+            models=args.models, ct_protocol=args.ct_protocol, bone_density=args.bone_density,
+            write_ct=args.write_ct, overwrite=args.overwrite, verbose=not args.quiet,
+            world=args.world, operators=args.operators, rig=args.rig, arms=args.arms)
     except (ValueError, FileExistsError) as exc:
         print(f"spinereport simulate: {exc}", file=sys.stderr)
         return 2
@@ -597,10 +780,11 @@ def main(argv=None) -> int:
 
 _DEMO_KEYS = {"modality", "levels", "seed", "mode", "scoliosis_deg", "axial_rotation_deg",
               "contour_noise_mm", "centre_noise_mm", "marker_noise_px", "detections", "anatomy",
-              "n_contour", "pixel_mm"}
+              "n_contour", "pixel_mm", "models", "ct_protocol", "bone_density", "world", "operators", "rig",
+              "arms"}
 
 
-def ensure_demo_cases(cases_dir, *, recipe_file=None, verbose: bool = False) -> list[Path]:
+def ensure_demo_cases(cases_dir, *, recipe_file=None, verbose: bool = False, jobs: int | None = None) -> list[Path]:
     """Generate every demo case of the recipes that is missing or stale (another recipe,
     or written by another :data:`SIM_VERSION`).
 
@@ -612,6 +796,9 @@ def ensure_demo_cases(cases_dir, *, recipe_file=None, verbose: bool = False) -> 
         A TOML file of ``[[case]]`` tables (the keyword arguments of :func:`simulate_case`
         and a ``name``); default the recipes shipped in the package
         (``spinereport/data/demo.toml``).
+    jobs : int, optional
+        Cases simulated at once, each in its own process (default: the number of CPUs;
+        1 simulates them here, one after another).
 
     Returns
     -------
@@ -628,7 +815,7 @@ def ensure_demo_cases(cases_dir, *, recipe_file=None, verbose: bool = False) -> 
         rf = Path(recipe_file)
         with open(rf, "rb") as fh:
             cfg = tomllib.load(fh)
-    out = []
+    out, todo = [], []
     for entry in cfg.get("case", []):
         entry = dict(entry)
         name = entry.pop("name", None)
@@ -639,11 +826,23 @@ def ensure_demo_cases(cases_dir, *, recipe_file=None, verbose: bool = False) -> 
             raise ValueError(f"{rf}: case {name}: unknown keys {sorted(unknown)}")
         path = cdir / name
         if not _up_to_date(path, entry):
-            if verbose:
-                print(f"generating demo case {path}", file=sys.stderr)
-            cdir.mkdir(parents=True, exist_ok=True)
-            simulate_case(path, name=name, overwrite=True, verbose=verbose, **entry)
+            todo.append((path, dict(entry, name=name, overwrite=True, verbose=verbose)))
         out.append(path)
+    if todo:
+        cdir.mkdir(parents=True, exist_ok=True)
+        if verbose:
+            print(f"simulating demo cases: {', '.join(p.name for p, _ in todo)}", file=sys.stderr)
+        workers = min(len(todo), jobs or os.cpu_count() or 1)
+        if workers <= 1:
+            for path, kw in todo:
+                simulate_case(path, **kw)
+        else:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
+                for f in [ex.submit(simulate_case, path, **kw) for path, kw in todo]:
+                    f.result()
     return out
 
 
