@@ -740,9 +740,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--no-image-contours", action="store_true",
                         help="fit to the picked points only, as the paper does (no refinement with the radiographs; "
                              "centre-only levels then fail)")
-    parser.add_argument("--image-method", choices=("intensity", "edges", "edges+intensity"), default="intensity",
-                        help="how the radiographs refine the fits: the DRR matched to them (default), edge points "
-                             "along the outline, or both in turn")
+    parser.add_argument("--image-method", choices=("edges", "intensity", "edges+intensity"), default="edges",
+                        help="how the radiographs refine the fits: edge points along the outline (default), the DRR "
+                             "matched to them (needed for centre-only levels), or both in turn")
 
 
 def run(args) -> int:
@@ -774,9 +774,9 @@ def run(args) -> int:
             executor = client.get_executor()
         try:
             options = None
-            if args.no_image_contours or args.image_method != "intensity":
-                from .pipeline import RunOptions
+            from .pipeline import RunOptions
 
+            if args.no_image_contours or args.image_method != RunOptions.image_method:
                 options = RunOptions(image_contours=not args.no_image_contours, image_method=args.image_method)
             summary = run_batch(args.root, args.out, jobs=args.jobs, force=args.force,
                                 executor=executor, progress=not args.no_progress, options=options)

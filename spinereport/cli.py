@@ -96,9 +96,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-image-contours", action="store_true",
                    help="fit to the picked points only, as the paper does (no refinement with the radiographs; "
                         "centre-only levels then fail)")
-    r.add_argument("--image-method", choices=("intensity", "edges", "edges+intensity"), default="intensity",
-                   help="how the radiographs refine the fits: the DRR matched to them (default), edge points "
-                        "along the outline, or both in turn")
+    r.add_argument("--image-method", choices=("edges", "intensity", "edges+intensity"), default="edges",
+                   help="how the radiographs refine the fits: edge points along the outline (default), the DRR "
+                        "matched to them (needed for centre-only levels), or both in turn")
     r.add_argument("-v", "--verbose", action="store_true", help="log each level to stderr")
     r.set_defaults(func=_run)
 

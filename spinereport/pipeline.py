@@ -61,11 +61,13 @@ class RunOptions:
     #: Refine the fits with the radiographs (an extension of the paper; off: the paper's
     #: method alone, and centre-only levels cannot be fitted).
     image_contours: bool = True
-    #: Which image stage refines: ``"intensity"`` (the DRR matched to the radiographs,
-    #: :mod:`spinereport.intensity`), ``"edges"`` (edge points along the outline,
-    #: :mod:`spinereport.edges`), or ``"edges+intensity"`` (the edges' refit, then the
-    #: match from it). Centre-only levels need the intensity stage.
-    image_method: str = "intensity"
+    #: Which image stage refines: ``"edges"`` (edge points along the outline,
+    #: :mod:`spinereport.edges`), ``"intensity"`` (the DRR matched to the radiographs,
+    #: :mod:`spinereport.intensity`), or ``"edges+intensity"`` (the edges' refit, then the
+    #: match from it). Centre-only levels need the intensity stage. Edges by default: on
+    #: the simulator's clinic world the match is not clearly the better (lower RMSE in
+    #: some components, higher in others; ``benchmarks/README.md``).
+    image_method: str = "edges"
     #: The intensity stage's settings.
     match: MatchOptions = field(default_factory=MatchOptions)
     #: Image contour (edge stage) rounds, for the other levels and for the references.
@@ -191,7 +193,8 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
             results[lv] = LevelResult(lv, "failed", fit_mode="centre-only", reason=_centre_only_reason(
                 case, lv, "" if intensity else (
                     "the image stage is off (--no-image-contours)" if not options.image_contours
-                    else f"image_method {options.image_method!r} has no intensity stage")))
+                    else f"image_method {options.image_method!r} has no intensity stage "
+                         f"(--image-method intensity fits such levels)")))
             continue
         # The already-fitted neighbour's orientation is one more start: in a deformed
         # spine neighbours are turned alike, far from the zero-rotation start.

@@ -14,7 +14,7 @@ from spinereport.pipeline import RunOptions, run_case, run_to_dir
 from spinereport.silhouette import outline_distances
 from synthetic import blob_mesh, pose, projection_image, write_case
 
-#: The edge stage (the default image stage is the intensity match).
+#: The edge stage (the default image stage; named, so that these tests keep to it).
 EDGES = RunOptions(image_method="edges")
 
 
@@ -270,6 +270,19 @@ def test_command_line_can_leave_the_radiographs_out(tmp_path):
     assert all(a["levels"][lv]["image_contours"]["refined"] for lv in truth)
     assert all("image_contours" not in b["levels"][lv] for lv in truth)
     assert a["options"]["image_contours"] is True and b["options"]["image_contours"] is False
+
+
+def test_the_commands_default_image_method_is_the_run_options():
+    import argparse
+
+    from spinereport.batch import add_arguments
+    from spinereport.cli import build_parser
+
+    run = build_parser().parse_args(["run", "CASE", "--out", "OUT"])
+    ap = argparse.ArgumentParser()
+    add_arguments(ap)
+    batch = ap.parse_args(["ROOT", "--out", "OUT"])
+    assert run.image_method == batch.image_method == RunOptions().image_method == "edges"
 
 
 def test_a_failing_edge_stage_leaves_the_picked_point_fits(tmp_path, monkeypatch):
