@@ -486,10 +486,10 @@ def _read_ct(cfg, case: Case, space: str):
     try:
         levels = read_ct_levels(paths["volume"], paths["labels"], levels=wanted)
     except ValueError as exc:
-        _fail(f"case.toml: [ct]", str(exc))
+        _fail("case.toml: [ct]", str(exc))
     except Exception as exc:
         reraise_if_stopping(exc)
-        _fail(f"case.toml: [ct]", f"cannot read the CT ({type(exc).__name__}: {exc})")
+        _fail("case.toml: [ct]", f"cannot read the CT ({type(exc).__name__}: {exc})")
     flip = np.diag([-1.0, -1.0, 1.0])
     on, flipped, off = [], [], []
     for lv, ct in levels.items():
