@@ -120,19 +120,24 @@ def _real(x) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
-def _picks_valid(entry, shape_of) -> bool:
+def _picks_valid(entry, shape_of, *, centre_only: bool = False) -> bool:
     """Whether a raw points.json entry is usable as the contract says: both views, a
     centre [c, r] and a contour of >= 6 [c, r] pairs, every number finite and inside the
-    image. Stricter than the reader may be; only used to check what it let through."""
+    image. Stricter than the reader may be; only used to check what it let through.
+    ``centre_only``: a centre-only level instead, whose contour (missing: none) has fewer
+    than 6 pairs in a view, every one as valid."""
     if not isinstance(entry, dict):
         return False
+    few = False
     for view in VIEWS:
         v = entry.get(view)
         if not isinstance(v, dict) or not isinstance(v.get("center"), list):
             return False
         H, W = shape_of(view)
-        pts = [v["center"]] + (v.get("contour") if isinstance(v.get("contour"), list) else [None])
-        if len(pts) - 1 < MIN_CONTOUR_POINTS:
+        contour = v.get("contour", []) if centre_only else v.get("contour")
+        pts = [v["center"]] + (contour if isinstance(contour, list) else [None])
+        few = few or len(pts) - 1 < MIN_CONTOUR_POINTS
+        if len(pts) - 1 < MIN_CONTOUR_POINTS and not centre_only:
             return False
         for p in pts:
             if not (isinstance(p, list) and len(p) == 2 and all(_real(x) for x in p)):
@@ -140,7 +145,7 @@ def _picks_valid(entry, shape_of) -> bool:
             c, r = float(p[0]), float(p[1])
             if not (math.isfinite(c) and math.isfinite(r) and -0.5 <= c <= W - 0.5 and -0.5 <= r <= H - 0.5):
                 return False
-    return True
+    return few or not centre_only
 
 
 def _check_case(case, original: dict, changed: dict):
@@ -157,12 +162,14 @@ def _check_case(case, original: dict, changed: dict):
     for lv in case.fittable:
         # nothing unusable gets through as fittable
         assert lv in case.models
-        assert _picks_valid(points.get(lv), case.image_shape), (lv, points.get(lv))
+        few = lv in case.centre_only
+        assert _picks_valid(points.get(lv), case.image_shape, centre_only=few), (lv, few, points.get(lv))
         for view in VIEWS:
             p = case.points[lv][view]
             assert p.center.shape == (2,) and np.isfinite(p.center).all()
-            assert p.contour.ndim == 2 and p.contour.shape[1] == 2
-            assert len(p.contour) >= MIN_CONTOUR_POINTS and np.isfinite(p.contour).all()
+            assert p.contour.ndim == 2 and p.contour.shape[1] == 2 and np.isfinite(p.contour).all()
+            assert few or len(p.contour) >= MIN_CONTOUR_POINTS
+        assert not few or min(len(case.points[lv][v].contour) for v in VIEWS) < MIN_CONTOUR_POINTS
     for lv in case.truth:
         T = case.truth[lv]
         assert T.shape == (4, 4) and np.isfinite(T).all()
