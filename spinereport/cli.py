@@ -125,8 +125,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
     # One core per case: the fit is serial, and a batch spreads cases over the cores, so
-    # BLAS thread pools would only oversubscribe them. Set before numpy is imported.
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    # BLAS thread pools would only oversubscribe them. Set before numpy is imported. (The
+    # fit's compiled kernels are serial; numba's threads serve the simulator alone, and
+    # its thread count is left alone: numba refuses a change once they are running.)
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     from .interrupt import Terminated, handling_signals, reraise_if_stopping
 
