@@ -44,7 +44,6 @@ def test_16_bit_png_and_tiff(case):
 
 
 def _write_dicom(path, img, spacing, tag="PixelSpacing"):
-    import pydicom
     from pydicom.dataset import FileDataset, FileMetaDataset
     from pydicom.uid import ExplicitVRLittleEndian, SecondaryCaptureImageStorage, generate_uid
 

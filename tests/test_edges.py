@@ -89,7 +89,6 @@ def _numpy_profile_match(I, M, MO, nwin, nsh, sigma_i, sigma_m):
     out = []
     for i in range(len(I)):
         y = I[i, c - nwin:c + nwin + 1]
-        best = (-1.0, 0)
         r2 = []
         for j in range(-nsh, nsh + 1):
             m = M[i, c - nwin - j:c + nwin + 1 - j] + MO[i, c - nwin:c + nwin + 1]

@@ -7,7 +7,6 @@ import pytest
 from scipy import ndimage
 
 from spinereport import render
-from spinereport.models import mesh_edges
 from spinereport.silhouette import outer_segments
 
 

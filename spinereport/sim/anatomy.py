@@ -498,7 +498,6 @@ def rib_capsules(level: str) -> list[tuple[np.ndarray, np.ndarray, float]]:
     yp = yb - max(0.45 * m.scd, 5.0)
     zc = 0.1 * m.vbh
     # the transverse process's tip (as _parts builds it)
-    root = np.array([xp, yp, zc + 1.0])
     span = m.tpw / 2 - xp - 4.0
     tip = np.array([xp + span, yp - 0.45 * span, zc + 1.0 + 0.15 * span])
     out = []

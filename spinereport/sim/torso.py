@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..levels import LEVELS, level_index
+from ..levels import LEVELS
 
 __all__ = ["Part", "Torso", "build_torso", "ARM_POSITIONS", "TISSUES", "increments",
            "hounsfield", "sweep", "ellipsoid_mesh", "implicit_mesh", "box_mesh"]
@@ -648,7 +648,7 @@ def _pelvis(sp: _Spine, size: float, rng):
         p = np.asarray(p, float)
         return p @ Pf[:3, :3].T + Pf[:3, 3]
 
-    ex, ey, ez = Pf[:3, 0], Pf[:3, 1], Pf[:3, 2]
+    ex, ez = Pf[:3, 0], Pf[:3, 2]
     g = size
     sac = np.array([[0, 0, 14], [0, -4, -10], [0, -12, -40], [0, -24, -68], [0, -38, -90], [0, -50, -104],
                     [0, -58, -120], [0, -56, -136]], float) * g
