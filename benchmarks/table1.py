@@ -125,14 +125,16 @@ def _with_points(case, raw):
 
     if raw is None:
         return case
-    points, problems = {}, {lv: p for lv, p in case.level_problems.items()}
+    points, problems, centre_only = {}, {lv: p for lv, p in case.level_problems.items()}, set()
     for lv in case.models:
-        picks, problem = _read_picks(case, lv, raw.get(lv))
+        picks, problem, few = _read_picks(case, lv, raw.get(lv))
         if picks:
             points[lv] = picks
         if problem:
             problems[lv] = problem
-    return replace(case, points=points, level_problems=problems)
+        elif few:
+            centre_only.add(lv)
+    return replace(case, points=points, level_problems=problems, centre_only=centre_only)
 
 
 def run_benchmark(work: Path, *, world: str, seeds, draws: int, levels: str, pixel_mm=None,

@@ -355,6 +355,24 @@ def _euler(pose) -> list[float]:
     return list(Rotation.from_matrix(np.asarray(pose)[:3, :3]).as_euler("XYZ", degrees=True))
 
 
+def _image_note(r) -> str:
+    """What the image stage did for a level, in a few words."""
+    m = r.image_match
+    if r.fit_mode == "centre-only":
+        return (f"centre-only: fitted from its body centres and the radiographs ({m.source} DRR, "
+                f"similarity {m.similarity:.2f})" if m is not None else "centre-only")
+    if r.image_refined and r.image_method == "edges":
+        n = r.image_points
+        return (f"refined with {n.get('frontal', 0)} + {n.get('lateral', 0)} image contour points "
+                f"(picked points' D_mean {r.d_mean_picked_fit_mm:.3f} mm at their own optimum)")
+    if r.image_refined and m is not None:
+        return (f"refined by matching its {m.source} DRR to the radiographs (similarity {m.similarity:.2f}; "
+                f"picked points' D_mean {r.d_mean_picked_fit_mm:.3f} mm at their own optimum)")
+    if m is not None and m.note:
+        return m.note
+    return r.image_note
+
+
 #: Below this main Cobb angle (deg) the report says the plane of maximum curvature means
 #: little: between the ends of a straight spine it follows the kyphosis and lordosis.
 MIN_CURVE_FOR_PLANE_DEG = 10.0
@@ -362,6 +380,8 @@ MIN_CURVE_FOR_PLANE_DEG = 10.0
 #: The one word of each level's note, and what it means (the legend under the table).
 NOTE_WORDS = {
     "refined": "fitted to the picked points, then refined with the radiographs' own edges along the outline",
+    "matched": "fitted to the picked points, then refined by matching its DRR to the radiographs",
+    "centre only": "fitted from its picked body centres and the radiographs alone (too few contour points)",
     "clicks only": "fitted to the picked points alone (the image contours were not used; the footnote says why)",
     "doubtful": "D_mean well above its neighbours': the optimum may be wrong",
     "failed": "not fitted (the footnote says why)",
@@ -395,10 +415,16 @@ def level_notes(result) -> tuple[dict, list]:
         if r.doubtful:
             word = "doubtful"
             marks += mark(r.doubt_reason)
+        elif r.fit_mode == "centre-only":
+            word = "centre only"
+            marks += mark(_image_note(r))
+        elif r.image_refined:
+            word = "matched" if r.image_method == "intensity" else "refined"
         else:
-            word = "refined" if r.image_refined else "clicks only"
+            word = "clicks only"
         if not r.image_refined:
-            marks += mark(r.image_note)
+            m = r.image_match
+            marks += mark(m.note if m is not None and m.note else r.image_note)
         notes[lv] = {"word": word, "marks": marks}
     return notes, foot
 

@@ -1,7 +1,7 @@
 """Uncertainty of the fitted poses, and its propagation to what is computed from them.
 
-Stage: after the fits (:mod:`spinereport.fitting`) and the image contours
-(:mod:`spinereport.edges`), before the relative poses and the clinical parameters, which
+Stage: after the fits (:mod:`spinereport.fitting`) and the image stage
+(:mod:`spinereport.refine`), before the relative poses and the clinical parameters, which
 take the covariances made here through :func:`propagate`.
 
 **A fit's covariance** (:func:`fit_covariance`). D_mean is a weighted sum of distances,
@@ -52,6 +52,14 @@ solves the moment equation ``Σ_l Δ_lk² / (var_picked,lk + λ_k var_refined,lk
 over the case's ``n`` refined levels (``Δ`` refined − picked-only pose). No factor is
 tuned: each is estimated from the case's own residuals.
 
+**Intensity-matched levels** (:func:`with_image_match`): the pose of a level refined by
+the intensity match (:mod:`spinereport.intensity`) minimises the picked points' term
+plus the image term, so its information is the picked points' (their covariance at the
+matched pose, as above) plus the image term's Gauss–Newton curvature
+(``ImageMatch.curvature``, its residuals' variance over one independent sample per
+smoothing area); a centre-only level has the curvature alone. Their disagreement with the
+picked-only fits scales them as the image contours' (:func:`image_scale`).
+
 What is not in the covariance: the models' own shape error, the calibration's error
 (conventional system), and the errors all levels share (the image contours' offsets per
 view).
@@ -75,7 +83,8 @@ from .fitting import PoseCost, pose_from_params
 from .silhouette import outline_signed_distances
 
 __all__ = ["PoseUncertainty", "Linearisation", "fit_covariance", "linearise", "covariance_from",
-           "level_uncertainties", "residual_sd", "robust_sd", "sign_pairs", "sign_correlation", "design_effect",
+           "level_uncertainties", "with_image_match", "residual_sd", "robust_sd", "sign_pairs", "sign_correlation",
+           "design_effect",
            "sign_design_effect", "pose_difference", "image_scale", "propagate", "perturbed", "linear_cov", "sd_of",
            "GAUSS_DENSITY"]
 
@@ -496,6 +505,30 @@ def image_scale(deltas, picked_var, refined_var, *, max_scale: float = 1e4) -> n
     return out
 
 
+def with_image_match(u: PoseUncertainty, r) -> PoseUncertainty:
+    """``u`` (the picked points' covariance at the level's pose, or unknown) joined with
+    the information of the intensity match that gave the pose
+    (:attr:`spinereport.results.ImageMatch.curvature`): ``(u.cov⁻¹ + C)⁻¹``, or ``C⁻¹``
+    alone where the picked points give none (a centre-only level). ``u`` as it is for a
+    level the match did not refine, or whose curvature is missing or singular."""
+    m = getattr(r, "image_match", None)
+    if not (r.image_refined and r.image_method == "intensity" and m is not None and m.refined
+            and m.curvature is not None):
+        return u
+    C = np.asarray(m.curvature, dtype=np.float64)
+    if C.shape != (6, 6) or not np.isfinite(C).all():
+        return u
+    try:
+        info = C + (np.linalg.inv(u.cov) if np.isfinite(u.cov).all() else 0.0)
+        cov = np.linalg.inv(info)
+    except np.linalg.LinAlgError:
+        return u
+    if not (np.isfinite(cov).all() and (np.diag(cov) > 0).all()):
+        return u
+    return PoseUncertainty(0.5 * (cov + cov.T), dict(u.residual_sd_mm), dict(u.points), dict(u.design_effect),
+                           dict(u.parameters), u.image_scale.copy())
+
+
 def level_uncertainties(case, acquisition, results: dict, *, options, caches: dict | None = None) -> dict:
     """The covariance of every fitted level's pose, from the points of its final fit.
 
@@ -531,6 +564,9 @@ def level_uncertainties(case, acquisition, results: dict, *, options, caches: di
         if r.status != "ok" or r.pose is None:
             continue
         picked = [case.points[lv][v].contour for v in VIEWS]
+        if min(len(p) for p in picked) < 3:       # a centre-only level: its match alone (below)
+            lins[lv] = None
+            continue
         extra = [r.image_contour_px.get(v, np.zeros((0, 2))) if r.image_refined else np.zeros((0, 2)) for v in VIEWS]
         views = [ViewData(v, acquisition.cameras[v], np.vstack([p, e]), case.spacing_mm)
                  for v, p, e in zip(VIEWS, picked, extra)]
@@ -553,9 +589,10 @@ def level_uncertainties(case, acquisition, results: dict, *, options, caches: di
     for lv, lin in lins.items():
         if lin is None:
             out[lv] = PoseUncertainty.unknown()
-            continue
-        effects = {g: design_effect(count, n, rho[g]) for g, (count, _t, n) in pairs.get(lv, {}).items()}
-        out[lv] = covariance_from(lin, effects)
+        else:
+            effects = {g: design_effect(count, n, rho[g]) for g, (count, _t, n) in pairs.get(lv, {}).items()}
+            out[lv] = covariance_from(lin, effects)
+        out[lv] = with_image_match(out[lv], results[lv])
     # the image term's systematic error: the refined fits against the picked-only ones
     refined = [lv for lv, u in out.items() if results[lv].image_refined and results[lv].picked_pose is not None
                and np.isfinite(u.cov).all()]

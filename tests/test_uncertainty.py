@@ -166,3 +166,29 @@ def test_pose_difference_inverts_pose_from_params():
     T0 = pose([10, -5, 30], [1, 2, 3])
     p = np.array([0.3, -0.2, 0.5, 0.1, -0.4, 0.2])
     np.testing.assert_allclose(pose_difference(pose_from_params(p, T0), T0), p, atol=1e-12)
+
+
+def test_an_intensity_match_adds_its_curvature():
+    from spinereport.results import ImageMatch, LevelResult
+    from spinereport.uncertainty import PoseUncertainty, with_image_match
+
+    rng = np.random.default_rng(4)
+    A = rng.normal(size=(6, 6))
+    picked = PoseUncertainty(A @ A.T + 0.5 * np.eye(6), points={"picked": 40})
+    B = rng.normal(size=(6, 6))
+    C = B @ B.T + np.eye(6)
+    match = ImageMatch(source="mesh", refined=True, curvature=C)
+    r = LevelResult("L3", "ok", pose=np.eye(4), image_refined=True, image_method="intensity", image_match=match)
+    u = with_image_match(picked, r)
+    np.testing.assert_allclose(u.cov, np.linalg.inv(np.linalg.inv(picked.cov) + C), rtol=1e-9)
+    assert np.all(u.sd < picked.sd) and u.points == {"picked": 40}
+    # a centre-only level: the curvature alone
+    u0 = with_image_match(PoseUncertainty.unknown(), r)
+    np.testing.assert_allclose(u0.cov, np.linalg.inv(C), rtol=1e-9)
+    # an edge refit, a match not taken, or no curvature: as it was
+    for other in (LevelResult("L3", "ok", pose=np.eye(4), image_refined=True, image_method="edges",
+                              image_match=match),
+                  LevelResult("L3", "ok", pose=np.eye(4), image_match=ImageMatch(refined=False, curvature=C)),
+                  LevelResult("L3", "ok", pose=np.eye(4), image_refined=True, image_method="intensity",
+                              image_match=ImageMatch(refined=True))):
+        assert with_image_match(picked, other) is picked
