@@ -61,7 +61,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import minimize
-from scipy.spatial.transform import Rotation
 
 from . import _kernels as K
 from .geometry import posed_rational

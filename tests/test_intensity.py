@@ -8,8 +8,7 @@ from spinereport.case import VIEWS
 from spinereport.drr import BoneVolume, Grid
 from spinereport.fitting import pose_from_params
 from spinereport.intensity import (ClickTerm, CentreTerm, ImageTerm, IntensityOptions, PriorTerm, ViewImage,
-                                   VolumePyramid, block_means, build_patches, gradient_field,
-                                   levenberg_marquardt, normalised_gradients, register)
+                                   VolumePyramid, block_means, build_patches, levenberg_marquardt, normalised_gradients, register)
 
 
 def _err(P, T):

@@ -27,6 +27,8 @@ import numba
 import numpy as np
 from scipy import ndimage
 
+from .._drr_kernels import column_intervals
+
 __all__ = ["CT_SPACING_MM", "SubVolume", "voxelise", "vertebra_subvolume", "CTProtocol", "CT_PROTOCOLS",
            "BoneDensity", "BONE_DENSITIES", "RIB_LABELS", "ClinicalCT", "clinical_ct"]
 
@@ -52,31 +54,6 @@ class SubVolume:
     affine: np.ndarray
 
 
-@numba.njit(cache=True)
-def _column_hits(V, F, x0, y0, dx, dy, nx, ny, counts, offsets, zs, fill):
-    for t in range(F.shape[0]):
-        a, b, c = F[t, 0], F[t, 1], F[t, 2]
-        ax, ay, az = V[a, 0], V[a, 1], V[a, 2]
-        bx, by, bz = V[b, 0], V[b, 1], V[b, 2]
-        cx, cy, cz = V[c, 0], V[c, 1], V[c, 2]
-        d = (by - cy) * (ax - cx) + (cx - bx) * (ay - cy)
-        if d == 0.0:
-            continue
-        i0 = max(0, int(np.ceil((min(ax, bx, cx) - x0) / dx)))
-        i1 = min(nx - 1, int(np.floor((max(ax, bx, cx) - x0) / dx)))
-        j0 = max(0, int(np.ceil((min(ay, by, cy) - y0) / dy)))
-        j1 = min(ny - 1, int(np.floor((max(ay, by, cy) - y0) / dy)))
-        for i in range(i0, i1 + 1):
-            px = x0 + i * dx
-            for j in range(j0, j1 + 1):
-                py = y0 + j * dy
-                l1 = ((by - cy) * (px - cx) + (cx - bx) * (py - cy)) / d
-                l2 = ((cy - ay) * (px - cx) + (ax - cx) * (py - cy)) / d
-                l3 = 1.0 - l1 - l2
-                if l1 >= 0.0 and l2 >= 0.0 and l3 >= 0.0:
-                    if fill:
-                        zs[offsets[i, j] + counts[i, j]] = l1 * az + l2 * bz + l3 * cz
-                    counts[i, j] += 1
 
 
 @numba.njit(cache=True)
@@ -123,11 +100,11 @@ def voxelise(vertices, faces, origin, spacing, shape) -> np.ndarray:
     counts = np.zeros((nx, ny), np.int64)
     offsets = np.zeros((nx, ny), np.int64)
     dummy = np.zeros(1)
-    _column_hits(V, F, x0, y0, spacing[0], spacing[1], nx, ny, counts, offsets, dummy, False)
+    column_intervals(V, F, x0, y0, spacing[0], spacing[1], nx, ny, counts, offsets, dummy, False)
     offsets = (np.cumsum(counts.ravel()) - counts.ravel()).reshape(nx, ny)
     zs = np.zeros(int(counts.sum()) + 1)
     counts2 = np.zeros_like(counts)
-    _column_hits(V, F, x0, y0, spacing[0], spacing[1], nx, ny, counts2, offsets, zs, True)
+    column_intervals(V, F, x0, y0, spacing[0], spacing[1], nx, ny, counts2, offsets, zs, True)
     occ = np.zeros((nx, ny, nz), np.uint8)
     _fill(counts2, offsets, zs, float(origin[2]), float(spacing[2]), occ)
     return occ
