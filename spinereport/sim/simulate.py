@@ -344,9 +344,8 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
     import trimesh
 
     from ..ctmodels import surface_from_volume
-    from ..models import mesh_edges
     from . import drr
-    from .operator import detect_markers, pick_centre, pick_contour
+    from .operator import detect_markers
     from .volume import BONE_DENSITIES, CT_PROTOCOLS, vertebra_subvolume
 
     t_start = time.perf_counter()
@@ -541,18 +540,8 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
         operator_params = [dr.operator.to_json() for dr in draws]
         times["operators_s"] = time.perf_counter() - t
     else:
-        for lv in lv_names:
-            v = verts[lv]
-            Vw = v.vertices @ W[lv][:3, :3].T + W[lv][:3, 3]
-            e = mesh_edges(v.faces)
-            points[lv] = {}
-            for view, cam in cams.items():
-                uv = cam.project(Vw)
-                cont = pick_contour(uv, v.faces, spacing, rng=rng_pick, n_points=n_contour,
-                                    noise_mm=contour_noise_mm, edges=e)
-                cen = pick_centre(cam, W[lv][:3, 3], spacing, rng=rng_pick, noise_mm=centre_noise_mm)
-                points[lv][view] = {"center": [float(x) for x in cen],
-                                    "contour": [[float(a), float(b)] for a, b in cont]}
+        points = _clean_picks(verts, W, cams, spacing, lv_names, rng_pick, n_contour=n_contour,
+                              contour_noise_mm=contour_noise_mm, centre_noise_mm=centre_noise_mm)
         if operators > 1:
             # more draws of the same operator, from a stream of their own (points.json stays as it was)
             extra_points = _clean_draws(verts, W, cams, spacing, lv_names, operators - 1, streams[7],
@@ -610,27 +599,31 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
     return out
 
 
-def _clean_draws(verts, W, cams, spacing, levels, n, stream, *, n_contour, contour_noise_mm, centre_noise_mm):
-    """``n`` more draws of the clean world's operator (for Table 1 over draws)."""
+def _clean_picks(verts, W, cams, spacing, levels, rng, *, n_contour, contour_noise_mm, centre_noise_mm) -> dict:
+    """The clean world's operator: per level and view, contour points sampled on the true
+    outline with noise and a body centre with noise (points.json's content; pixels)."""
     from ..models import mesh_edges
     from .operator import pick_centre, pick_contour
 
+    pts = {}
+    for lv in levels:
+        v = verts[lv]
+        Vw = v.vertices @ W[lv][:3, :3].T + W[lv][:3, 3]
+        e = mesh_edges(v.faces)
+        pts[lv] = {}
+        for view, cam in cams.items():
+            cont = pick_contour(cam.project(Vw), v.faces, spacing, rng=rng, n_points=n_contour,
+                                noise_mm=contour_noise_mm, edges=e)
+            cen = pick_centre(cam, W[lv][:3, 3], spacing, rng=rng, noise_mm=centre_noise_mm)
+            pts[lv][view] = {"center": [float(x) for x in cen], "contour": [[float(a), float(b)] for a, b in cont]}
+    return pts
+
+
+def _clean_draws(verts, W, cams, spacing, levels, n, stream, *, n_contour, contour_noise_mm, centre_noise_mm):
+    """``n`` more draws of the clean world's operator (for Table 1 over draws)."""
     rng = np.random.default_rng(np.random.SeedSequence(stream.entropy, spawn_key=(*stream.spawn_key, 5)))
-    out = []
-    for _ in range(n):
-        pts = {}
-        for lv in levels:
-            v = verts[lv]
-            Vw = v.vertices @ W[lv][:3, :3].T + W[lv][:3, 3]
-            e = mesh_edges(v.faces)
-            pts[lv] = {}
-            for view, cam in cams.items():
-                cont = pick_contour(cam.project(Vw), v.faces, spacing, rng=rng, n_points=n_contour,
-                                    noise_mm=contour_noise_mm, edges=e)
-                cen = pick_centre(cam, W[lv][:3, 3], spacing, rng=rng, noise_mm=centre_noise_mm)
-                pts[lv][view] = {"center": [float(x) for x in cen], "contour": [[float(a), float(b)] for a, b in cont]}
-        out.append(pts)
-    return out
+    return [_clean_picks(verts, W, cams, spacing, levels, rng, n_contour=n_contour,
+                         contour_noise_mm=contour_noise_mm, centre_noise_mm=centre_noise_mm) for _ in range(n)]
 
 
 
