@@ -16,8 +16,6 @@ from __future__ import annotations
 import functools
 import json
 import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -126,10 +124,10 @@ def write_redrawn_case(case_dir, out_dir, *, seed: int, overwrite: bool = False,
     src, out = Path(case_dir).resolve(), Path(out_dir)
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists (use overwrite=True)")
+    from .simulate import new_case_directory
+
     points = redraw_points(src, seed=seed, **kw)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
+    with new_case_directory(out) as tmp:
         for p in src.iterdir():
             if p.name in ("points.json", "simulation.json"):
                 continue
@@ -138,10 +136,4 @@ def write_redrawn_case(case_dir, out_dir, *, seed: int, overwrite: bool = False,
         sim = _sim(src)
         sim["redrawn"] = {"from": str(src), "draw": int(seed), **{k: v for k, v in kw.items() if v is not None}}
         (tmp / "simulation.json").write_text(json.dumps(sim, indent=1))
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out

@@ -54,6 +54,7 @@ import sys
 import tempfile
 import time
 import tomllib
+from contextlib import contextmanager
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -558,9 +559,7 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
                                          if 0 <= c[0] <= Wd - 1 and 0 <= c[1] <= Hd - 1}
 
     # 6. write ------------------------------------------------------------------
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
+    with new_case_directory(out) as tmp:
         (tmp / "models").mkdir()
         if write_ct:
             _write_ct(tmp / "ct", clinical)
@@ -589,12 +588,6 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
             "anatomical_pose_ct": {lv: A[lv].tolist() for lv in lv_names},
             **({"world": "clinic", "clinic": {**shot.description, "operators": operator_params}}
                if world == "clinic" else {})})
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     log("written")
     return out
 
@@ -666,6 +659,22 @@ def _write_ct(directory: Path, clinical):
     hu = np.clip(np.rint(clinical.hu), -1024, 3071).astype(np.int16)
     nib.save(nib.Nifti1Image(hu, clinical.affine), str(directory / "ct.nii.gz"))
     nib.save(nib.Nifti1Image(clinical.labels, clinical.affine), str(directory / "labels.nii.gz"))
+
+
+@contextmanager
+def new_case_directory(out: Path):
+    """A temporary directory beside ``out`` that replaces ``out`` when the block ends
+    without an error and is removed when it does not: a case is never half-written."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        yield tmp
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 def _dump(path, data):
