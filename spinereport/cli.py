@@ -70,7 +70,7 @@ def _demo(args) -> int:
     cases = Path(args.cases or default_demo_cases())
     print(f"spinereport demo: demo cases in {cases}/ (simulated on first use)", file=sys.stderr)
     ensure_demo_cases(cases, verbose=True, jobs=args.jobs)
-    bargs = build_parser().parse_args(["batch", str(cases), "--out", args.out] +
+    bargs = build_parser("batch").parse_args(["batch", str(cases), "--out", args.out] +
                                       (["--jobs", str(args.jobs)] if args.jobs else []))
     status = batch.run(bargs)
     out = Path(args.out)
@@ -84,7 +84,18 @@ def _demo(args) -> int:
     return status
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _command_of(argv) -> str | None:
+    """The subcommand named in ``argv`` (its first word that is not an option), or None."""
+    for word in sys.argv[1:] if argv is None else argv:
+        if not word.startswith("-"):
+            return word
+    return None
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The command line's parser. With ``command``, the modules of the other subcommands
+    that own their arguments (the simulator, the CT models) are not imported: they are
+    listed by name and help alone, which keeps a ``run``'s start-up short."""
     p = _Parser(prog="spinereport", description=__doc__.splitlines()[0])
     p.add_argument("--version", action="version", version=f"spinereport {__version__}")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -114,6 +125,9 @@ def build_parser() -> argparse.ArgumentParser:
         ("simulate", "sim.simulate", "write a simulated case with ground truth"),
         ("models", "ctmodels", "make per-level models and frames from a CT and its labels"),
     ):
+        if command is not None and command != name:
+            sub.add_parser(name, help=text)
+            continue
         try:
             mod = __import__(f"spinereport.{module}", fromlist=["add_arguments", "run"])
         except ModuleNotFoundError as exc:
@@ -136,7 +150,7 @@ def main(argv=None) -> int:
         os.environ.setdefault(var, "1")
     from .interrupt import Terminated, handling_signals, reraise_if_stopping
 
-    args = build_parser().parse_args(argv)
+    args = build_parser(_command_of(argv)).parse_args(argv)
     with handling_signals():
         try:
             try:
