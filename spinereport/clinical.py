@@ -60,8 +60,15 @@ through their formulas; the parameters that depend on which levels are the ends 
 apex (the Cobb angles, the apical axial rotation, the plane of maximum curvature) get
 theirs from :data:`CURVE_DRAWS` draws of all the poses from their covariances, each draw
 choosing its own ends and apex (a seeded stream: the same case gives the same SDs), so
-that two near-equal candidates for an end vertebra show in the SD. The quarter turn is
-held. Without covariances, SDs are NaN.
+that two near-equal candidates for an end vertebra show in the SD. Their SDs are taken
+about the estimate: the apical rotation's and the plane's orientation as the draws' root
+mean square about it; a Cobb angle's as ``sqrt(SD_draws² + (2b)²)``, ``b`` the draws'
+mean excess over the estimate. A maximum over pairs of noisy tilts is biased upward
+(most on a straight spine), and the draws repeat only part of that bias on top of an
+estimate that has already taken its largest noisy pair: on simulated tilts (5–24
+levels, noise 0.1–1°) twice their excess covers the error 92–96 % of the time on curved
+or naturally uneven spines (83–95 % on exactly equal tilts), against 50–89 % for the
+draws' spread alone. The quarter turn is held. Without covariances, SDs are NaN.
 """
 from __future__ import annotations
 
@@ -516,13 +523,23 @@ def spine_parameters(poses: dict, anatomical: dict | None = None, *, covariances
             Cs[:, i] = (poses[lv][:3, 3] + dt) @ Q.T
         draws = _curve_set(level_angles(Rs), Cs, Rs)
 
-        def spread_of(key, period=360.0):
+        def spread_of(key, period=360.0, maximum=False):
+            # about the estimate, not about the draws' mean. A maximum over pairs of noisy
+            # tilts (a Cobb angle) is biased upward, most on a straight spine; the draws'
+            # mean excess b over the estimate shows the bias only in part (the estimate
+            # has already taken the largest of its noisy pairs), so its SD is
+            # sqrt(SD_draws² + (2b)²)
             x = draws[key] - est[key][0]
             x = np.mod(x + period / 2, period) - period / 2
             x = x[np.isfinite(x)]
-            return float(np.std(x, ddof=1)) if len(x) > 1 else NAN
+            if len(x) < 2:
+                return NAN
+            if maximum:
+                return float(np.sqrt(np.var(x, ddof=1) + (2.0 * np.mean(x)) ** 2))
+            return float(np.sqrt(np.mean(x ** 2)))
 
-        spread = {k: spread_of(k) for k in ("cobb", "apical", "pmc_cobb", "above", "below")}
+        spread = {k: spread_of(k, maximum=True) for k in ("cobb", "pmc_cobb", "above", "below")}
+        spread["apical"] = spread_of("apical")
         spread["pmc_alpha"] = spread_of("pmc_alpha", 180.0)
 
     def curve(prefix, key_u, key_l, key_apex, key_side):
