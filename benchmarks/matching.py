@@ -13,7 +13,8 @@ operator's body centres alone. The methods:
 
 * ``paper`` — the picked points alone (``--no-image-contours``);
 * ``edges`` — the edge-contour stage (``--image-method edges``);
-* ``intensity`` — the intensity match (the default);
+* ``auto`` — the product's default: the edges, then the match where they did not refine;
+* ``intensity`` — the intensity match alone;
 * ``intensity-ct`` — the intensity match with the case's CT in ``[ct]`` (clean world).
 
 The per-level errors of the relative poses (rx, ry, rz in degrees; tx, ty, tz in mm) are
@@ -28,7 +29,7 @@ strength ``S``).
 usage: benchmarks/matching.py [--world clinic|clean] [--systems eos,conventional]
        [--spines normal,scoliotic] [--patients 1] [--first-seed 2000] [--draws 5]
        [--levels T1-L5] [--pixel-mm MM] [--modes clicks,centres]
-       [--methods paper,edges,intensity,intensity-ct] [--clutter 0] [--work DIR]
+       [--methods paper,edges,auto,intensity,intensity-ct] [--clutter 0] [--ct-protocol P] [--work DIR]
        [--json OUT] [--quick]
 """
 from __future__ import annotations
@@ -73,15 +74,20 @@ def _case(work: Path, system: str, spine: str, seed: int, levels: str, clutter: 
     return base
 
 
-def _clinic_case(work: Path, system: str, spine: str, seed: int, levels: str, operators: int, pixel_mm, log) -> Path:
+def _clinic_case(work: Path, system: str, spine: str, seed: int, levels: str, operators: int, pixel_mm, log,
+                 ct_protocol=None) -> Path:
+    """A clinic-world case; with ``ct_protocol``, its models made by ``spinereport
+    models`` from its clinical CT of that protocol (else the simulator's default)."""
     from spinereport.sim.simulate import simulate_case
 
-    base = work / (f"clinic-{system}-{spine}-{seed}" + (f"-px{pixel_mm:g}" if pixel_mm else ""))
+    base = work / (f"clinic-{system}-{spine}-{seed}" + (f"-px{pixel_mm:g}" if pixel_mm else "")
+                   + (f"-ct-{ct_protocol}" if ct_protocol else ""))
     if not (base / "case.toml").is_file() or not (
             operators < 2 or (base / "operators" / f"points-{operators:02d}.json").is_file()):
         t = time.perf_counter()
+        extra = dict(models="ct", ct_protocol=ct_protocol) if ct_protocol else {}
         simulate_case(base, modality=system, levels=levels, seed=seed, world="clinic", operators=operators,
-                      pixel_mm=pixel_mm, overwrite=True, **SPINES[spine])
+                      pixel_mm=pixel_mm, overwrite=True, **SPINES[spine], **extra)
         log(f"simulated {base.name} in {time.perf_counter() - t:.0f} s")
     return base
 
@@ -140,8 +146,8 @@ def _options(method: str):
 
     if method == "paper":
         return RunOptions(report=False, image_contours=False)
-    if method == "edges":
-        return RunOptions(report=False, image_method="edges")
+    if method in ("edges", "auto"):
+        return RunOptions(report=False, image_method=method)
     return RunOptions(report=False, image_method="intensity")
 
 
@@ -153,7 +159,8 @@ def _draws(args, system, spine, seed, mode, log):
 
     work = args.work
     if args.world == "clinic":
-        base = _clinic_case(work, system, spine, seed, args.levels, args.draws, args.pixel_mm, log)
+        base = _clinic_case(work, system, spine, seed, args.levels, args.draws, args.pixel_mm, log,
+                            ct_protocol=args.ct_protocol)
         case = read_case(base)
         acq = build_cameras(case)
         for draw in range(1, args.draws + 1):
@@ -186,7 +193,7 @@ def run_benchmark(args, log=print) -> dict:
                 for mode in args.modes:
                     for name, fit in _draws(args, system, spine, seed, mode, log):
                         for method in args.methods:
-                            if mode == "centres" and method in ("paper", "edges"):
+                            if mode == "centres" and method in ("paper", "edges", "auto"):
                                 continue
                             if method == "intensity-ct" and args.world == "clinic":
                                 continue
@@ -274,6 +281,9 @@ def main(argv=None) -> int:
     ap.add_argument("--modes", default="clicks,centres")
     ap.add_argument("--methods", default="paper,edges,intensity,intensity-ct")
     ap.add_argument("--clutter", type=float, default=0.0, help="clutter strength (0: none)")
+    ap.add_argument("--ct-protocol", default=None,
+                    help="clinic world: the models made by `spinereport models` from the case's clinical CT of this "
+                         "protocol (thin-0.6, spine-1.0, iso-1.5, chest-2.5, abdomen-3.0)")
     ap.add_argument("--work", type=Path, default=None, help="where the cases are kept (default out/matching-<world>)")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--quick", action="store_true", help="EOS, normal spine, T8-L5, 2 draws (development)")

@@ -62,6 +62,7 @@ from pathlib import Path
 from urllib.parse import quote
 
 from . import __version__
+from .cli import add_image_arguments
 from .interrupt import reraise_if_stopping
 from .outputs import (OutputError, check_output_dir, foreign_names, publish, relation,
                       remove_stale_staging, staging_dir)
@@ -737,12 +738,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--mail-config", metavar="FILE",
                         help="TOML file with [smtp] host, port, user, password, starttls, from")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--no-image-contours", action="store_true",
-                        help="fit to the picked points only, as the paper does (no refinement with the radiographs; "
-                             "centre-only levels then fail)")
-    parser.add_argument("--image-method", choices=("edges", "intensity", "edges+intensity"), default="edges",
-                        help="how the radiographs refine the fits: edge points along the outline (default), the DRR "
-                             "matched to them (needed for centre-only levels), or both in turn")
+    add_image_arguments(parser)
 
 
 def run(args) -> int:

@@ -17,6 +17,11 @@ from . import __version__
 __all__ = ["main"]
 
 
+#: ``--image-method``'s values (those of ``pipeline.IMAGE_METHODS``, kept here so that
+#: parsing imports no numerical module).
+IMAGE_METHOD_CHOICES = ("auto", "edges", "intensity", "edges+intensity")
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # usage errors exit 2, as the contract says
         self.print_usage(sys.stderr)
@@ -84,6 +89,17 @@ def _demo(args) -> int:
     return status
 
 
+def add_image_arguments(parser) -> None:
+    """The options of the image stages, shared by ``run`` and ``batch``."""
+    parser.add_argument("--no-image-contours", action="store_true",
+                        help="fit to the picked points only, as the paper does (no refinement with the radiographs; "
+                             "centre-only levels then fail)")
+    parser.add_argument("--image-method", choices=IMAGE_METHOD_CHOICES, default="auto",
+                        help="how the radiographs refine the fits: auto (default: edge points along the outline, "
+                             "then the DRR matched to them for the levels the edges leave and for the centre-only "
+                             "levels), edges, intensity (the match alone), or edges+intensity (both in turn)")
+
+
 def _command_of(argv) -> str | None:
     """The subcommand named in ``argv`` (its first word that is not an option), or None."""
     for word in sys.argv[1:] if argv is None else argv:
@@ -104,12 +120,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     r.add_argument("case", help="case directory (holding case.toml)")
     r.add_argument("--out", required=True, help="output directory")
     r.add_argument("--no-report", action="store_true", help="write results.json only")
-    r.add_argument("--no-image-contours", action="store_true",
-                   help="fit to the picked points only, as the paper does (no refinement with the radiographs; "
-                        "centre-only levels then fail)")
-    r.add_argument("--image-method", choices=("edges", "intensity", "edges+intensity"), default="edges",
-                   help="how the radiographs refine the fits: edge points along the outline (default), the DRR "
-                        "matched to them (needed for centre-only levels), or both in turn")
+    add_image_arguments(r)
     r.add_argument("-v", "--verbose", action="store_true", help="log each level to stderr")
     r.set_defaults(func=_run)
 

@@ -43,7 +43,7 @@ MAX_CENTRE_RESIDUAL_MM = 10.0
 DOUBT_FACTOR = 1.8
 DOUBT_MARGIN_MM = 0.3
 #: The image stages (:attr:`RunOptions.image_method`).
-IMAGE_METHODS = ("intensity", "edges", "edges+intensity")
+IMAGE_METHODS = ("auto", "intensity", "edges", "edges+intensity")
 
 
 @dataclass(frozen=True)
@@ -63,11 +63,13 @@ class RunOptions:
     image_contours: bool = True
     #: Which image stage refines: ``"edges"`` (edge points along the outline,
     #: :mod:`spinereport.edges`), ``"intensity"`` (the DRR matched to the radiographs,
-    #: :mod:`spinereport.intensity`), or ``"edges+intensity"`` (the edges' refit, then the
-    #: match from it). Centre-only levels need the intensity stage. Edges by default: on
-    #: the simulator's clinic world the match is not clearly the better (lower RMSE in
-    #: some components, higher in others; ``benchmarks/README.md``).
-    image_method: str = "edges"
+    #: :mod:`spinereport.intensity`), ``"edges+intensity"`` (the edges' refit, then the
+    #: match from it), or ``"auto"``: the edges, then the match for the levels the edges
+    #: did not refine and for the centre-only levels. Auto by default: where the edges
+    #: follow the outlines they are the cheaper and as accurate, and where they do not
+    #: (models from a thick-sliced CT, cluttered radiographs) the match still gains
+    #: over the picked points alone (``benchmarks/README.md``).
+    image_method: str = "auto"
     #: The intensity stage's settings.
     match: MatchOptions = field(default_factory=MatchOptions)
     #: Image contour (edge stage) rounds, for the other levels and for the references.
@@ -174,7 +176,9 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
     # (the references' after their thorough coarse search): it only has to be beside its
     # optimum. Levels that are then not refined are polished to it (polish_unrefined).
     quick = options.image_contours and options.image_quick_start
-    intensity = options.image_contours and "intensity" in options.image_method
+    method = options.image_method
+    edges = options.image_contours and (method == "auto" or "edges" in method)
+    intensity = options.image_contours and (method == "auto" or "intensity" in method)
 
     def search_options(level):
         o = options_for(level)
@@ -229,12 +233,13 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
     if options.image_contours:
         ctx = StageContext(case, acq, options, options_for, say, caches,
                            click_poses={lv: r.pose.copy() for lv, r in results.items() if r.status == "ok"})
-        if "edges" in options.image_method:
+        if edges:
             refine_with_edges(ctx, results)
         if intensity:
             for lv in case.centre_only:
                 del results[lv]
-            refine_with_intensity(ctx, results)
+            refine_with_intensity(ctx, results, levels=[
+                lv for lv, r in results.items() if not r.image_refined] if method == "auto" else None)
         if quick:
             polish_unrefined(ctx, results)
     results = {lv: results[lv] for lv in case.levels if lv in results}

@@ -375,10 +375,10 @@ def _centre_offset_mm(case: Case, acq: Acquisition, level: str, pose) -> float:
     return float(np.sqrt(np.mean(np.square(d))))
 
 
-def refine_with_intensity(ctx: StageContext, results: dict) -> None:
-    """Refine the contour fits and fit the centre-only levels by intensity matching, in
-    place (:class:`IntensityStage`)."""
-    IntensityStage(ctx).run(results)
+def refine_with_intensity(ctx: StageContext, results: dict, levels=None) -> None:
+    """Refine the contour fits (those of ``levels``, default all) and fit the
+    centre-only levels by intensity matching, in place (:class:`IntensityStage`)."""
+    IntensityStage(ctx).run(results, levels=levels)
 
 
 class IntensityStage:
@@ -426,13 +426,19 @@ class IntensityStage:
         return [Neighbour(self._volumes[nb][0], P) for nb, P in self.poses.items()
                 if nb != level and self._volumes.get(nb) is not None and abs(level_index(nb) - i) <= self.o.neighbours]
 
-    def run(self, results: dict) -> None:
+    def run(self, results: dict, levels=None) -> None:
+        """Match the contour levels of ``levels`` (default every one), then fit the
+        centre-only levels. Every posed contour level near one to be matched casts its
+        shadow into the prediction."""
         contour = [lv for lv, r in results.items() if r.status == "ok" and r.fit_mode == "contours"]
+        todo = contour if levels is None else [lv for lv in contour if lv in set(levels)]
+        near = set(todo) | set(self.case.centre_only)
         for lv in contour:
-            self.volume(lv)
             self.poses[lv] = results[lv].pose
+            if any(abs(level_index(lv) - level_index(q)) <= self.o.neighbours for q in near):
+                self.volume(lv)
         for _ in range(max(1, self.o.passes)):
-            for lv in contour:
+            for lv in todo:
                 self.match_contour(lv, results[lv])
         todo = [lv for lv in self.case.levels if lv in self.case.centre_only]
         if todo:

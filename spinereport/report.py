@@ -424,7 +424,7 @@ def level_notes(result) -> tuple[dict, list]:
             word = "clicks only"
         if not r.image_refined:
             m = r.image_match
-            marks += mark(m.note if m is not None and m.note else r.image_note)
+            marks += mark("; ".join(t for t in (r.image_note, m.note if m is not None else "") if t))
         notes[lv] = {"word": word, "marks": marks}
     return notes, foot
 

@@ -536,9 +536,9 @@ def level_uncertainties(case, acquisition, results: dict, *, options, caches: di
     edge detector more than of one vertebra: it is estimated per view from the pairs of
     every refined level together (pairs within a level), so that its tail is not lost
     in one level's noise, and each level's design effect takes its own pairs. With at
-    least :data:`MIN_SCALE_LEVELS` refined levels, their covariances are then scaled
-    per component by :func:`image_scale`, from their disagreement with the fits to the
-    picked points alone (``LevelResult.picked_pose``).
+    least :data:`MIN_SCALE_LEVELS` levels refined by one image stage (edges, intensity),
+    their covariances are then scaled per component by :func:`image_scale`, from their
+    disagreement with the fits to the picked points alone (``LevelResult.picked_pose``).
 
     Parameters
     ----------
@@ -593,12 +593,16 @@ def level_uncertainties(case, acquisition, results: dict, *, options, caches: di
             effects = {g: design_effect(count, n, rho[g]) for g, (count, _t, n) in pairs.get(lv, {}).items()}
             out[lv] = covariance_from(lin, effects)
         out[lv] = with_image_match(out[lv], results[lv])
-    # the image term's systematic error: the refined fits against the picked-only ones
+    # the image term's systematic error: the refined fits against the picked-only ones,
+    # per image stage (the default runs the match where the edges were declined)
     refined = [lv for lv, u in out.items() if results[lv].image_refined and results[lv].picked_pose is not None
                and np.isfinite(u.cov).all()]
-    if len(refined) >= MIN_SCALE_LEVELS:
+    for method in sorted({results[lv].image_method for lv in refined}):
+        group = [lv for lv in refined if results[lv].image_method == method]
+        if len(group) < MIN_SCALE_LEVELS:
+            continue
         deltas, pv, rv = [], [], []
-        for lv in refined:
+        for lv in group:
             r = results[lv]
             views = [ViewData(v, acquisition.cameras[v], case.points[lv][v].contour, case.spacing_mm) for v in VIEWS]
             try:
@@ -612,6 +616,6 @@ def level_uncertainties(case, acquisition, results: dict, *, options, caches: di
             pv.append(np.diag(up.cov))
             rv.append(np.diag(out[lv].cov))
         lam = image_scale(deltas, pv, rv)
-        for lv in refined:
+        for lv in group:
             out[lv] = out[lv].scaled(lam)
     return out

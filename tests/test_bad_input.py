@@ -239,11 +239,16 @@ def test_too_few_contour_points(case, tmp_path, capsys):
     assert code == 1
     reason = level_failed(tmp_path, "L4")
     assert "lateral contour has 2 points; need at least 6" in reason and "--no-image-contours" in reason
-    # nor the default image stage, the edges: the reason names the stage that can
+    # nor the edge stage alone: the reason names the stage that can
     shutil.rmtree(tmp_path / "out")
-    assert main(["run", str(case), "--out", str(tmp_path / "out"), "--no-report"]) == 1
+    assert main(["run", str(case), "--out", str(tmp_path / "out"), "--no-report", "--image-method", "edges"]) == 1
     reason = level_failed(tmp_path, "L4")
     assert "image_method 'edges' has no intensity stage" in reason and "--image-method intensity" in reason
+    # the default image stage (auto) ends with the match, which fits it from its centres
+    shutil.rmtree(tmp_path / "out")
+    main(["run", str(case), "--out", str(tmp_path / "out"), "--no-report"])
+    r = json.loads((tmp_path / "out" / "results.json").read_text())["levels"]["L4"]
+    assert r["fit_mode"] == "centre-only" and r["image_method"] == "intensity", r
 
 
 def test_too_few_contour_points_and_no_centre(case, tmp_path, capsys):

@@ -281,7 +281,10 @@ def test_the_commands_default_image_method_is_the_run_options():
     ap = argparse.ArgumentParser()
     add_arguments(ap)
     batch = ap.parse_args(["ROOT", "--out", "OUT"])
-    assert run.image_method == batch.image_method == RunOptions().image_method == "edges"
+    assert run.image_method == batch.image_method == RunOptions().image_method == "auto"
+    from spinereport.cli import IMAGE_METHOD_CHOICES
+    from spinereport.pipeline import IMAGE_METHODS
+    assert set(IMAGE_METHOD_CHOICES) == set(IMAGE_METHODS)
 
 
 def test_a_failing_edge_stage_leaves_the_picked_point_fits(tmp_path, monkeypatch):
