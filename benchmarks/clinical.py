@@ -10,7 +10,7 @@ parameters compared with those of the true standing poses (the same definitions,
 same anatomical frames). Errors (estimate − truth, degrees) are pooled over the draws
 and patients and printed per group (kind × system) and overall: n, mean, SD, RMSE and
 the largest |error|, with how often the estimate chose the truth's end vertebrae and
-apex. Target (issue 18): RMSE <= 1.0 deg for each of the four headline parameters.
+apex. Target: RMSE <= 1.0 deg for each of the four headline parameters.
 """
 from __future__ import annotations
 

@@ -354,7 +354,7 @@ def test_layout_translations_of_the_simulators_panels():
 
 
 def test_self_similar_panels_are_not_relabelled(tmp_path):
-    """Issue 16: the lateral view of this case was labelled a grid step off (a DLT of
+    """The lateral view of this case was labelled a grid step off (a DLT of
     0.1 px through the wrong balls, 700-1700 px from the truth); the finder now takes
     the labelling that explains every ball."""
     from spinereport.sim.simulate import simulate_case

@@ -190,7 +190,7 @@ def test_written_ct_gives_the_models_back(tmp_path):
 
 @pytest.fixture(scope="module")
 def clinic_case(tmp_path_factory):
-    """A rotating-table clinic case on the rig of issue 16 (one panel facing the frontal
+    """A rotating-table clinic case on a user-built rig (one panel facing the frontal
     beam, two edge-on to it, a chest behind them), three operators, small and coarse."""
     root = tmp_path_factory.mktemp("clinic")
     return simulate_case(root / "conv", modality="conventional", levels="T6-T7", seed=3, world="clinic",
@@ -228,7 +228,7 @@ def test_clinic_radiographs_show_the_chest(clinic_case):
 
 
 def test_clinic_rig_markers_are_found_without_detections(clinic_case):
-    """Issue 16: on one panel facing the frontal beam and two edge-on to it, with a chest
+    """On one panel facing the frontal beam and two edge-on to it, with a chest
     behind them, the finder identifies the balls of both views."""
     from spinereport.markers import find_markers
 
