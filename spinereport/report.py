@@ -501,7 +501,8 @@ def _context(case, acquisition, result, figs: FigureSet) -> dict:
             "translation": list(np.asarray(r.pose)[:3, 3]) if ok else [np.nan] * 3,
             "sd": list(r.pose_sd) if ok else [np.nan] * 6,
             "d_mean": r.d_mean_mm, "d_views": list(r.d_mean_views_mm),
-            "image_points": [r.image_points.get(v, 0) for v in VIEWS] if r.image_refined else [],
+            "image_points": ([r.image_points.get(v, 0) for v in VIEWS]
+                             if r.image_refined and r.image_method == "edges" else []),
             "evaluations": r.evaluations, "seconds": r.seconds,
             "doubtful": bool(r.doubtful), "word": notes[lv]["word"], "marks": notes[lv]["marks"],
         })
