@@ -256,6 +256,13 @@ class MatchOptions:
     mesh_cortex_ratio: float = 4.0
     #: The CT's DRR: its voxels averaged in blocks of about this size (None: as they are).
     ct_voxel_mm: float | None = 1.0
+    #: Which DRR a level of a case with ``[ct]`` is matched with: ``"compare"`` (its
+    #: mesh's and its CT's, keeping the match whose similarity ends higher), ``"ct"`` or
+    #: ``"mesh"``. A clinical CT is blurred along its slices and noisy, the radiograph is
+    #: not: on the simulator's clinic world the mesh's DRR matched better at every level,
+    #: on 0.6 and 2.5 mm slices alike (``benchmarks/README.md``). Centre-only levels take
+    #: the source that won at most contour levels (the mesh's on a tie).
+    ct_drr: str = "compare"
     #: The picked points' noise is their RMS distance to the outline at their own fit
     #: (``n - 6`` degrees of freedom), at least this (mm).
     click_sigma_floor_mm: float = 0.2
@@ -286,13 +293,21 @@ class MatchOptions:
     #: shadows at their matched poses.
     passes: int = 1
 
+    def __post_init__(self):
+        if self.ct_drr not in ("compare", "ct", "mesh"):
+            raise ValueError(f"ct_drr must be 'compare', 'ct' or 'mesh', got {self.ct_drr!r}")
 
-def level_volume(case: Case, level: str, options: MatchOptions) -> tuple[VolumePyramid, str]:
-    """The level's :class:`~spinereport.intensity.VolumePyramid` and its source: the
-    case's CT when it has the level's label (``"ct"``), else the model (``"mesh"``)."""
+
+def level_volume(case: Case, level: str, options: MatchOptions, source: str | None = None
+                 ) -> tuple[VolumePyramid, str]:
+    """The level's :class:`~spinereport.intensity.VolumePyramid` and its source:
+    ``source`` ``"ct"`` (the case's CT within the level's label) or ``"mesh"`` (the
+    model); by default the CT when the case has the level's label, else the mesh."""
     m = case.models[level]
     ct = case.ct.get(level)
-    if ct is not None:
+    if source == "ct" and ct is None:
+        raise ValueError(f"the case has no CT label of {level}")
+    if ct is not None and source != "mesh":
         return VolumePyramid(BoneVolume.from_ct(ct.hu, ct.affine, ct.mask, m.frame_ct,
                                                 voxel_mm=options.ct_voxel_mm)), "ct"
     return VolumePyramid(BoneVolume.from_mesh(m.vertices, m.faces, voxel_mm=options.mesh_voxel_mm,
@@ -401,22 +416,35 @@ class IntensityStage:
         self.case, self.acq, self.o = ctx.case, ctx.acq, ctx.options.match
         self.views = [ViewImage(v, self.acq.cameras[v], self.case.images[v], self.case.spacing_mm) for v in VIEWS]
         self.refs = set(self.case.references.values())
-        self._volumes = {}            # level -> (VolumePyramid, source), or None
+        self._volumes = {}            # level -> its shadow's (VolumePyramid, source), or None
+        self._made = {}               # (level, source) -> (VolumePyramid, source), or None
+        self._won = {}                # source -> contour levels whose match it won
         self._volume_cpu = {}         # level -> CPU seconds its volume took, until charged
         self.poses = {}               # level -> pose of every posed level (the neighbours' shadows)
 
-    def volume(self, level):
-        """The level's ``(VolumePyramid, source)`` (made once), or None when it cannot be made."""
-        if level not in self._volumes:
+    def sources(self, level) -> list:
+        """The DRR sources a contour level is matched with (:attr:`MatchOptions.ct_drr`)."""
+        if level not in self.case.ct or self.o.ct_drr == "mesh":
+            return ["mesh"]
+        return ["ct"] if self.o.ct_drr == "ct" else ["mesh", "ct"]
+
+    def volume(self, level, source=None):
+        """The level's ``(VolumePyramid, source)`` from ``source`` (default its first of
+        :meth:`sources`; made once), or None when it cannot be made. The first one asked
+        for is the level's shadow in its neighbours' predictions until a match chooses."""
+        source = source or self.sources(level)[0]
+        key = (level, source)
+        if key not in self._made:
             t = time.process_time()
             try:
-                self._volumes[level] = level_volume(self.case, level, self.o)
+                self._made[key] = level_volume(self.case, level, self.o, source)
             except Exception as exc:
                 reraise_if_stopping(exc)
-                self._volumes[level] = None
-                self.ctx.say(f"{level}: no DRR: {type(exc).__name__}: {exc}")
-            self._volume_cpu[level] = time.process_time() - t
-        return self._volumes[level]
+                self._made[key] = None
+                self.ctx.say(f"{level}: no {source} DRR: {type(exc).__name__}: {exc}")
+            self._volume_cpu[level] = self._volume_cpu.get(level, 0.0) + time.process_time() - t
+        self._volumes.setdefault(level, self._made[key])
+        return self._made[key]
 
     def intensity_options(self, level):
         return (self.o.reference_intensity or self.o.intensity) if level in self.refs else self.o.intensity
@@ -464,19 +492,25 @@ class IntensityStage:
         """Match a contour level from its pose; keep the match if it passes the gates."""
         o, ctx = self.o, self.ctx
         t_cpu, t_wall = time.process_time(), time.perf_counter()
-        vol = self._volumes.get(level)
+        vols = [v for v in (self.volume(level, src) for src in self.sources(level)) if v is not None]
         base = ctx.click_poses.get(level, r.pose) if ctx.click_poses else r.pose
         earlier = r.image_match if (r.image_match is not None and r.image_match.refined) else None
-        match = ImageMatch(source=vol[1] if vol else "")
+        match = ImageMatch(source=vols[0][1] if vols else "")
         r.image_match = earlier or match         # a later pass that does not take keeps the earlier one
-        if vol is None:
+        if not vols:
             match.note = "image match not used: no DRR could be made of this level"
             return
         click, n_points = self._click_term(level, base)
         chi_start = click.chi2(base)
         try:
-            reg = register(vol[0], self.views, r.pose, neighbours=self.neighbours(level), terms=[click],
-                           options=self.intensity_options(level))
+            # each source's match; the one whose similarity ends highest stands
+            reg, vol = max(((register(v[0], self.views, r.pose, neighbours=self.neighbours(level), terms=[click],
+                                      options=self.intensity_options(level)), v) for v in vols),
+                           key=lambda rv: rv[0].similarity)
+            match.source = vol[1]
+            self._volumes[level] = vol
+            if len(vols) > 1:
+                self._won[vol[1]] = self._won.get(vol[1], 0) + 1
         except Exception as exc:
             reraise_if_stopping(exc)
             match.note = f"image match not used: it failed: {type(exc).__name__}: {exc}"
@@ -559,7 +593,9 @@ class IntensityStage:
         """A centre-only level's result (see the class docstring)."""
         case, acq, o, ctx = self.case, self.acq, self.o, self.ctx
         t_cpu, t_wall = time.process_time(), time.perf_counter()
-        vol = self.volume(level)
+        srcs = self.sources(level)
+        vol = self.volume(level, max(srcs, key=lambda s: (self._won.get(s, 0), s == srcs[0])))
+        self._volumes[level] = vol
         if level not in centres:
             return LevelResult(level, "failed", fit_mode="centre-only",
                                reason="the body centres could not be triangulated")

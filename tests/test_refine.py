@@ -9,7 +9,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from spinereport.case import CaseError, read_case
+from spinereport.calibration import build_cameras
 from spinereport.pipeline import RunOptions, run_case, run_to_dir
+from spinereport.refine import IntensityStage, MatchOptions, StageContext
 
 
 def _copy(src, dst, *, ct=False):
@@ -106,11 +108,18 @@ def test_the_case_ct_makes_the_drr(lumbar_eos_ct_dir, tmp_path):
     case_dir = _copy(lumbar_eos_ct_dir, tmp_path / "ct", ct=True)
     case = read_case(case_dir)
     assert sorted(case.ct) == ["L3", "L4", "L5"] and case.ct_files["labels"] == "ct/labels.nii.gz"
-    res = run_case(case_dir, options=RunOptions(report=False, image_method="intensity")).result
+    res = run_case(case_dir, options=RunOptions(report=False, image_method="intensity",
+                                                match=MatchOptions(ct_drr="ct"))).result
     truth_rel = {k: v for k, v in res.errors.items()}
     for lv, r in res.levels.items():
         assert r.image_match.source == "ct" and r.image_refined, (lv, r.image_match.note)
     for lv, e in truth_rel.items():
+        assert np.abs(e[:3]).max() < 0.5 and np.abs(e[3:]).max() < 0.5, (lv, e)
+    # by default each level is matched with both DRRs, and the one that matches better stands
+    both = run_case(case_dir, options=RunOptions(report=False, image_method="intensity")).result
+    for lv, r in both.levels.items():
+        assert r.image_refined and r.image_match.source in ("ct", "mesh"), (lv, r.image_match.note)
+    for lv, e in both.errors.items():
         assert np.abs(e[:3]).max() < 0.5 and np.abs(e[3:]).max() < 0.5, (lv, e)
 
 
@@ -165,3 +174,16 @@ def test_the_report_marks_centre_only_and_unmatched_levels():
     js = c.to_json()
     assert js["fit_mode"] == "centre-only" and js["image_match"]["source"] == "mesh"
     assert js["d_mean_mm"] is None
+
+
+@pytest.mark.parametrize("setting, want", [("compare", ["mesh", "ct"]), ("ct", ["ct"]), ("mesh", ["mesh"])])
+def test_which_drrs_a_level_is_matched_with(lumbar_eos_ct_dir, tmp_path, setting, want):
+    case = read_case(_copy(lumbar_eos_ct_dir, tmp_path / "ct", ct=True))
+    options = RunOptions(match=MatchOptions(ct_drr=setting))
+    stage = IntensityStage(StageContext(case, build_cameras(case), options, lambda lv: options.fit,
+                                        lambda msg: None, {}))
+    assert stage.sources("L4") == want
+    assert stage.volume("L4", want[-1])[1] == want[-1]
+    # without the CT, the mesh alone
+    case.ct.pop("L4")
+    assert stage.sources("L4") == ["mesh"]
