@@ -11,7 +11,7 @@ from numba import njit
 
 __all__ = ["project_rational", "silhouette_segments", "bounds", "draw_segments", "outer_pieces", "outer_distances", "projected_distances",
            "outline_linearised", "nearest_jacobian", "active_subset",
-           "min_distances", "thickness", "line_profiles", "raster_sample", "profile_match", "edge_order", "face_frames",
+           "min_distances", "thickness", "line_profiles", "raster_sample", "profile_match", "edge_order", "merge_rounded", "face_frames",
            "beam_cosines"]
 
 
@@ -1010,6 +1010,48 @@ def profile_match(I, M, MO, nwin, nsh, sigma_i, sigma_m):
         r2[i] = R2[j]
         ok[i] = 0 < j < nshift - 1
     return delta, r2, ok
+
+
+@njit(cache=True, nogil=True)
+def merge_rounded(V32, scale):
+    """Vertices ``V32 (n, 3)`` float32 merged where their coordinates times ``scale``
+    round (half to even) to the same integers: ``(first (k,), inverse (n,))``, ``first``
+    the index of each merged vertex's first occurrence, in the order of first
+    occurrence, and ``inverse`` each input vertex's merged index. An open-addressing hash
+    table of the rounded triples (linear probing)."""
+    n = V32.shape[0]
+    size = 1
+    while size < 2 * n:
+        size *= 2
+    mask = size - 1
+    slot = np.full(size, -1, np.int64)            # merged index held in each slot
+    keys = np.empty((n, 3), np.int64)             # the rounded triple of each merged vertex
+    first = np.empty(n, np.int64)
+    inverse = np.empty(n, np.int64)
+    k = 0
+    for i in range(n):
+        a = np.int64(np.rint(np.float64(V32[i, 0]) * scale))
+        b = np.int64(np.rint(np.float64(V32[i, 1]) * scale))
+        c = np.int64(np.rint(np.float64(V32[i, 2]) * scale))
+        h = (a * np.int64(-7046029254386353131)) ^ (b * np.int64(-4658895280553007687)) ^ (c * np.int64(1609587929392839161))
+        h ^= h >> 29
+        j = h & mask
+        while True:
+            m = slot[j]
+            if m < 0:
+                slot[j] = k
+                keys[k, 0] = a
+                keys[k, 1] = b
+                keys[k, 2] = c
+                first[k] = i
+                inverse[i] = k
+                k += 1
+                break
+            if keys[m, 0] == a and keys[m, 1] == b and keys[m, 2] == c:
+                inverse[i] = m
+                break
+            j = (j + 1) & mask
+    return first[:k].copy(), inverse
 
 
 @njit(cache=True, nogil=True)

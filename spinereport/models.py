@@ -55,29 +55,9 @@ def _merge_vertices(V32: np.ndarray):
     """Vertices ``V32 (3m, 3)`` float32 of separate triangles merged where their coordinates round
     alike to :data:`_MERGE_DIGITS` decimals, in the order of first occurrence, and the
     faces ``(m, 3)`` over them: the same arrays as trimesh's ``process=True`` gives."""
-    # exact duplicates first (a vertex is in about six triangles), by a hash of the bits
-    # checked afterwards, then the rounding merge on the distinct ones
-    bits = np.ascontiguousarray(V32).view(np.uint32).reshape(-1, 3)
-    h = (bits[:, 0].astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)
-         ^ bits[:, 1].astype(np.uint64) * np.uint64(0xC2B2AE3D27D4EB4F) ^ bits[:, 2])
-    _, first, inv1 = np.unique(h, return_index=True, return_inverse=True)
-    if not np.array_equal(bits, bits[first][inv1]):           # a hash collision: no first stage
-        first, inv1 = np.arange(len(V32)), np.arange(len(V32))
-    order1 = np.argsort(first, kind="stable")                # distinct vertices by first occurrence
-    rank1 = np.empty(len(first), np.int64)
-    rank1[order1] = np.arange(len(first))
-    U = V32[first[order1]].astype(np.float64)
-    key = (U * 10.0 ** _MERGE_DIGITS).round().astype(np.int64)
-    order = np.lexsort((key[:, 2], key[:, 1], key[:, 0]))
-    k = key[order]
-    new = np.r_[True, (k[1:] != k[:-1]).any(axis=1)]
-    group = np.cumsum(new) - 1
-    lead = order[new]                                        # stable: each group's first
-    rank = np.empty(len(lead), np.int64)
-    rank[np.argsort(lead, kind="stable")] = np.arange(len(lead))
-    inv2 = np.empty(len(U), np.int64)
-    inv2[order] = rank[group]
-    return U[np.sort(lead)], inv2[rank1[inv1]].reshape(-1, 3)
+    V32 = np.ascontiguousarray(V32, dtype=np.float32)
+    first, inverse = K.merge_rounded(V32, 10.0 ** _MERGE_DIGITS)
+    return V32[first].astype(np.float64), inverse.reshape(-1, 3)
 
 
 def _binary_stl(path):
