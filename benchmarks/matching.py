@@ -193,7 +193,7 @@ def run_benchmark(args, log=print) -> dict:
                 for mode in args.modes:
                     for name, fit in _draws(args, system, spine, seed, mode, log):
                         for method in args.methods:
-                            if mode == "centres" and method in ("paper", "edges", "auto"):
+                            if mode == "centres" and method in ("paper", "edges"):
                                 continue
                             if method == "intensity-ct" and args.world == "clinic":
                                 continue
