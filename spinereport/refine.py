@@ -298,16 +298,14 @@ class MatchOptions:
             raise ValueError(f"ct_drr must be 'compare', 'ct' or 'mesh', got {self.ct_drr!r}")
 
 
-def level_volume(case: Case, level: str, options: MatchOptions, source: str | None = None
-                 ) -> tuple[VolumePyramid, str]:
-    """The level's :class:`~spinereport.intensity.VolumePyramid` and its source:
-    ``source`` ``"ct"`` (the case's CT within the level's label) or ``"mesh"`` (the
-    model); by default the CT when the case has the level's label, else the mesh."""
+def level_volume(case: Case, level: str, options: MatchOptions, source: str) -> tuple[VolumePyramid, str]:
+    """The level's :class:`~spinereport.intensity.VolumePyramid` from ``source``:
+    ``"ct"`` (the case's CT within the level's label) or ``"mesh"`` (the model)."""
     m = case.models[level]
-    ct = case.ct.get(level)
-    if source == "ct" and ct is None:
-        raise ValueError(f"the case has no CT label of {level}")
-    if ct is not None and source != "mesh":
+    if source == "ct":
+        ct = case.ct.get(level)
+        if ct is None:
+            raise ValueError(f"the case has no CT label of {level}")
         return VolumePyramid(BoneVolume.from_ct(ct.hu, ct.affine, ct.mask, m.frame_ct,
                                                 voxel_mm=options.ct_voxel_mm)), "ct"
     return VolumePyramid(BoneVolume.from_mesh(m.vertices, m.faces, voxel_mm=options.mesh_voxel_mm,
