@@ -63,7 +63,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from . import _kernels as K
-from .geometry import posed_rational
+from .geometry import _rational_of, posed_rational
 from .models import VertebraModel
 from .silhouette import MARGIN_PX, PIECE_PX, PROBE_STEPS, outer_segments, outline_distances, outline_nearest
 
@@ -280,27 +280,25 @@ class PoseCost:
         self.evaluations += 1
         pose = pose_from_params(params, self.base)
         active = self._within(pose)
-        stepped = []
+        stepped = np.empty((6, 4, 4))
         for k in range(6):
             pk = np.array(params, dtype=np.float64)
             pk[k] += step
             if k < 3:
-                stepped.append(pose_from_params(pk, self.base))
+                stepped[k] = pose_from_params(pk, self.base)
             else:
                 # a translation step keeps the pose's rotation (the same numbers)
-                T = pose.copy()
-                T[:3, 3] = self.base[:3, 3] + pk[3:]
-                stepped.append(T)
+                stepped[k] = pose
+                stepped[k, :3, 3] = self.base[:3, 3] + pk[3:]
         ds, Js, ws = [], [], []
         for i, (v, scale) in enumerate(zip(self.views, self._scales)):
             if active:
                 V, F, E, EF = self._active[i]
             else:
                 V, F, E, EF = self._vertices, self.model.faces, self.edges, self.edge_faces
-            A, B = posed_rational(v.camera, pose)
-            cams = [posed_rational(v.camera, P) for P in stepped]
-            As = np.ascontiguousarray([c[0] for c in cams], dtype=np.float64)
-            Bs = np.ascontiguousarray([c[1] for c in cams], dtype=np.float64)
+            A0, B0 = _rational_of(v.camera)
+            A, B = A0 @ pose, B0 @ pose
+            As, Bs = A0 @ stepped, B0 @ stepped
             pts = self._contours[i]
             if not self.holes:
                 # the same chain as below, in one compiled call
