@@ -11,7 +11,9 @@ compared with its reported SD: the coverage is the fraction of errors within ±1
 Rows: the absolute poses (``levels.<L>.pose_sd``; turns about the world axes and
 translations, split into the levels refined by image contours and the others), the
 relative poses (``relative.<L>.*_sd``), and the clinical parameters (per-level angles
-and intervertebral angles pooled over levels).
+and intervertebral angles pooled over levels). The Cobb angle is also split by whether
+the draw's image term scale of the turn about world Y (``uncertainty.image_scale``, the
+coronal tilts' component) was raised above 1.
 """
 from __future__ import annotations
 
@@ -60,11 +62,16 @@ def main(argv=None) -> int:
         for lv, r in rec["relative"].items():
             for i, c in enumerate(COMP):
                 rows[f"relative {c}"].append((r["err"][i], r["sd"][i]))
+        # the image term's scale of the turn about world Y (the coronal tilts') in this draw
+        scales = [r["scale"][1] for r in rec["levels"].values() if r["refined"] and r.get("scale")]
+        raised = "raised" if scales and max(scales) > 1.0 + 1e-9 else "1"
         for name, (deg, sd, err) in rec["clinical"].items():
             parts = name.split(".")
             key = name if name in CLINICAL else (f"{parts[0]}.*.{parts[2]}" if len(parts) == 3 else name)
             rows[key].append((err, sd))
             rows[f"{key} [{p.kind}]"].append((err, sd))
+            if key == "cobb" and scales:
+                rows[f"{key} [{p.kind}, ry image scale {raised}]"].append((err, sd))
     path = "picked points alone" if a.no_image_contours else "picked points and image contours"
     n_pat = len({p.name for p, _, _ in recs})
     print(f"Coverage of ±1.96 SD: {len(recs)} fits of {n_pat} patients ({path}; levels {a.levels})")
@@ -73,7 +80,8 @@ def main(argv=None) -> int:
              + [f"pose {c} (image-refined)" for c in COMP] + [f"relative {c}" for c in COMP]
              + [f"levels.*.{k}" for k in ("coronal", "sagittal", "axial")]
              + [f"intervertebral.*.{k}" for k in ("flexion", "lateral_bending", "axial")]
-             + [x for c in CLINICAL for x in (c, f"{c} [normal]", f"{c} [scoliotic]")])
+             + [x for c in CLINICAL for x in (c, f"{c} [normal]", f"{c} [scoliotic]")]
+             + [f"cobb [{k}, ry image scale {r}]" for k in ("normal", "scoliotic") for r in ("1", "raised")])
     for key in order:
         if key in rows:
             print(_row(key, rows[key]))
