@@ -27,7 +27,7 @@ L5), system, method and component (rx, ry, rz in degrees, tx, ty, tz in mm), it 
 usage: benchmarks/table1.py [--world clinic|clean] [--patients 3] [--draws 5]
                             [--first-seed 2000] [--levels C3-L5] [--pixel-mm MM]
                             [--methods both|plain|image] [--systems eos,conventional]
-                            [--rig RIG] [--work out/table1] [--json OUT.json] [--quick]
+                            [--rig RIG] [--visible-mm MM] [--work out/table1] [--json OUT.json] [--quick]
                             [--ct-protocol P [P ...]] [--bone-density adult]
 """
 from __future__ import annotations
@@ -139,11 +139,12 @@ def _with_points(case, raw):
 
 def run_benchmark(work: Path, *, world: str, seeds, draws: int, levels: str, pixel_mm=None,
                   methods=("plain", "image"), systems=("eos", "conventional"), rig=None, log=print,
-                  ct_protocol=None, bone_density="adult") -> dict:
+                  ct_protocol=None, bone_density="adult", visible_mm=None) -> dict:
     """Simulate, fit every draw of every patient; return region -> system -> method -> summary.
 
     With ``ct_protocol``, the cases' models come from ``spinereport models`` on a clinical
-    CT of that protocol and ``bone_density``; otherwise the paper's threshold models."""
+    CT of that protocol and ``bone_density``; otherwise the paper's threshold models.
+    ``visible_mm``: the clinic world's operators' edge (``simulate_case``'s)."""
     from spinereport.calibration import build_cameras
     from spinereport.case import read_case
     from spinereport.pipeline import RunOptions, fit_case
@@ -159,6 +160,8 @@ def run_benchmark(work: Path, *, world: str, seeds, draws: int, levels: str, pix
                     kw.update(models="ct", ct_protocol=ct_protocol, bone_density=bone_density)
                 if world == "clinic" and modality == "conventional" and rig:
                     kw["rig"] = rig
+                if world == "clinic" and visible_mm is not None:
+                    kw["visible_mm"] = visible_mm
                 simulate_case(case_dir, modality=modality, levels=levels, seed=seed, mode="phantom",
                               pixel_mm=pixel_mm, overwrite=True, **kw)
                 log(f"simulated {case_dir.name} in {time.perf_counter() - t:.0f} s")
@@ -237,6 +240,9 @@ def main(argv=None) -> int:
                     help="plain: the paper's method (--no-image-contours); image: with image contours")
     ap.add_argument("--systems", default="eos,conventional", help="comma-separated: eos, conventional")
     ap.add_argument("--rig", default=None, help="clinic world: the rotating table's marker rig")
+    ap.add_argument("--visible-mm", type=float, default=None,
+                    help="clinic world: the shadow (mm of bone) the operators see as a vertebra's edge "
+                         "(default the simulator's, spinereport.sim.operator.VISIBLE_MM)")
     ap.add_argument("--work", type=Path, default=None,
                     help="where the simulated cases are kept and reused (default out/table1-<world>)")
     ap.add_argument("--json", type=Path, default=None, help="also write the statistics here")
@@ -269,14 +275,17 @@ def main(argv=None) -> int:
         work = a.work or ROOT / "out" / (f"table1-{a.world}" + ("-quick" if a.quick else ""))
         if protocol is not None:
             work = work.with_name(f"{work.name}-{protocol}-{a.bone_density}")
+        if a.visible_mm is not None:
+            work = work.with_name(f"{work.name}-visible-{a.visible_mm:g}")
         work.mkdir(parents=True, exist_ok=True)
         stats = run_benchmark(work, world=a.world, seeds=seeds, draws=a.draws, levels=a.levels,
                               pixel_mm=a.pixel_mm, methods=methods, systems=systems, rig=a.rig,
                               log=lambda m: print(m, file=sys.stderr, flush=True),
-                              ct_protocol=protocol, bone_density=a.bone_density)
+                              ct_protocol=protocol, bone_density=a.bone_density, visible_mm=a.visible_mm)
         models = ("the paper's threshold models" if protocol is None else
                   f"models from spinereport models on a clinical CT ({protocol}, {a.bone_density} bone)")
-        head = (f"world {a.world}: {a.patients} patient(s) x {a.draws} draw(s) per system, seeds {seeds[0]}-{seeds[-1]}, "
+        vis = f", operators' edge at {a.visible_mm:g} mm of bone" if a.visible_mm is not None else ""
+        head = (f"world {a.world}{vis}: {a.patients} patient(s) x {a.draws} draw(s) per system, seeds {seeds[0]}-{seeds[-1]}, "
                 f"levels {a.levels}, pixel {str(a.pixel_mm) + ' mm' if a.pixel_mm else 'the paper' + chr(39) + 's'}, "
                 f"{models}")
         for meth in methods:

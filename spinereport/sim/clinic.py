@@ -23,6 +23,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ..levels import LEVELS
+from .operator import VISIBLE_MM
 
 __all__ = ["CLINIC_PLACEMENT", "patient_vertebrae", "radiographs", "Shot", "operator_points", "Draw"]
 
@@ -229,8 +230,10 @@ class Draw:
     points: dict
 
 
-def operator_points(shot: Shot, cams, spacing_mm, *, levels, W, verts, n: int, rng) -> list:
-    """``n`` operators' picks of every level in both views (:class:`Draw` each)."""
+def operator_points(shot: Shot, cams, spacing_mm, *, levels, W, verts, n: int, rng,
+                    visible_mm: float = VISIBLE_MM) -> list:
+    """``n`` operators' picks of every level in both views (:class:`Draw` each), on the
+    outlines where each vertebra's own shadow reaches ``visible_mm`` of bone."""
     from ..models import mesh_edges
     from .operator import draw_operator, pick_centre_operator, pick_visible, visible_outline
 
@@ -243,7 +246,8 @@ def operator_points(shot: Shot, cams, spacing_mm, *, levels, W, verts, n: int, r
             if view not in shot.own[lv]:
                 raise ValueError(f"{lv} is outside the {view} radiograph")
             r0, c0, img = shot.own[lv][view]
-            outlines[lv, view] = visible_outline(cam.project(Vw), v.faces, img, (r0, c0), spacing_mm, edges=e)
+            outlines[lv, view] = visible_outline(cam.project(Vw), v.faces, img, (r0, c0), spacing_mm, edges=e,
+                                                 threshold=visible_mm)
     draws = []
     for _ in range(n):
         op = draw_operator(rng)

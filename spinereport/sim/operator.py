@@ -39,8 +39,13 @@ import numpy as np
 from ..models import mesh_edges
 from ..silhouette import outer_segments
 
-__all__ = ["outline_points", "pick_contour", "pick_centre", "detect_markers", "Operator", "draw_operator",
+__all__ = ["VISIBLE_MM", "outline_points", "pick_contour", "pick_centre", "detect_markers", "Operator", "draw_operator",
            "VisibleOutline", "visible_outline", "pick_visible", "pick_centre_operator"]
+
+
+#: The clinic world's operators see a vertebra's edge where its own shadow (line integral
+#: blurred by the detector) reaches this thickness of bone, mm.
+VISIBLE_MM = 0.6
 
 
 def outline_points(uv, faces, *, edges=None, step_px: float = 0.5) -> np.ndarray:
@@ -188,7 +193,7 @@ class VisibleOutline:
     corner: np.ndarray
 
 
-def visible_outline(uv, faces, own, origin, spacing_mm, *, edges=None, threshold: float = 0.6,
+def visible_outline(uv, faces, own, origin, spacing_mm, *, edges=None, threshold: float = VISIBLE_MM,
                     reach_mm: tuple = (1.0, 2.5)) -> VisibleOutline:
     """Where a vertebra's outline is visible in a radiograph.
 

@@ -64,6 +64,7 @@ from scipy.spatial.transform import Rotation
 from ..geometry import EOSView, PinholeView
 from ..levels import level_index
 from .anatomy import MEAN_LUMBAR_LEVELS, PROCEDURAL_LEVELS, Vertebra, mean_lumbar_vertebrae, procedural_vertebra
+from .operator import VISIBLE_MM
 from .spine import STANDING, SUPINE, Posture, parse_levels, spine_poses
 
 __all__ = ["EOS_DEFAULTS", "CONVENTIONAL_DEFAULTS", "simulate_case", "add_arguments", "run",
@@ -250,7 +251,7 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
                   models: str = "threshold", ct_protocol: str = "spine-1.0", bone_density: str = "adult",
                   write_ct: bool = False, overwrite: bool = False, verbose: bool = False,
                   world: str = "clean", operators: int = 1, rig: str | None = None,
-                  arms: str | None = None) -> Path:
+                  arms: str | None = None, visible_mm: float = VISIBLE_MM) -> Path:
     """Write a simulated case with ground truth.
 
     Parameters
@@ -332,6 +333,10 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
         Clinic world, rotating table: one of :data:`~spinereport.sim.rigs.RIGS`
         (default ``"oblique"``, the clean world's panels), built as a user would from
         the seed.
+    visible_mm : float
+        Clinic world: the thickness of the vertebra's own shadow (mm of bone, blurred by
+        the detector) that the operators see as its edge
+        (:func:`~spinereport.sim.operator.visible_outline`).
     arms : {"forward", "clavicles"}, optional
         Clinic world: the standing arm position (default: drawn from the seed; the
         rotating table's subject holds the clavicles).
@@ -393,7 +398,8 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
                   anatomy=anatomy, n_contour=int(n_contour), pixel_mm=pixel_mm,
                   ct_noise_hu=float(ct_noise_hu), threshold_hu=float(threshold_hu), step_mm=float(step_mm),
                   models=models, ct_protocol=ct_protocol, bone_density=bone_density,
-                  world=world, operators=int(operators), rig=rig, arms=arms)
+                  world=world, operators=int(operators), rig=rig, arms=arms,
+                  **({"visible_mm": float(visible_mm)} if visible_mm != VISIBLE_MM else {}))
     streams = np.random.SeedSequence(int(seed)).spawn(8)
     rng_post, rng_place, rng_ct, rng_cam, rng_img, rng_pick, rng_mark, rng_clinical = (
         np.random.default_rng(s) for s in streams)
@@ -535,7 +541,7 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
     if world == "clinic":
         t = time.perf_counter()
         draws = clinic.operator_points(shot, cams, spacing, levels=lv_names, W=W, verts=verts, n=operators,
-                                       rng=clinic_rngs["operators"])
+                                       rng=clinic_rngs["operators"], visible_mm=visible_mm)
         points = draws[0].points
         extra_points = [dr.points for dr in draws[1:]]
         operator_params = [dr.operator.to_json() for dr in draws]
