@@ -1082,6 +1082,47 @@ def edge_order(lo, hi, n_vertices):
 
 
 @njit(cache=True, nogil=True)
+def closed_mesh_edges(F, n_vertices):
+    """The unique edges ``(k, 2)`` (low, high vertex) of the triangles ``F (m, 3)`` and
+    the two faces beside each ``(k, 2)``, ordered as :func:`edge_order` orders them, and
+    True; or empty arrays and False when an edge is not shared by exactly two faces.
+    :func:`spinereport.models.mesh_edges` without pinched edges, in one call."""
+    m = F.shape[0]
+    n = 3 * m
+    lo = np.empty(n, np.int64)
+    hi = np.empty(n, np.int64)
+    fid = np.empty(n, np.int64)
+    for k in range(3):
+        for f in range(m):
+            a, b = F[f, k], F[f, (k + 1) % 3]
+            i = k * m + f
+            lo[i] = min(a, b)
+            hi[i] = max(a, b)
+            fid[i] = f
+    order = edge_order(lo, hi, n_vertices)
+    edges = np.empty((n // 2, 2), np.int64)
+    faces = np.empty((n // 2, 2), np.int64)
+    j = 0
+    i = 0
+    while i < n:
+        a = order[i]
+        if i + 1 >= n:
+            return edges[:0], faces[:0], False
+        b = order[i + 1]
+        if lo[b] != lo[a] or hi[b] != hi[a]:
+            return edges[:0], faces[:0], False
+        if i + 2 < n:
+            c = order[i + 2]
+            if lo[c] == lo[a] and hi[c] == hi[a]:
+                return edges[:0], faces[:0], False
+        edges[j, 0], edges[j, 1] = lo[a], hi[a]
+        faces[j, 0], faces[j, 1] = fid[a], fid[b]
+        j += 1
+        i += 2
+    return edges[:j], faces[:j], True
+
+
+@njit(cache=True, nogil=True)
 def face_frames(V, F):
     """Unit normals ``(m, 3)`` (``(b - a) × (c - a)``, zero-length ones left unscaled) and
     centroids ``(m, 3)`` of the triangles ``F`` of ``V``: the same numbers as numpy's

@@ -199,6 +199,10 @@ def mesh_edges(faces: np.ndarray, *, pair_pinched: bool = False, vertices: np.nd
         four faces, two running each way).
     """
     F = np.asarray(faces, dtype=np.int64)
+    if len(F):
+        edges, edge_faces, closed = K.closed_mesh_edges(np.ascontiguousarray(F), int(F.max()) + 1)
+        if closed:
+            return edges, edge_faces
     e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
     fid = np.tile(np.arange(len(F)), 3)
     lo, hi = np.minimum(e[:, 0], e[:, 1]), np.maximum(e[:, 0], e[:, 1])

@@ -52,6 +52,22 @@ def test_mesh_edges_of_a_closed_mesh():
         assert {a, b} <= set(m.faces[f0]) and {a, b} <= set(m.faces[f1])
 
 
+def test_mesh_edges_of_a_closed_mesh_are_its_edges_in_low_high_order():
+    """The compiled path gives the edges sorted by (low, high) vertex, stably, with the
+    two faces beside each in the order the faces' edges are listed (as the general path)."""
+    rng = np.random.default_rng(5)
+    m = trimesh.creation.icosphere(subdivisions=3)
+    F = m.faces[rng.permutation(len(m.faces))]
+    F = np.roll(F, rng.integers(0, 3), axis=1)
+    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    fid = np.tile(np.arange(len(F)), 3)
+    lo, hi = e.min(axis=1), e.max(axis=1)
+    o = np.lexsort((hi, lo))
+    E, EF = mesh_edges(F)
+    assert np.array_equal(E, np.column_stack([lo, hi])[o][0::2])
+    assert np.array_equal(EF, np.column_stack([fid[o][0::2], fid[o][1::2]]))
+
+
 def test_mesh_edges_rejects_open_mesh():
     m = trimesh.creation.icosphere(subdivisions=1)
     with pytest.raises(MeshError, match="not shared by exactly two"):
