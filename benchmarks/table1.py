@@ -27,7 +27,8 @@ L5), system, method and component (rx, ry, rz in degrees, tx, ty, tz in mm), it 
 usage: benchmarks/table1.py [--world clinic|clean] [--patients 3] [--draws 5]
                             [--first-seed 2000] [--levels C3-L5] [--pixel-mm MM]
                             [--methods both|plain|image] [--systems eos,conventional]
-                            [--rig RIG] [--visible-mm MM] [--work out/table1] [--json OUT.json] [--quick]
+                            [--rig RIG] [--visible-mm MM] [--reference-points N]
+                            [--work out/table1] [--json OUT.json] [--quick]
                             [--ct-protocol P [P ...]] [--bone-density adult]
 """
 from __future__ import annotations
@@ -139,12 +140,13 @@ def _with_points(case, raw):
 
 def run_benchmark(work: Path, *, world: str, seeds, draws: int, levels: str, pixel_mm=None,
                   methods=("plain", "image"), systems=("eos", "conventional"), rig=None, log=print,
-                  ct_protocol=None, bone_density="adult", visible_mm=None) -> dict:
+                  ct_protocol=None, bone_density="adult", visible_mm=None, run_options=None) -> dict:
     """Simulate, fit every draw of every patient; return region -> system -> method -> summary.
 
     With ``ct_protocol``, the cases' models come from ``spinereport models`` on a clinical
     CT of that protocol and ``bone_density``; otherwise the paper's threshold models.
-    ``visible_mm``: the clinic world's operators' edge (``simulate_case``'s)."""
+    ``visible_mm``: the clinic world's operators' edge (``simulate_case``'s).
+    ``run_options``: more ``RunOptions`` fields for every fit (a dict)."""
     from spinereport.calibration import build_cameras
     from spinereport.case import read_case
     from spinereport.pipeline import RunOptions, fit_case
@@ -171,7 +173,8 @@ def run_benchmark(work: Path, *, world: str, seeds, draws: int, levels: str, pix
                 c = _with_points(case, _draw_points(case_dir, d))
                 for meth in methods:
                     t = time.perf_counter()
-                    result = fit_case(c, acq, options=RunOptions(image_contours=METHODS[meth], report=False))
+                    result = fit_case(c, acq, options=RunOptions(image_contours=METHODS[meth], report=False,
+                                                                 **(run_options or {})))
                     failed = [lv for lv, r in result.levels.items() if r.status != "ok"]
                     log(f"{case_dir.name} draw {d} {meth}: {time.perf_counter() - t:.0f} s"
                         + (f"; failed: {failed}" if failed else ""))
@@ -240,6 +243,9 @@ def main(argv=None) -> int:
                     help="plain: the paper's method (--no-image-contours); image: with image contours")
     ap.add_argument("--systems", default="eos,conventional", help="comma-separated: eos, conventional")
     ap.add_argument("--rig", default=None, help="clinic world: the rotating table's marker rig")
+    ap.add_argument("--reference-points", type=int, default=None,
+                    help="most image contour points per view of a reference vertebra "
+                         "(RunOptions.image_reference_points; default the run's)")
     ap.add_argument("--visible-mm", type=float, default=None,
                     help="clinic world: the shadow (mm of bone) the operators see as a vertebra's edge "
                          "(default the simulator's, spinereport.sim.operator.VISIBLE_MM)")
@@ -281,11 +287,16 @@ def main(argv=None) -> int:
         stats = run_benchmark(work, world=a.world, seeds=seeds, draws=a.draws, levels=a.levels,
                               pixel_mm=a.pixel_mm, methods=methods, systems=systems, rig=a.rig,
                               log=lambda m: print(m, file=sys.stderr, flush=True),
-                              ct_protocol=protocol, bone_density=a.bone_density, visible_mm=a.visible_mm)
+                              ct_protocol=protocol, bone_density=a.bone_density, visible_mm=a.visible_mm,
+                              run_options=({"image_reference_points": a.reference_points}
+                                           if a.reference_points is not None else None))
         models = ("the paper's threshold models" if protocol is None else
                   f"models from spinereport models on a clinical CT ({protocol}, {a.bone_density} bone)")
         vis = f", operators' edge at {a.visible_mm:g} mm of bone" if a.visible_mm is not None else ""
-        head = (f"world {a.world}{vis}: {a.patients} patient(s) x {a.draws} draw(s) per system, seeds {seeds[0]}-{seeds[-1]}, "
+        if a.reference_points is not None:
+            vis += f", references' image points at most {a.reference_points}"
+        head = (f"world {a.world}{vis}: {a.patients} patient(s) x {a.draws} draw(s) per system, "
+                f"seeds {seeds[0]}-{seeds[-1]}, "
                 f"levels {a.levels}, pixel {str(a.pixel_mm) + ' mm' if a.pixel_mm else 'the paper' + chr(39) + 's'}, "
                 f"{models}")
         for meth in methods:
