@@ -13,9 +13,11 @@ densely as in a run). With a perfect model every shift would equal the view's of
 per level and view this prints the median of ``shift − offset`` (mm) over the samples on
 each side of the outline (left, right: normals mostly along the image columns; top,
 bottom: along the rows), and the share of samples more than 0.3 mm from the offset.
-Then the case is run with the default options and with the reference's image points
-capped at the other levels' number, and each level's pose error (turns about the world
-axes, deg; translation, mm) is printed.
+The same detection on a radiograph of the same surfaces as uniform solids (ray lengths
+inside the meshes, blurred as the detector blurs; no torso, CT density or noise) shows
+what the geometry alone leaves. Then the case is run with the default options and with
+the reference's image points capped at the other levels' number, and each level's pose
+error (turns about the world axes, deg; translation, mm) is printed.
 """
 from __future__ import annotations
 
@@ -76,6 +78,28 @@ def main(argv=None) -> int:
                               for k, m in _sides(e).items())
             print(f"  {lv:4s}{' (ref)' if lv in refs else '      '} {parts}   |Δ| > 0.3 mm: "
                   f"{np.mean(np.abs(dl) > 0.3):.0%} of {len(dl)}")
+    # the same detection on a radiograph of the same surfaces as uniform solids (each ray's
+    # length inside the meshes, the detector's blur; no torso, no CT density, no noise)
+    import cv2
+
+    from spinereport.sim import drr
+
+    print("the same on a radiograph of the true surfaces as uniform solids (no torso, CT density or noise)")
+    for v in VIEWS:
+        img = np.zeros(case.images[v].shape)
+        for lv, T in truth.items():
+            m = case.models[lv]
+            drr.add_mesh(img, acq.cameras[v], m.vertices @ T[:3, :3].T + T[:3, 3], m.faces)
+        s_row, s_col = case.spacing_mm
+        img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), sigmaX=0.3 / s_col, sigmaY=0.3 / s_row)
+        det = detect_view(img.astype(np.float64), acq.cameras[v], case.models, truth, case.spacing_mm,
+                          levels=list(truth), order=order, dense=refs, options=EdgeOptions())
+        dl = np.concatenate([e.delta for e in det.values()])
+        offset = float(np.median(dl))
+        worst = max(abs(float(np.median(e.delta[m] - offset))) for e in det.values()
+                    for m in _sides(e).values() if m.any())
+        print(f"{v}: offset {offset:+.3f} mm, largest side median {worst:.3f} mm, "
+              f"|Δ| > 0.3 mm: {np.mean(np.abs(dl - offset) > 0.3):.1%} of {len(dl)}")
     print("pose error of each level, rx ry rz (deg) / tx ty tz (mm)")
     others = EdgeOptions().max_points
     for name, opt in (("default", RunOptions(report=False)),
