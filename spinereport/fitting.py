@@ -63,7 +63,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from . import _kernels as K
-from .geometry import _rational_of, posed_rational
+from .geometry import posed_rational
 from .models import VertebraModel
 from .silhouette import MARGIN_PX, PIECE_PX, PROBE_STEPS, outer_segments, outline_distances, outline_nearest
 
@@ -296,9 +296,8 @@ class PoseCost:
                 V, F, E, EF = self._active[i]
             else:
                 V, F, E, EF = self._vertices, self.model.faces, self.edges, self.edge_faces
-            A0, B0 = _rational_of(v.camera)
-            A, B = A0 @ pose, B0 @ pose
-            As, Bs = A0 @ stepped, B0 @ stepped
+            A, B = posed_rational(v.camera, pose)
+            As, Bs = posed_rational(v.camera, stepped)
             pts = self._contours[i]
             if not self.holes:
                 # the same chain as below, in one compiled call

@@ -200,7 +200,8 @@ class PinholeView:
 
 def posed_rational(camera, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """:meth:`Camera.rational` of ``camera`` for points given in a frame at ``pose``
-    (4×4, local → world): ``[p, 1]`` of the world point is ``pose @ [x, 1]``."""
+    (4×4, local → world): ``[p, 1]`` of the world point is ``pose @ [x, 1]``. A stack of
+    poses ``(..., 4, 4)`` gives the stack of cameras."""
     A, B = _rational_of(camera)
     return A @ pose, B @ pose
 
