@@ -91,7 +91,8 @@ def main(argv=None) -> int:
             m = case.models[lv]
             drr.add_mesh(img, acq.cameras[v], m.vertices @ T[:3, :3].T + T[:3, 3], m.faces)
         s_row, s_col = case.spacing_mm
-        img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), sigmaX=0.3 / s_col, sigmaY=0.3 / s_row)
+        blur = EdgeOptions().blur_mm               # the detector blur the edge stage assumes
+        img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), sigmaX=blur / s_col, sigmaY=blur / s_row)
         det = detect_view(img.astype(np.float64), acq.cameras[v], case.models, truth, case.spacing_mm,
                           levels=list(truth), order=order, dense=refs, options=EdgeOptions())
         dl = np.concatenate([e.delta for e in det.values()])

@@ -457,19 +457,20 @@ class IntensityStage:
         centre-only levels. Every posed contour level near one to be matched casts its
         shadow into the prediction."""
         contour = [lv for lv, r in results.items() if r.status == "ok" and r.fit_mode == "contours"]
-        todo = contour if levels is None else [lv for lv in contour if lv in set(levels)]
-        near = set(todo) | set(self.case.centre_only)
+        wanted = None if levels is None else set(levels)
+        matched = [lv for lv in contour if wanted is None or lv in wanted]
+        centre_only = [lv for lv in self.case.levels if lv in self.case.centre_only]
+        near = set(matched) | set(centre_only)
         for lv in contour:
             self.poses[lv] = results[lv].pose
             if any(abs(level_index(lv) - level_index(q)) <= self.o.neighbours for q in near):
                 self.volume(lv)
         for _ in range(max(1, self.o.passes)):
-            for lv in todo:
+            for lv in matched:
                 self.match_contour(lv, results[lv])
-        todo = [lv for lv in self.case.levels if lv in self.case.centre_only]
-        if todo:
+        if centre_only:
             centres = self._triangulated_centres()
-            for lv in self._nearest_first(todo):
+            for lv in self._nearest_first(centre_only):
                 results[lv] = self.fit_centre_only(lv, centres)
 
     # ------------------------------------------------------------ contour levels
