@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 # What the product needs (off-screen rendering, WeasyPrint's PDF), and what only the
 # tests add (PDF pages to images, a browser for the HTML report, TLS for the mail tests).
 APT_RUN  := libosmesa6 libgl1 libglu1-mesa libpango-1.0-0 libpangoft2-1.0-0 \
-            libharfbuzz0b fonts-dejavu-core
+            libharfbuzz0b libharfbuzz-subset0 fonts-dejavu-core
 APT_TEST := poppler-utils chromium openssl
 APT_PACKAGES ?= $(APT_RUN)
 STAMP  := $(VENV)/.installed
