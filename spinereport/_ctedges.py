@@ -205,8 +205,9 @@ def sample_profiles_at(hu, affine, points, normals, t):
 
 
 def _slice_plane_offsets(affine, points, normals, reach):
-    """Offsets along each normal (``(n, k)`` mm) where it crosses the slice planes (the
-    planes of the third index's voxel centres) within ``±reach``, and which are in range."""
+    """Offsets along each normal (``(n, k)`` mm, ascending along each row, as
+    :func:`_clear_of` takes them) where it crosses the slice planes (the planes of the
+    third index's voxel centres) within ``±reach``, and which are in range."""
     A = np.asarray(affine, float)
     a3 = A[:3, 2] / np.linalg.norm(A[:3, 2])
     W = float(np.linalg.norm(A[:3, 2]))
@@ -216,7 +217,8 @@ def _slice_plane_offsets(affine, points, normals, reach):
     rate = (normals @ a3) / W                           # slices per mm along the normal
     K = int(np.ceil(reach * np.abs(rate).max())) + 1
     ks = np.floor(k0)[:, None] + np.arange(-K, K + 2)[None, :]
-    t = (ks - k0[:, None]) / np.where(np.abs(rate) > 1e-9, rate, 1e-9)[:, None]
+    # a normal pointing down the slice axis meets the planes in descending order
+    t = np.sort((ks - k0[:, None]) / np.where(np.abs(rate) > 1e-9, rate, 1e-9)[:, None], axis=1)
     return t, np.abs(t) <= reach
 
 

@@ -83,6 +83,49 @@ def test_auto_surface_moves_a_biased_label_to_the_edge():
     assert auto.refined_fraction > 0.8
 
 
+def _slice_ct(spacing, radius=12.0, centre=(0.3, -0.2, 0.4), *, blur=0.8, cortex=0.4, rng=None, sub=15):
+    """A ball (with a cortex) as a thick-slice CT sees it: blurred in-plane by a Gaussian
+    of ``blur`` mm, each slice the mean over its thickness (``sub`` sub-slices); the ball
+    and the slice's voxel-centre z coordinates."""
+    spacing = np.asarray(spacing, float)
+    n = np.ceil(2 * (radius + 8) / spacing).astype(int)
+    origin = -spacing * (n - 1) / 2
+    A = np.eye(4)
+    A[:3, :3] = np.diag(spacing)
+    A[:3, 3] = origin
+    x, y, z = (origin[k] + spacing[k] * np.arange(n[k]) for k in range(3))
+    X, Y = np.meshgrid(x, y, indexing="ij")
+    hu = np.full(n, 40.0)
+    for d in (np.arange(sub) + 0.5) / sub - 0.5:
+        for k, zk in enumerate(z):
+            r = np.sqrt((X - centre[0]) ** 2 + (Y - centre[1]) ** 2 + (zk + d * spacing[2] - centre[2]) ** 2)
+            v = 160.0 * ndtr((radius - r) / blur)
+            v += 1100.0 * cortex * np.exp(-0.5 * ((r - radius + cortex / 2) / blur) ** 2) / (blur * np.sqrt(2 * np.pi))
+            hu[:, :, k] += v / sub
+    if rng is not None:
+        hu += rng.normal(0.0, 10.0, hu.shape)
+    return hu.astype(np.float32), A, z
+
+
+def test_edges_down_the_slices_are_found_beside_a_lower_neighbour():
+    """A ball on 3 mm slices, its label 1 mm too large, the next vertebrae's labels 5 mm
+    above and below it: profiles down the slice axis are cut where they reach the lower
+    neighbour, as those up it are at the upper one, so both faces are fitted alike."""
+    centre = np.array([0.3, -0.2, 0.4])
+    hu, A, z = _slice_ct((0.7, 0.7, 3.0), centre=centre, rng=np.random.default_rng(3))
+    ball = trimesh.creation.icosphere(subdivisions=4, radius=13.0)
+    V, N = ball.vertices + centre, ball.vertex_normals
+    others = np.zeros(hu.shape, bool)
+    others[:, :, np.abs(z - centre[2]) > 17.0] = True
+    alone, w_alone, _ = ce.edge_offsets(hu, A, V, N)
+    off, w, _ = ce.edge_offsets(hu, A, V, N, others=others)
+    for cap in (N[:, 2] > 0.9, N[:, 2] < -0.9):
+        assert cap.sum() > 50
+        assert (w[cap] > 0).mean() > 0.9
+        np.testing.assert_allclose(off[cap], alone[cap])          # nothing of the neighbours in reach
+        assert abs(np.median(off[cap]) + 1.0) < 0.45                 # the edge lies 1 mm inside
+
+
 def test_edge_model_finds_a_thin_cortex_edge_where_half_maximum_does_not():
     """Profiles across a blurred thin cortex over low-density bone: the fitted edge is
     within 0.1 mm, the half-maximum crossing lies outside by more than 0.3 mm."""
