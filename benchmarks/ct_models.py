@@ -133,22 +133,31 @@ def simulate(work: Path, *, protocol, density, levels, seed, modality="eos", pix
     return case
 
 
-def surface_distances(V, Vt, Ft):
-    """|distance| (mm) of points ``V`` to the true surface (point-to-plane near it)."""
+def signed_surface_distances(V, Vt, Ft):
+    """Distance (mm) of points ``V`` to the true surface, + outside it (point-to-plane
+    near it, the nearest sample's side beyond 1 mm)."""
     import trimesh
     from scipy.spatial import cKDTree
 
     m = trimesh.Trimesh(Vt, Ft, process=False)
     pts, fi = trimesh.sample.sample_surface(m, 300000, seed=0)
     d, i = cKDTree(pts).query(V)
-    return np.abs(np.where(d < 1.0, ((V - pts[i]) * m.face_normals[fi][i]).sum(1), d))
+    side = ((V - pts[i]) * m.face_normals[fi][i]).sum(1)
+    return np.where(d < 1.0, side, np.copysign(d, side))
+
+
+def surface_distances(V, Vt, Ft):
+    """|distance| (mm) of points ``V`` to the true surface (point-to-plane near it)."""
+    return np.abs(signed_surface_distances(V, Vt, Ft))
 
 
 def sim(work: Path, *, protocols, densities, levels, seed, modes) -> None:
     print(f"simulated clinical CTs, levels {levels}, seed {seed}: model surface to the true surface "
           f"(median over the model's vertices), body centre error, largest axis error")
+    print("(up, down: signed median distance, + outside, of the model's vertices whose normal looks up or "
+          "down the slice axis, |n_z| > 0.7; far: share of those more than 0.8 mm outside)")
     print(f"{'protocol':12s}{'bone':14s}{'surface':9s}{'level':6s}{'|surf| med':>11s}{'p90':>6s}{'centre':>8s}"
-          f"{'axes':>7s}{'vol/true':>9s}{'s':>6s}")
+          f"{'axes':>7s}{'vol/true':>9s}{'s':>6s}{'up':>7s}{'far':>5s}{'down':>7s}{'far':>5s}")
     pooled = {}
     for protocol in protocols:
         for density in densities:
@@ -165,7 +174,12 @@ def sim(work: Path, *, protocols, densities, levels, seed, modes) -> None:
                     if b.status != "ok":
                         print(f"{protocol:12s}{density:14s}{mode:9s}{lv:6s} failed: {b.reason}")
                         continue
-                    d = surface_distances(b.vertices, Vt, Ft)
+                    sd = signed_surface_distances(b.vertices, Vt, Ft)
+                    d = np.abs(sd)
+                    nz = _vertex_normals(b.vertices, b.faces)[:, 2]
+                    faces_z = []
+                    for sel in (nz > 0.7, nz < -0.7):
+                        faces_z += [np.median(sd[sel]), np.mean(sd[sel] > 0.8)] if sel.any() else [np.nan, np.nan]
                     ce = float(np.linalg.norm(b.frame[:3, 3] - np.asarray(frames[lv])[:3, 3]))
                     ae = float(axis_angles_deg(b.anatomical[:3, :3],
                                                np.asarray(frames["anatomical"][lv])[:3, :3]).max()) \
@@ -174,7 +188,8 @@ def sim(work: Path, *, protocols, densities, levels, seed, modes) -> None:
 
                     vr = b.checks.model_volume_mm3 / trimesh.Trimesh(Vt, Ft).volume
                     print(f"{protocol:12s}{density:14s}{mode:9s}{lv:6s}{np.median(d):11.3f}"
-                          f"{np.percentile(d, 90):6.2f}{ce:8.2f}{ae:7.2f}{vr:9.3f}{dt:6.1f}")
+                          f"{np.percentile(d, 90):6.2f}{ce:8.2f}{ae:7.2f}{vr:9.3f}{dt:6.1f}"
+                          f"{faces_z[0]:+7.2f}{faces_z[1]:5.0%}{faces_z[2]:+7.2f}{faces_z[3]:5.0%}")
                     pooled.setdefault(mode, []).append((np.median(d), ce, ae))
     for mode, rows in pooled.items():
         R = np.array(rows)
