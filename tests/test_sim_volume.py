@@ -105,3 +105,24 @@ def test_clinical_labels_are_like_a_networks(clinical):
     t12 = ct.labels == inv["T12"]
     ribs = np.isin(ct.labels, [103, 115])
     assert ribs.any() and (ndimage.binary_dilation(t12) & ribs).any()
+
+
+@pytest.mark.parametrize("width", [2.0, 2.33, 3.0, 8.33, 10.0])
+def test_the_scanners_box_blur_is_centred_and_as_wide_as_asked(width):
+    """The pixel's and the slice's box on the fine grid: a step's half-way crossing stays
+    where the step is (an even-sized uniform filter moves it half a sample), and a unit
+    spike spreads over exactly ``width`` samples."""
+    from spinereport.sim.volume import _box
+
+    step = np.zeros(41, np.float32)
+    step[20:] = 1.0
+    _box(step, width, 0)
+    i = int(np.argmax(step >= 0.5))
+    crossing = i - 1 + (0.5 - step[i - 1]) / (step[i] - step[i - 1])
+    assert crossing == pytest.approx(19.5, abs=1e-4)
+    spike = np.zeros((5, 41), np.float64)
+    spike[:, 20] = 1.0
+    _box(spike, width, 1)
+    assert spike.sum(axis=1) == pytest.approx(np.ones(5))
+    assert (spike > 0).sum(axis=1)[0] == 2 * int(np.ceil(width / 2.0 - 0.5)) + 1
+    assert spike[0, 20] == pytest.approx(1.0 / width)

@@ -380,7 +380,7 @@ def clinical_ct(surfaces: dict, *, protocol: CTProtocol, density: BoneDensity, r
         del mu
         for value, occf in fracs:
             for ax in range(3):
-                ndimage.uniform_filter1d(occf, max(1, int(round(s[ax] / f))), axis=ax, output=occf)
+                _box(occf, s[ax] / f, ax)
             cover = ndimage.map_coordinates(occf, coords, order=1, mode="constant", cval=0.0) + eta[sl]
             win = (cover > 0.5) & (cover > best[sl])
             best[sl][win] = cover[win]
@@ -434,15 +434,26 @@ def _window_bone(V, F, ribs, f_origin, f, nf, *, density, cancellous_hu, hu_soft
     return mu, fracs
 
 
+def _box(x, width: float, axis: int) -> None:
+    """``x`` averaged, in place, over a box ``width`` samples wide (not necessarily a
+    whole number) centred on each sample: the samples the box covers in part are weighted
+    by the part covered. (An even-sized ``uniform_filter1d`` would move the content half a
+    sample.)"""
+    half = width / 2.0
+    k = np.arange(-int(np.ceil(half)), int(np.ceil(half)) + 1)
+    w = np.clip(np.minimum(k + 0.5, half) - np.maximum(k - 0.5, -half), 0.0, None)
+    ndimage.convolve1d(x, (w / w.sum()).astype(x.dtype), axis=axis, output=x, mode="nearest")
+
+
 def _scanner_blur(mu, protocol: CTProtocol, f: float) -> None:
     """The protocol's point-spread function on a fine grid of step ``f``, in place: the
     pixel's box and the kernel's Gaussian in-plane, the slice's box (and a little Gaussian)
     along z."""
     sig_xy = protocol.kernel_fwhm_mm / 2.3548
     for ax in (0, 1):
-        ndimage.uniform_filter1d(mu, max(1, int(round(protocol.pixel_mm / f))), axis=ax, output=mu)
+        _box(mu, protocol.pixel_mm / f, ax)
         ndimage.gaussian_filter1d(mu, sig_xy / f, axis=ax, output=mu, truncate=3.0)
-    ndimage.uniform_filter1d(mu, max(1, int(round(protocol.slice_mm / f))), axis=2, output=mu)
+    _box(mu, protocol.slice_mm / f, 2)
     ndimage.gaussian_filter1d(mu, 0.25 / f, axis=2, output=mu, truncate=3.0)
 
 
