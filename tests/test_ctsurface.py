@@ -84,9 +84,9 @@ def test_auto_surface_moves_a_biased_label_to_the_edge():
 
 
 def _slice_ct(spacing, radius=12.0, centre=(0.3, -0.2, 0.4), *, blur=0.8, cortex=0.4, rng=None, sub=15):
-    """A ball (with a cortex) as a thick-slice CT sees it: blurred in-plane by a Gaussian
-    of ``blur`` mm, each slice the mean over its thickness (``sub`` sub-slices); the ball
-    and the slice's voxel-centre z coordinates."""
+    """A ball (with a cortex) as a thick-slice CT sees it, its edge blurred by a Gaussian
+    of ``blur`` mm along the radius and each slice the mean over its thickness (``sub``
+    sub-slices): the CT (HU), its affine and the slices' centre z (mm)."""
     spacing = np.asarray(spacing, float)
     n = np.ceil(2 * (radius + 8) / spacing).astype(int)
     origin = -spacing * (n - 1) / 2
@@ -117,7 +117,7 @@ def test_edges_down_the_slices_are_found_beside_a_lower_neighbour():
     V, N = ball.vertices + centre, ball.vertex_normals
     others = np.zeros(hu.shape, bool)
     others[:, :, np.abs(z - centre[2]) > 17.0] = True
-    alone, w_alone, _ = ce.edge_offsets(hu, A, V, N)
+    alone, _, _ = ce.edge_offsets(hu, A, V, N)
     off, w, _ = ce.edge_offsets(hu, A, V, N, others=others)
     for cap in (N[:, 2] > 0.9, N[:, 2] < -0.9):
         assert cap.sum() > 50
