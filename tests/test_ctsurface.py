@@ -8,16 +8,23 @@ from spinereport import _ctedges as ce
 from spinereport.ctsurface import SurfaceOptions, clean_label, keep_largest_piece, label_surface, taubin_smooth
 
 
-def _sphere_ct(spacing, radius=12.0, centre=(0.3, -0.2, 0.4), *, extent=None, blur=0.6, cortex=0.0, rng=None):
-    """A ball on an anisotropic grid (half-width ``extent + 8`` mm): its label (voxel
-    centres inside), and a CT of it."""
-    spacing = np.asarray(spacing, float)
-    n = np.ceil(2 * ((radius if extent is None else extent) + 8) / spacing).astype(int)
+def _centred_grid(spacing, half_width):
+    """A voxel grid of ``spacing`` (mm) centred on the origin, ``half_width`` mm either
+    way: its voxel -> mm affine and the voxel centres' coordinates along each axis."""
+    n = np.ceil(2 * half_width / spacing).astype(int)
     origin = -spacing * (n - 1) / 2
     A = np.eye(4)
     A[:3, :3] = np.diag(spacing)
     A[:3, 3] = origin
-    P = np.stack(np.meshgrid(*[origin[k] + spacing[k] * np.arange(n[k]) for k in range(3)], indexing="ij"), -1)
+    return A, [origin[k] + spacing[k] * np.arange(n[k]) for k in range(3)]
+
+
+def _sphere_ct(spacing, radius=12.0, centre=(0.3, -0.2, 0.4), *, extent=None, blur=0.6, cortex=0.0, rng=None):
+    """A ball on an anisotropic grid (half-width ``extent + 8`` mm): its label (voxel
+    centres inside), and a CT of it."""
+    spacing = np.asarray(spacing, float)
+    A, axes = _centred_grid(spacing, (radius if extent is None else extent) + 8)
+    P = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
     r = np.linalg.norm(P - centre, axis=-1)
     s = np.sqrt(blur ** 2 + (spacing ** 2 / 12).mean())
     hu = 40.0 + 160.0 * ndtr((radius - r) / s)
@@ -88,14 +95,9 @@ def _slice_ct(spacing, radius=12.0, centre=(0.3, -0.2, 0.4), *, blur=0.8, cortex
     of ``blur`` mm along the radius and each slice the mean over its thickness (``sub``
     sub-slices): the CT (HU), its affine and the slices' centre z (mm)."""
     spacing = np.asarray(spacing, float)
-    n = np.ceil(2 * (radius + 8) / spacing).astype(int)
-    origin = -spacing * (n - 1) / 2
-    A = np.eye(4)
-    A[:3, :3] = np.diag(spacing)
-    A[:3, 3] = origin
-    x, y, z = (origin[k] + spacing[k] * np.arange(n[k]) for k in range(3))
+    A, (x, y, z) = _centred_grid(spacing, radius + 8)
     X, Y = np.meshgrid(x, y, indexing="ij")
-    hu = np.full(n, 40.0)
+    hu = np.full((len(x), len(y), len(z)), 40.0)
     for d in (np.arange(sub) + 0.5) / sub - 0.5:
         for k, zk in enumerate(z):
             r = np.sqrt((X - centre[0]) ** 2 + (Y - centre[1]) ** 2 + (zk + d * spacing[2] - centre[2]) ** 2)
