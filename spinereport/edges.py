@@ -11,9 +11,10 @@ against the model's own projection:
    pose (:func:`spinereport.silhouette.outer_segments`), every ``step_mm``, with their
    outward unit normals ``N`` (towards the side the model's shadow does not cover).
 2. **Model profiles.** The model's *thickness image*: per detector position, the length
-   of the ray inside the mesh (:func:`spinereport._kernels.thickness`, at 1.5 times the
-   detector resolution, the vertices projected by the case's own camera model), summed
-   with the neighbouring levels' at their fitted poses, since their shadows overlap.
+   of the ray inside the mesh (:func:`spinereport._kernels.thickness`, on a raster of at
+   most ``raster_mm`` and at most a detector pixel, the vertices projected by the case's
+   own camera model), summed with the neighbouring levels' at their fitted poses, since
+   their shadows overlap.
 3. **Matching.** Along each normal, the image profile ``I(s)`` (averaged over five
    parallel lines 0.25 mm apart, smoothed by a Gaussian of ``sigma_mm``) is regressed on
    ``a + c s + b M(s - δ)`` where ``M`` is the model profile with this level's part
@@ -85,8 +86,10 @@ class EdgeOptions:
     max_level_spread_mm: float = 0.75
     #: Levels either side whose shadows are added to the model's profile.
     neighbours: int = 2
-    #: Thickness raster resolution, per detector pixel.
-    raster_up: float = 1.5
+    #: Largest step of the thickness raster (mm at the detector); never coarser than the
+    #: detector's pixel. Its profile is smoothed by ``hypot(sigma_mm, blur_mm)``, so a
+    #: finer raster changes no shift.
+    raster_mm: float = 0.18
     #: Most image contour points used per level and view (evenly thinned).
     max_points: int = 150
     #: Most outline samples matched per level and view (evenly thinned first), and for
@@ -221,13 +224,14 @@ def detect_view(image: np.ndarray, camera, models: dict, poses: dict, spacing_mm
     needed = [lv for lv in poses
               if any(abs(order[lv] - order[q]) <= options.neighbours for q in levels)]
     uv, rasters = {}, {}
+    up = max(1.0, min(spacing_mm) / options.raster_mm)
     for lv in needed:
         T = poses[lv]
         m = models[lv]
         A, B = posed_rational(camera, T)
         uv[lv] = K.project_rational(np.ascontiguousarray(m.vertices, dtype=np.float64), A, B)
         V = m.vertices @ T[:3, :3].T + T[:3, 3]
-        rasters[lv] = thickness_raster(uv[lv], camera.depth(V), m.faces, options.raster_up)
+        rasters[lv] = thickness_raster(uv[lv], camera.depth(V), m.faces, up)
     out = {}
     for lv in levels:
         m = models[lv]
