@@ -59,6 +59,10 @@ def add_arguments(ap):
     ap.add_argument("--levels", default="T1-L5")
     ap.add_argument("--pixel-mm", type=float, default=None, help="detector pixel (default the systems')")
     ap.add_argument("--no-image-contours", action="store_true", help="the picked points alone")
+    ap.add_argument("--image-method", default="auto", choices=("auto", "edges", "intensity", "edges+intensity"),
+                    help="the image stage (RunOptions.image_method); other than auto, its draws are kept apart")
+    ap.add_argument("--match-references", action="store_true",
+                    help="under auto, match the references too (RunOptions.image_match_references; kept apart)")
     ap.add_argument("--first-draw", type=int, default=0)
     ap.add_argument("--recompute", action="store_true",
                     help="recompute the SDs and parameters from the stored fits (no refitting)")
@@ -150,9 +154,12 @@ def _refit_free(case, acq, fits, options):
 
 
 def run_draws(work: Path, patients, *, draws: int, levels: str, pixel_mm=None, image_contours=True,
-              first_draw: int = 0, recompute: bool = False, log=None):
+              first_draw: int = 0, recompute: bool = False, log=None, image_method: str = "auto",
+              match_references: bool = False):
     """Records ``(patient, draw, record)`` of every patient and draw (computed or reused;
-    with ``recompute``, what follows the fits is computed again from the stored fits)."""
+    with ``recompute``, what follows the fits is computed again from the stored fits).
+    ``image_method`` and ``match_references`` are the run's options of those names; the
+    draws of each such variant are stored apart from the default's."""
     from spinereport.calibration import build_cameras
     from spinereport.case import VIEWS, Picks, read_case
     from spinereport.pipeline import RunOptions, fit_case
@@ -160,10 +167,16 @@ def run_draws(work: Path, patients, *, draws: int, levels: str, pixel_mm=None, i
 
     log = log or (lambda m: print(m, file=sys.stderr, flush=True))
     out = []
-    options = RunOptions(image_contours=image_contours, report=False)
+    variant = image_contours and (image_method != "auto" or match_references)
+    if recompute and variant:
+        raise ValueError("--recompute keeps no intensity match's curvature: refit the variant instead")
+    options = RunOptions(image_contours=image_contours, report=False, image_method=image_method,
+                         image_match_references=match_references)
+    suffix = "clicks" if not image_contours else "image" + (
+        f"-{image_method.replace('+', '-')}" if image_method != "auto" else "") + ("-refs" if match_references else "")
     for p in patients:
         d = case_dir(work, p, levels, pixel_mm)
-        store = d.parent / f"{d.name}-draws-{'image' if image_contours else 'clicks'}"
+        store = d.parent / f"{d.name}-draws-{suffix}"
         store.mkdir(exist_ok=True)
         case = acq = None
         for k in range(first_draw, first_draw + draws):

@@ -28,6 +28,7 @@ usage: benchmarks/table1.py [--world clinic|clean] [--patients 3] [--draws 5]
                             [--first-seed 2000] [--levels C3-L5] [--pixel-mm MM]
                             [--methods both|plain|image] [--systems eos,conventional]
                             [--rig RIG] [--visible-mm MM] [--reference-points N]
+                            [--image-method auto|edges|intensity|edges+intensity] [--match-references]
                             [--work out/table1] [--json OUT.json] [--quick]
                             [--ct-protocol P [P ...]] [--bone-density adult]
 """
@@ -257,6 +258,10 @@ def main(argv=None) -> int:
                          "(thin-0.6, spine-1.0, iso-1.5, chest-2.5, abdomen-3.0); a table per protocol")
     ap.add_argument("--bone-density", default="adult", choices=("young", "adult", "osteoporotic"),
                     help="bone of the clinical CTs (with --ct-protocol)")
+    ap.add_argument("--image-method", default=None, choices=("auto", "edges", "intensity", "edges+intensity"),
+                    help="the image stage of the image method (RunOptions.image_method; default the run's)")
+    ap.add_argument("--match-references", action="store_true",
+                    help="under auto, match the references too (RunOptions.image_match_references)")
     ap.add_argument("--quick", action="store_true",
                     help="for development: one patient, two draws, T10-L5 at 0.5 mm")
     a = ap.parse_args(argv)
@@ -275,6 +280,13 @@ def main(argv=None) -> int:
         if p not in CT_PROTOCOLS:
             ap.error(f"--ct-protocol {p!r}: choose from {', '.join(CT_PROTOCOLS)}")
     seeds = list(range(a.first_seed, a.first_seed + a.patients))
+    run_options = {}
+    if a.reference_points is not None:
+        run_options["image_reference_points"] = a.reference_points
+    if a.image_method is not None:
+        run_options["image_method"] = a.image_method
+    if a.match_references:
+        run_options["image_match_references"] = True
     t0 = time.perf_counter()
     out = {}
     for protocol in a.ct_protocol or [None]:
@@ -288,13 +300,16 @@ def main(argv=None) -> int:
                               pixel_mm=a.pixel_mm, methods=methods, systems=systems, rig=a.rig,
                               log=lambda m: print(m, file=sys.stderr, flush=True),
                               ct_protocol=protocol, bone_density=a.bone_density, visible_mm=a.visible_mm,
-                              run_options=({"image_reference_points": a.reference_points}
-                                           if a.reference_points is not None else None))
+                              run_options=run_options)
         models = ("the paper's threshold models" if protocol is None else
                   f"models from spinereport models on a clinical CT ({protocol}, {a.bone_density} bone)")
         vis = f", operators' edge at {a.visible_mm:g} mm of bone" if a.visible_mm is not None else ""
         if a.reference_points is not None:
             vis += f", references' image points at most {a.reference_points}"
+        if a.image_method is not None:
+            vis += f", image stage {a.image_method}"
+        if a.match_references:
+            vis += ", references matched"
         head = (f"world {a.world}{vis}: {a.patients} patient(s) x {a.draws} draw(s) per system, "
                 f"seeds {seeds[0]}-{seeds[-1]}, "
                 f"levels {a.levels}, pixel {str(a.pixel_mm) + ' mm' if a.pixel_mm else 'the paper' + chr(39) + 's'}, "

@@ -3,6 +3,7 @@
 
 usage: benchmarks/uncertainty.py [--draws 20] [--patients all] [--levels T1-L5] [--work DIR]
                                  [--pixel-mm MM] [--no-image-contours]
+                                 [--image-method METHOD] [--match-references]
 
 The same simulated patients and draws as ``clinical.py`` (``_draws.py``; records are
 shared). For every fitted quantity with a truth, the error (estimate − truth) is
@@ -51,6 +52,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     recs = _draws.run_draws(a.work, _draws.chosen(a.patients), draws=a.draws, levels=a.levels,
                             pixel_mm=a.pixel_mm, image_contours=not a.no_image_contours, first_draw=a.first_draw,
+                            image_method=a.image_method, match_references=a.match_references,
                             recompute=a.recompute)
     rows = defaultdict(list)
     for p, k, rec in recs:
@@ -73,6 +75,8 @@ def main(argv=None) -> int:
             if key == "cobb" and scales:
                 rows[f"{key} [{p.kind}, ry image scale {raised}]"].append((err, sd))
     path = "picked points alone" if a.no_image_contours else "picked points and image contours"
+    if not a.no_image_contours and (a.image_method != "auto" or a.match_references):
+        path += f" ({a.image_method}" + (", references matched)" if a.match_references else ")")
     n_pat = len({p.name for p, _, _ in recs})
     print(f"Coverage of ±1.96 SD: {len(recs)} fits of {n_pat} patients ({path}; levels {a.levels})")
     print(f"{'component':<44}{'n':>6}{'cover %':>9}{'rms z':>8}{'med SD':>10}{'RMSE':>10}")

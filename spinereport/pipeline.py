@@ -72,6 +72,13 @@ class RunOptions:
     image_method: str = "auto"
     #: The intensity stage's settings.
     match: MatchOptions = field(default_factory=MatchOptions)
+    #: Under ``auto``, match the reference vertebrae too, from their edges' refit. An
+    #: outline leaves a vertebra's coronal tilt and axial rotation least determined, and a
+    #: reference's turn is multiplied by the distance to every level of its region; the
+    #: match also sees its end plates and pedicles. Off by default: the references'
+    #: sagittal tilt gets worse, and their SDs come out too small (``benchmarks/README.md``,
+    #: "Matching the references").
+    image_match_references: bool = False
     #: Image contour (edge stage) rounds, for the other levels and for the references.
     image_rounds: int = 2
     image_reference_rounds: int = 2
@@ -238,8 +245,9 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
         if intensity:
             for lv in case.centre_only:
                 del results[lv]
+            refs = set(case.references.values()) if options.image_match_references else set()
             refine_with_intensity(ctx, results, levels=[
-                lv for lv, r in results.items() if not r.image_refined] if method == "auto" else None)
+                lv for lv, r in results.items() if not r.image_refined or lv in refs] if method == "auto" else None)
         if quick:
             polish_unrefined(ctx, results)
     results = {lv: results[lv] for lv in case.levels if lv in results}

@@ -187,3 +187,23 @@ def test_which_drrs_a_level_is_matched_with(lumbar_eos_ct_dir, tmp_path, setting
     # without the CT, the mesh alone
     case.ct.pop("L4")
     assert stage.sources("L4") == ["mesh"]
+
+
+def test_under_auto_the_references_alone_can_be_matched_after_their_edges(lumbar_eos_dir):
+    case = read_case(lumbar_eos_dir)
+    acq = build_cameras(case)
+    from spinereport.pipeline import fit_case
+
+    base = fit_case(case, acq, options=RunOptions(report=False))
+    res = fit_case(case, acq, options=RunOptions(report=False, image_match_references=True))
+    refs = set(case.references.values()) & set(case.levels)
+    assert refs == {"L5"}
+    for lv, r in res.levels.items():
+        assert r.status == "ok" and r.image_refined, (lv, r.reason)
+        if lv in refs:
+            assert r.image_method == "intensity" and r.image_match.refined, r.image_match.note
+            # matched from where the edges left it, so not where they left it
+            assert base.levels[lv].image_method == "edges"
+            assert not np.allclose(r.pose, base.levels[lv].pose)
+        else:
+            assert r.image_method == "edges" and np.allclose(r.pose, base.levels[lv].pose), lv
