@@ -66,9 +66,11 @@ class RunOptions:
     #: :mod:`spinereport.intensity`), ``"edges+intensity"`` (the edges' refit, then the
     #: match from it), or ``"auto"``: the edges, then the match for the levels the edges
     #: did not refine and for the centre-only levels. Auto by default: where the edges
-    #: follow the outlines they are the cheaper and as accurate, and where they do not
-    #: (models from a thick-sliced CT, cluttered radiographs) the match still gains
-    #: over the picked points alone (``benchmarks/README.md``).
+    #: follow the outlines they are two to four times cheaper and their SDs are
+    #: calibrated, and where they do not (models from a thick-sliced CT, cluttered
+    #: radiographs) the match still gains over the picked points alone. The match alone
+    #: is the more accurate in the coronal tilt, the axial rotation and the lateral
+    #: translation, but its SDs are too small (``benchmarks/README.md``).
     image_method: str = "auto"
     #: The intensity stage's settings.
     match: MatchOptions = field(default_factory=MatchOptions)
