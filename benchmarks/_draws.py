@@ -51,6 +51,13 @@ PATIENTS = (
 )
 
 
+def check_arguments(ap, a):
+    """Refuse what :func:`run_draws` cannot do, as an argument error."""
+    if a.recompute and not a.no_image_contours and (a.image_method != "auto" or a.match_references):
+        ap.error("--recompute keeps no intensity match's curvature: refit --image-method or "
+                 "--match-references draws instead (without --recompute)")
+
+
 def add_arguments(ap):
     ap.add_argument("--work", type=Path, default=ROOT / "out" / "clinical-bench",
                     help="where the simulated patients and their draws are kept (reused)")

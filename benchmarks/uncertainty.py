@@ -50,6 +50,7 @@ def main(argv=None) -> int:
     _draws.add_arguments(ap)
     ap.add_argument("--draws", type=int, default=20, help="click draws per patient (at least 20)")
     a = ap.parse_args(argv)
+    _draws.check_arguments(ap, a)
     recs = _draws.run_draws(a.work, _draws.chosen(a.patients), draws=a.draws, levels=a.levels,
                             pixel_mm=a.pixel_mm, image_contours=not a.no_image_contours, first_draw=a.first_draw,
                             image_method=a.image_method, match_references=a.match_references,
