@@ -45,12 +45,16 @@ own; :func:`fit_covariance` alone uses the fit's own points.
 
 The image term also carries errors that no residual shows as noise, the same at every
 click draw (the model's surface against the radiograph's edge). The fit to the picked
-points alone is an independent, unbiased measurement of the same pose whose covariance
-is calibrated, so the refined fits' disagreement with it says how large those are:
-:func:`image_scale` scales each refined covariance per component by the ``λ_k ≥ 1`` that
-solves the moment equation ``Σ_l Δ_lk² / (var_picked,lk + λ_k var_refined,lk) = n``
-over the case's ``n`` refined levels (``Δ`` refined − picked-only pose). No factor is
-tuned: each is estimated from the case's own residuals.
+points alone is an unbiased measurement of the same pose whose covariance is
+calibrated, so the refined fits' disagreement with it says how large those are. The
+refined fit uses the same picked points, so the two are not independent: with the
+picked-only variance ``a`` and the refined ``r``, the difference ``Δ`` (refined −
+picked-only pose) has the variance ``(a − r)²/a + s² r (a − r)/a`` when the image term's
+errors have ``s²`` times their nominal variance (``a − r`` when they are as nominal).
+:func:`image_scale` solves ``Σ_l Δ_lk² / var(Δ_lk; s_k²) = n`` per component over the
+case's ``n`` refined levels for ``s_k² ≥ 1``, and scales each level's refined variance
+by ``r/a + s_k² (1 − r/a)``, the refined fit's variance under that ``s_k²``. No factor
+is tuned: each is estimated from the case's own residuals.
 
 **Intensity-matched levels** (:func:`with_image_match`): the pose of a level refined by
 the intensity match (:mod:`spinereport.intensity`) minimises the picked points' term
@@ -464,12 +468,16 @@ def image_scale(deltas, picked_var, refined_var, *, max_scale: float = 1e4) -> n
     """How much the image-refined fits' variances must grow for their disagreement with
     the fits to the picked points alone to be what the two SDs say.
 
-    The picked points are an independent, unbiased measurement of each pose whose
-    covariance is calibrated; the difference ``Δ`` between a level's refined and
-    picked-only poses then has variance ``var_picked + var_refined`` per component when
-    the refined SD is right. Per component ``k``, ``λ_k`` solves the moment equation
-    ``Σ_l Δ_lk² / (var_picked,lk + λ_k var_refined,lk) = n`` over the ``n`` levels
-    (at least 1: the SD is never made smaller).
+    A refined fit uses the picked points too, so it is not independent of the
+    picked-only fit: if its covariance is right, ``Δ`` (refined − picked-only) has the
+    variance ``a − r`` per component (``a`` the picked-only variance, ``r`` the
+    refined's). If instead the image term's errors have ``s²`` times their nominal
+    variance, the refined fit's variance is ``r²/a + s² r (a − r)/a`` and ``Δ``'s is
+    ``(a − r)²/a + s² r (a − r)/a`` (the refined fit as the weighted mean of the picked
+    points' estimate and the image term's). Per component, ``s²`` solves the moment
+    equation ``Σ_l Δ_l² / var(Δ_l; s²) = n`` over the ``n`` levels where ``a > r``, at
+    least 1; each level's variance factor is then ``r/a + s² (1 − r/a)`` (between 1 and
+    ``s²``: the picked points' share of the refined fit needs none).
 
     Parameters
     ----------
@@ -477,21 +485,23 @@ def image_scale(deltas, picked_var, refined_var, *, max_scale: float = 1e4) -> n
 
     Returns
     -------
-    (6,) float64
+    (n, 6) float64
+        Each level's variance factor per component (1 where nothing is estimated).
     """
     D = np.asarray(deltas, dtype=np.float64).reshape(-1, 6)
     P = np.asarray(picked_var, dtype=np.float64).reshape(-1, 6)
     R = np.asarray(refined_var, dtype=np.float64).reshape(-1, 6)
-    out = np.ones(6)
+    out = np.ones(D.shape)
     for k in range(6):
-        ok = np.isfinite(D[:, k]) & np.isfinite(P[:, k]) & np.isfinite(R[:, k]) & (R[:, k] > 0)
+        ok = (np.isfinite(D[:, k]) & np.isfinite(P[:, k]) & np.isfinite(R[:, k]) & (R[:, k] > 0)
+              & (P[:, k] > R[:, k]))
         n = int(ok.sum())
         if n < MIN_SCALE_LEVELS:
             continue
-        d2, p, r = D[ok, k] ** 2, P[ok, k], R[ok, k]
+        d2, a, r = D[ok, k] ** 2, P[ok, k], R[ok, k]
 
-        def excess(lam):
-            return float(np.sum(d2 / (p + lam * r))) - n
+        def excess(s2):
+            return float(np.sum(d2 / ((a - r) ** 2 / a + s2 * r * (a - r) / a))) - n
 
         if excess(1.0) <= 0:
             continue
@@ -501,7 +511,9 @@ def image_scale(deltas, picked_var, refined_var, *, max_scale: float = 1e4) -> n
         for _ in range(60):
             mid = 0.5 * (lo + hi)
             lo, hi = (mid, hi) if excess(mid) > 0 else (lo, mid)
-        out[k] = 0.5 * (lo + hi)
+        s2 = 0.5 * (lo + hi)
+        share = np.where(ok, np.clip(R[:, k] / np.where(P[:, k] > 0, P[:, k], np.inf), 0.0, 1.0), 0.0)
+        out[:, k] = share + s2 * (1.0 - share)
     return out
 
 
@@ -601,7 +613,7 @@ def level_uncertainties(case, acquisition, results: dict, *, options, caches: di
         group = [lv for lv in refined if results[lv].image_method == method]
         if len(group) < MIN_SCALE_LEVELS:
             continue
-        deltas, pv, rv = [], [], []
+        deltas, pv, rv, scaled = [], [], [], []
         for lv in group:
             r = results[lv]
             views = [ViewData(v, acquisition.cameras[v], case.points[lv][v].contour, case.spacing_mm) for v in VIEWS]
@@ -615,7 +627,11 @@ def level_uncertainties(case, acquisition, results: dict, *, options, caches: di
             deltas.append(pose_difference(r.pose, r.picked_pose))
             pv.append(np.diag(up.cov))
             rv.append(np.diag(out[lv].cov))
-        lam = image_scale(deltas, pv, rv)
-        for lv in group:
-            out[lv] = out[lv].scaled(lam)
+            scaled.append(lv)
+        if not scaled:
+            continue
+        factors = dict(zip(scaled, image_scale(deltas, pv, rv)))
+        largest = np.max(list(factors.values()), axis=0)
+        for lv in group:              # a level without its picked-only fit: the largest
+            out[lv] = out[lv].scaled(factors.get(lv, largest))
     return out
