@@ -79,7 +79,7 @@ class RunOptions:
     #: reference's turn is multiplied by the distance to every level of its region; the
     #: match also sees its end plates and pedicles. Off by default: the references'
     #: sagittal tilt gets worse, and their SDs come out too small (``benchmarks/README.md``,
-    #: "Matching the references").
+    #: "The image stages over Table 1").
     image_match_references: bool = False
     #: Image contour (edge stage) rounds, for the other levels and for the references.
     image_rounds: int = 2
