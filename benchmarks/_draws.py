@@ -51,11 +51,19 @@ PATIENTS = (
 )
 
 
+RECOMPUTE_REFUSED = ("--recompute keeps no intensity match's curvature: refit --image-method or "
+                     "--match-references draws instead (without --recompute)")
+
+
+def _variant(image_contours: bool, image_method: str, match_references: bool) -> bool:
+    """Whether the draws are of an image stage other than the default's."""
+    return image_contours and (image_method != "auto" or match_references)
+
+
 def check_arguments(ap, a):
     """Refuse what :func:`run_draws` cannot do, as an argument error."""
-    if a.recompute and not a.no_image_contours and (a.image_method != "auto" or a.match_references):
-        ap.error("--recompute keeps no intensity match's curvature: refit --image-method or "
-                 "--match-references draws instead (without --recompute)")
+    if a.recompute and _variant(not a.no_image_contours, a.image_method, a.match_references):
+        ap.error(RECOMPUTE_REFUSED)
 
 
 def add_arguments(ap):
@@ -174,9 +182,8 @@ def run_draws(work: Path, patients, *, draws: int, levels: str, pixel_mm=None, i
 
     log = log or (lambda m: print(m, file=sys.stderr, flush=True))
     out = []
-    variant = image_contours and (image_method != "auto" or match_references)
-    if recompute and variant:
-        raise ValueError("--recompute keeps no intensity match's curvature: refit the variant instead")
+    if recompute and _variant(image_contours, image_method, match_references):
+        raise ValueError(RECOMPUTE_REFUSED)
     options = RunOptions(image_contours=image_contours, report=False, image_method=image_method,
                          image_match_references=match_references)
     suffix = "clicks" if not image_contours else "image" + (
