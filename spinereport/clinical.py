@@ -436,6 +436,12 @@ def plane_of_maximum_curvature(Ru, Rl) -> tuple[float, float]:
 #: curvature); the stream is seeded, so a case always gives the same SDs.
 CURVE_DRAWS = 400
 
+#: The bias of a maximum over noisy pairs (a Cobb angle) per unit of the draws' mean
+#: excess over the estimate. On a straight spine the estimate is the range of tilts
+#: with errors of SD σ and the draws' the range of errors of SD σ√2, so the draws exceed
+#: the estimate by (√2 − 1) times the estimate's own bias: the factor is 1/(√2 − 1).
+MAXIMUM_BIAS_FACTOR = 1.0 / (np.sqrt(2.0) - 1.0)
+
 
 def _draw_rotations(R, cov, rng, draws):
     """``(draws, 3, 3)`` rotations ``R`` turned by draws of the fit parameters' rotation
@@ -528,14 +534,14 @@ def spine_parameters(poses: dict, anatomical: dict | None = None, *, covariances
             # tilts (a Cobb angle) is biased upward, most on a straight spine; the draws'
             # mean excess b over the estimate shows the bias only in part (the estimate
             # has already taken the largest of its noisy pairs), so its SD is
-            # sqrt(SD_draws² + (2b)²)
+            # sqrt(SD_draws² + (MAXIMUM_BIAS_FACTOR b)²)
             x = draws[key] - est[key][0]
             x = np.mod(x + period / 2, period) - period / 2
             x = x[np.isfinite(x)]
             if len(x) < 2:
                 return NAN
             if maximum:
-                return float(np.sqrt(np.var(x, ddof=1) + (2.0 * np.mean(x)) ** 2))
+                return float(np.sqrt(np.var(x, ddof=1) + (MAXIMUM_BIAS_FACTOR * np.mean(x)) ** 2))
             return float(np.sqrt(np.mean(x ** 2)))
 
         spread = {k: spread_of(k, maximum=True) for k in ("cobb", "pmc_cobb", "above", "below")}
