@@ -122,7 +122,7 @@ def _record(case, result) -> dict:
         if r.status != "ok":
             continue
         rec["levels"][lv] = {"err": pose_error(r.pose, case.truth[lv]).tolist(), "sd": r.pose_sd.tolist(),
-                             "refined": bool(r.image_refined),
+                             "refined": bool(r.image_refined), "method": r.image_method,
                              "scale": (r.uncertainty.image_scale.tolist() if r.uncertainty is not None else None)}
     for lv, rp in result.relative.items():
         if lv in result.errors:
@@ -145,10 +145,19 @@ def _fits(result) -> dict:
         out[lv] = {"status": r.status, "reason": r.reason}
         if r.status == "ok":
             out[lv].update({"pose": np.asarray(r.pose).tolist(), "refined": bool(r.image_refined),
+                            "image_method": r.image_method,
                             "picked_pose": None if r.picked_pose is None else np.asarray(r.picked_pose).tolist(),
                             "image_px": {v: np.asarray(p).tolist() for v, p in r.image_contour_px.items()},
                             "d_mean_mm": r.d_mean_mm, "seconds": r.seconds})
     return out
+
+
+def _stored_method(fit) -> str:
+    """The image stage of a fit stored without its name: the edges where it kept image
+    contour points, else the intensity match (``auto`` runs it where the edges declined)."""
+    if not fit["refined"]:
+        return ""
+    return "edges" if any(len(p) for p in fit["image_px"].values()) else "intensity"
 
 
 def _refit_free(case, acq, fits, options):
@@ -163,6 +172,7 @@ def _refit_free(case, acq, fits, options):
             continue
         levels[lv] = LevelResult(lv, "ok", pose=np.asarray(f["pose"]), d_mean_mm=f["d_mean_mm"],
                                  seconds=f["seconds"], image_refined=f["refined"],
+                                 image_method=f.get("image_method", _stored_method(f)),
                                  picked_pose=None if f.get("picked_pose") is None else np.asarray(f["picked_pose"]),
                                  image_contour_px={v: np.asarray(p) for v, p in f["image_px"].items()})
     return case_result(case, acq, levels, options=options)

@@ -12,9 +12,14 @@ compared with its reported SD: the coverage is the fraction of errors within ±1
 Rows: the absolute poses (``levels.<L>.pose_sd``; turns about the world axes and
 translations, split into the levels refined by image contours and the others), the
 relative poses (``relative.<L>.*_sd``), and the clinical parameters (per-level angles
-and intervertebral angles pooled over levels). The Cobb angle is also split by whether
-the draw's image term scale of the turn about world Y (``uncertainty.image_scale``, the
-coronal tilts' component) was raised above 1.
+and intervertebral angles pooled over levels), each also split by straight and scoliotic
+spines.
+
+``--calibrate`` also prints, per component, the variance factor that would put 95 % of
+the edge-refined poses' errors within ±1.96 SD of their covariance before the edge
+stage's factor (``uncertainty.IMAGE_VARIANCE_FACTOR``), over all the patients and per
+system and per half of the patients (``-a``, ``-b``): one half's factor checked on the
+other half is a held-out test of the calibration.
 """
 from __future__ import annotations
 
@@ -49,6 +54,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     _draws.add_arguments(ap)
     ap.add_argument("--draws", type=int, default=20, help="click draws per patient (at least 20)")
+    ap.add_argument("--calibrate", action="store_true",
+                    help="also print the edge stage's variance factors that the draws call for")
     a = ap.parse_args(argv)
     _draws.check_arguments(ap, a)
     recs = _draws.run_draws(a.work, _draws.chosen(a.patients), draws=a.draws, levels=a.levels,
@@ -65,16 +72,11 @@ def main(argv=None) -> int:
         for lv, r in rec["relative"].items():
             for i, c in enumerate(COMP):
                 rows[f"relative {c}"].append((r["err"][i], r["sd"][i]))
-        # the image term's scale of the turn about world Y (the coronal tilts') in this draw
-        scales = [r["scale"][1] for r in rec["levels"].values() if r["refined"] and r.get("scale")]
-        raised = "raised" if scales and max(scales) > 1.0 + 1e-9 else "1"
         for name, (deg, sd, err) in rec["clinical"].items():
             parts = name.split(".")
             key = name if name in CLINICAL else (f"{parts[0]}.*.{parts[2]}" if len(parts) == 3 else name)
             rows[key].append((err, sd))
             rows[f"{key} [{p.kind}]"].append((err, sd))
-            if key == "cobb" and scales:
-                rows[f"{key} [{p.kind}, ry image scale {raised}]"].append((err, sd))
     path = "picked points alone" if a.no_image_contours else "picked points and image contours"
     if not a.no_image_contours and (a.image_method != "auto" or a.match_references):
         path += f" ({a.image_method}" + (", references matched)" if a.match_references else ")")
@@ -85,12 +87,33 @@ def main(argv=None) -> int:
              + [f"pose {c} (image-refined)" for c in COMP] + [f"relative {c}" for c in COMP]
              + [f"levels.*.{k}" for k in ("coronal", "sagittal", "axial")]
              + [f"intervertebral.*.{k}" for k in ("flexion", "lateral_bending", "axial")]
-             + [x for c in CLINICAL for x in (c, f"{c} [normal]", f"{c} [scoliotic]")]
-             + [f"cobb [{k}, ry image scale {r}]" for k in ("normal", "scoliotic") for r in ("1", "raised")])
+             + [x for c in CLINICAL for x in (c, f"{c} [normal]", f"{c} [scoliotic]")])
     for key in order:
         if key in rows:
             print(_row(key, rows[key]))
+    if a.calibrate:
+        _print_calibration(recs)
     return 0
+
+
+def _print_calibration(recs):
+    """The edge stage's variance factors (``uncertainty.IMAGE_VARIANCE_FACTOR``) that the
+    draws call for: per component, (95th percentile of |error| / SD before the factor,
+    over 1.96)²."""
+    groups = {"all": lambda p: True, "eos": lambda p: p.modality == "eos",
+              "conventional": lambda p: p.modality == "conventional",
+              "-a": lambda p: p.name.endswith("-a"), "-b": lambda p: p.name.endswith("-b")}
+    print("\nThe edge stage's variance factors for 95 % within ±1.96 SD (edge-refined level poses)")
+    print(f"{'patients':<16}{'n':>6}" + "".join(f"{c:>8}" for c in COMP))
+    for name, keep in groups.items():
+        z = [np.asarray(r["err"]) * np.sqrt(np.asarray(r["scale"])) / np.asarray(r["sd"])
+             for p, _, rec in recs if keep(p) for r in rec["levels"].values()
+             if r.get("method") == "edges" and r.get("scale") is not None]
+        if not z:
+            continue
+        z = np.abs(np.array(z))
+        f = (np.quantile(z, 0.95, axis=0) / 1.96) ** 2
+        print(f"{name:<16}{len(z):>6}" + "".join(f"{x:>8.2f}" for x in f))
 
 
 if __name__ == "__main__":

@@ -44,17 +44,19 @@ per view over the case's refined levels (:func:`sign_pairs`), each level's ``N_b
 own; :func:`fit_covariance` alone uses the fit's own points.
 
 The image term also carries errors that no residual shows as noise, the same at every
-click draw (the model's surface against the radiograph's edge). The fit to the picked
-points alone is an unbiased measurement of the same pose whose covariance is
-calibrated, so the refined fits' disagreement with it says how large those are. The
-refined fit uses the same picked points, so the two are not independent: with the
-picked-only variance ``a`` and the refined ``r``, the difference ``Δ`` (refined −
-picked-only pose) has the variance ``(a − r)²/a + s² r (a − r)/a`` when the image term's
-errors have ``s²`` times their nominal variance (``a − r`` when they are as nominal).
-:func:`image_scale` solves ``Σ_l Δ_lk² / var(Δ_lk; s_k²) = n`` per component over the
-case's ``n`` refined levels for ``s_k² ≥ 1``, and scales each level's refined variance
-by ``r/a + s_k² (1 − r/a)``, the refined fit's variance under that ``s_k²``. No factor
-is tuned: each is estimated from the case's own residuals.
+click draw (the model's surface against the radiograph's edge). For the edge stage they
+are a calibrated variance factor per component (:data:`IMAGE_VARIANCE_FACTOR`), measured
+against the truth on simulated patients. One case cannot measure them: the fit to the
+picked points alone is an unbiased measurement of the same pose, but the refined fits'
+disagreement with it is mostly the picked points' own noise, so 17 levels leave the
+image term's variance factor an SD of about 4, and a picked-only covariance a tenth too
+small reads as a factor two too large. For the other image stages (the intensity match)
+the disagreement is all there is: with the picked-only variance ``a`` and the refined
+``r``, the difference ``Δ`` (refined − picked-only pose; the refined fit uses the same
+picked points) has the variance ``(a − r)²/a + s² r (a − r)/a`` when the image term's
+errors have ``s²`` times their nominal variance. :func:`image_scale` solves
+``Σ_l Δ_lk² / var(Δ_lk; s_k²) = n`` per component over the case's ``n`` refined levels
+for ``s_k² ≥ 1``, and scales each level's refined variance by ``r/a + s_k² (1 − r/a)``.
 
 **Intensity-matched levels** (:func:`with_image_match`): the pose of a level refined by
 the intensity match (:mod:`spinereport.intensity`) minimises the picked points' term
@@ -453,6 +455,13 @@ def sd_of(cov) -> np.ndarray:
 #: The image term's scale is estimated from at least this many refined levels.
 MIN_SCALE_LEVELS = 3
 
+#: Variance factors (rx, ry, rz, tx, ty, tz; at least 1) of the covariance of a level
+#: refined by an image stage, per stage: the image term's systematic error. Calibrated so
+#: that 95 % of the edge-refined poses' errors lie within ±1.96 SD, over simulated
+#: patients (``benchmarks/uncertainty.py --calibrate`` prints them;
+#: ``benchmarks/README.md``). A stage without an entry is scaled by :func:`image_scale`.
+IMAGE_VARIANCE_FACTOR = {"edges": (1.15, 1.45, 1.15, 1.0, 1.1, 1.0)}
+
 
 def pose_difference(T, T0) -> np.ndarray:
     """``(6,)`` the fit parameters that move ``T0`` to ``T``
@@ -547,10 +556,11 @@ def level_uncertainties(case, acquisition, results: dict, *, options, caches: di
     The image contour points' sign correlation is a property of the radiograph and the
     edge detector more than of one vertebra: it is estimated per view from the pairs of
     every refined level together (pairs within a level), so that its tail is not lost
-    in one level's noise, and each level's design effect takes its own pairs. With at
-    least :data:`MIN_SCALE_LEVELS` levels refined by one image stage (edges, intensity),
-    their covariances are then scaled per component by :func:`image_scale`, from their
-    disagreement with the fits to the picked points alone (``LevelResult.picked_pose``).
+    in one level's noise, and each level's design effect takes its own pairs. The
+    covariances of the levels an image stage refined are then scaled per component by
+    the stage's :data:`IMAGE_VARIANCE_FACTOR`; a stage without one, with at least
+    :data:`MIN_SCALE_LEVELS` such levels, by :func:`image_scale`, from their disagreement
+    with the fits to the picked points alone (``LevelResult.picked_pose``).
 
     Parameters
     ----------
@@ -605,12 +615,17 @@ def level_uncertainties(case, acquisition, results: dict, *, options, caches: di
             effects = {g: design_effect(count, n, rho[g]) for g, (count, _t, n) in pairs.get(lv, {}).items()}
             out[lv] = covariance_from(lin, effects)
         out[lv] = with_image_match(out[lv], results[lv])
-    # the image term's systematic error: the refined fits against the picked-only ones,
-    # per image stage (the default runs the match where the edges were declined)
-    refined = [lv for lv, u in out.items() if results[lv].image_refined and results[lv].picked_pose is not None
-               and np.isfinite(u.cov).all()]
+    # the image term's systematic error, per image stage (the default runs the match where
+    # the edges were declined): its calibrated factor, or the refined fits against the
+    # picked-only ones
+    refined = [lv for lv, u in out.items() if results[lv].image_refined and np.isfinite(u.cov).all()]
     for method in sorted({results[lv].image_method for lv in refined}):
         group = [lv for lv in refined if results[lv].image_method == method]
+        if method in IMAGE_VARIANCE_FACTOR:
+            for lv in group:
+                out[lv] = out[lv].scaled(np.maximum(IMAGE_VARIANCE_FACTOR[method], 1.0))
+            continue
+        group = [lv for lv in group if results[lv].picked_pose is not None]
         if len(group) < MIN_SCALE_LEVELS:
             continue
         deltas, pv, rv, scaled = [], [], [], []

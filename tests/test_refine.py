@@ -189,12 +189,31 @@ def test_which_drrs_a_level_is_matched_with(lumbar_eos_ct_dir, tmp_path, setting
     assert stage.sources("L4") == ["mesh"]
 
 
-def test_under_auto_the_references_alone_can_be_matched_after_their_edges(lumbar_eos_dir):
-    case = read_case(lumbar_eos_dir)
-    acq = build_cameras(case)
+@pytest.fixture(scope="module")
+def auto_fit(lumbar_eos_dir):
+    """The simulated lumbar EOS case and its fit under the default options."""
     from spinereport.pipeline import fit_case
 
-    base = fit_case(case, acq, options=RunOptions(report=False))
+    case = read_case(lumbar_eos_dir)
+    acq = build_cameras(case)
+    return case, acq, fit_case(case, acq, options=RunOptions(report=False))
+
+
+def test_edge_refined_levels_take_the_edge_stage_variance_factor(auto_fit):
+    from spinereport.uncertainty import IMAGE_VARIANCE_FACTOR
+
+    _, _, base = auto_fit
+    factor = np.maximum(IMAGE_VARIANCE_FACTOR["edges"], 1.0)
+    for lv, r in base.levels.items():
+        assert r.image_method == "edges", lv
+        np.testing.assert_allclose(r.uncertainty.image_scale, factor)
+        np.testing.assert_allclose(r.pose_sd ** 2, np.diag(r.uncertainty.cov), rtol=1e-9)
+
+
+def test_under_auto_the_references_alone_can_be_matched_after_their_edges(auto_fit):
+    from spinereport.pipeline import fit_case
+
+    case, acq, base = auto_fit
     res = fit_case(case, acq, options=RunOptions(report=False, image_match_references=True))
     refs = set(case.references.values()) & set(case.levels)
     assert refs == {"L5"}
