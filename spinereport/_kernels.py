@@ -46,30 +46,34 @@ def silhouette_segments(uv, faces, edges, edge_faces):
         acx = uv[c, 0] - uv[a, 0]
         acy = uv[c, 1] - uv[a, 1]
         area[f] = abx * acy - aby * acx
+    # the silhouette edges listed first, branch-free (their signs alternate
+    # unpredictably), then copied out
     k = edges.shape[0]
-    seg = np.empty((k, 2, 2))
-    third = np.empty((k, 2))
     eid = np.empty(k, np.int64)
     j = 0
     for e in range(k):
+        eid[j] = e
+        j += (area[edge_faces[e, 0]] > 0.0) != (area[edge_faces[e, 1]] > 0.0)
+    seg = np.empty((j, 2, 2))
+    third = np.empty((j, 2))
+    for r in range(j):
+        e = eid[r]
         f0 = edge_faces[e, 0]
         f1 = edge_faces[e, 1]
-        if (area[f0] > 0.0) != (area[f1] > 0.0):
-            i0, i1 = edges[e, 0], edges[e, 1]
-            seg[j, 0, 0] = uv[i0, 0]
-            seg[j, 0, 1] = uv[i0, 1]
-            seg[j, 1, 0] = uv[i1, 0]
-            seg[j, 1, 1] = uv[i1, 1]
-            # both faces fold to one side; a face seen edge-on has its third vertex on
-            # the edge's line, so the larger one says which side
-            f = f0 if abs(area[f0]) >= abs(area[f1]) else f1
-            t = faces[f, 0] + faces[f, 1] + faces[f, 2] - i0 - i1
-            third[j, 0] = uv[t, 0]
-            third[j, 1] = uv[t, 1]
-            eid[j] = e
-            j += 1
-    seg, third, eid = seg[:j], third[:j], eid[:j]
-    return seg, third, eid
+        i0, i1 = edges[e, 0], edges[e, 1]
+        # both faces fold to one side; a face seen edge-on has its third vertex on
+        # the edge's line, so the larger one says which side (picked by arithmetic)
+        f = f1 + (f0 - f1) * (abs(area[f0]) >= abs(area[f1]))
+        t = faces[f, 0] + faces[f, 1] + faces[f, 2] - i0 - i1
+        # loads before stores: the compiler cannot tell the arrays apart
+        u0, v0, u1, v1, tu, tv = uv[i0, 0], uv[i0, 1], uv[i1, 0], uv[i1, 1], uv[t, 0], uv[t, 1]
+        seg[r, 0, 0] = u0
+        seg[r, 0, 1] = v0
+        seg[r, 1, 0] = u1
+        seg[r, 1, 1] = v1
+        third[r, 0] = tu
+        third[r, 1] = tv
+    return seg, third, eid[:j]
 
 
 @njit(cache=True, nogil=True)
@@ -189,20 +193,22 @@ def min_distances(points, segments, sx, sy):
 # walks the segments near each point nearest first and classifies only pieces that
 # could beat the best found; :func:`outer_pieces` classifies them all (for drawing).
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _normals(q, qthird):
-    """Outward unit normal of each segment: away from its faces' third vertex."""
+    """Outward unit normal of each segment: away from its faces' third vertex (zero for a
+    zero-length one). The side is a factor ±1, not a branch: the sides alternate
+    unpredictably, and a product by ±1 is exact (a zero length divides by zero, and that
+    quotient is not used)."""
     n_seg = q.shape[0]
-    nrm = np.zeros((n_seg, 2))
+    nrm = np.empty((n_seg, 2))
     for s in range(n_seg):
         dx = q[s, 1, 0] - q[s, 0, 0]
         dy = q[s, 1, 1] - q[s, 0, 1]
         L = np.sqrt(dx * dx + dy * dy)
-        if L > 0:
-            nx, ny = -dy / L, dx / L
-            if nx * (qthird[s, 0] - q[s, 0, 0]) + ny * (qthird[s, 1] - q[s, 0, 1]) > 0:
-                nx, ny = -nx, -ny
-            nrm[s, 0], nrm[s, 1] = nx, ny
+        nx, ny = -dy / L, dx / L
+        side = 1.0 - 2.0 * (nx * (qthird[s, 0] - q[s, 0, 0]) + ny * (qthird[s, 1] - q[s, 0, 1]) > 0)
+        nrm[s, 0] = nx * side if L > 0 else 0.0
+        nrm[s, 1] = ny * side if L > 0 else 0.0
     return nrm
 
 
@@ -233,7 +239,9 @@ def _bands(q, nrm, width):
     for s in range(n_seg):
         top = max(top, q[s, 0, 1], q[s, 1, 1])
     nb = int(top / width) + 1
-    counts = np.zeros(nb + 1, np.int64)
+    # each band's count (at b + 1) as a difference: +1 at its first band, -1 after its
+    # last (none when the range is empty); two prefix sums then give the starts
+    diff = np.zeros(nb + 2, np.int64)
     first = np.empty(n_seg, np.int64)
     last = np.empty(n_seg, np.int64)
     for s in range(n_seg):
@@ -241,22 +249,23 @@ def _bands(q, nrm, width):
         b1 = min(int(max(q[s, 0, 1], q[s, 1, 1]) / width), nb - 1)
         first[s] = b0
         last[s] = b1
-        for b in range(b0, b1 + 1):
-            counts[b + 1] += 1
-    start = np.cumsum(counts)
+        diff[b0 + 1] += 1
+        diff[max(b1 + 2, b0 + 1)] -= 1
+    start = np.cumsum(np.cumsum(diff)[:-1])
     fill = start[:-1].copy()
     items = np.empty(start[-1], np.int64)
     pk = np.empty((5, start[-1]))
     for s in range(n_seg):
+        ax, ay, bx, by, nx = q[s, 0, 0], q[s, 0, 1], q[s, 1, 0], q[s, 1, 1], nrm[s, 0]
         for b in range(first[s], last[s] + 1):
             k = fill[b]
             items[k] = s
-            pk[0, k] = q[s, 0, 0]
-            pk[1, k] = q[s, 0, 1]
-            pk[2, k] = q[s, 1, 0]
-            pk[3, k] = q[s, 1, 1]
-            pk[4, k] = nrm[s, 0]
-            fill[b] += 1
+            pk[0, k] = ax
+            pk[1, k] = ay
+            pk[2, k] = bx
+            pk[3, k] = by
+            pk[4, k] = nx
+            fill[b] = k + 1
     return start, items, nb, pk
 
 
@@ -312,7 +321,8 @@ def _probe_crossings(s, n, q, nrm, start, items, pk, nb, width, seen, stamp, crt
     many; −1 when one touches the path, runs along it or crosses it at a probe (the count
     is then taken at each probe). ``seen`` (one slot per segment) must not hold ``stamp``
     beforehand. The layer count changes only across a segment, so one count and these
-    changes give the count at every probe. ``near``: scratch, as long as the longest band."""
+    changes give the count at every probe. ``near``: scratch (int), as long as the longest
+    band."""
     ax, ay, bx, by = q[s, 0, 0], q[s, 0, 1], q[s, 1, 0], q[s, 1, 1]
     ex, ey = 1e-4 * nrm[s, 0], 1e-4 * nrm[s, 1]
     t0, t1 = 0.5 / n, (n - 0.5) / n
@@ -328,13 +338,15 @@ def _probe_crossings(s, n, q, nrm, start, items, pk, nb, width, seen, stamp, crt
     pax, pay, pbx, pby = pk[0], pk[1], pk[2], pk[3]
     for b in range(b0, b1 + 1):
         k0 = start[b]
-        # the bounding boxes first, in one pass that vectorises
+        # the few whose bounding boxes overlap listed first, branch-free (a branch per
+        # item mispredicts)
+        nn = 0
         for k in range(k0, start[b + 1]):
-            near[k - k0] = not (max(pax[k], pbx[k]) < xlo or min(pax[k], pbx[k]) > xhi
-                                or max(pay[k], pby[k]) < ylo or min(pay[k], pby[k]) > yhi)
-        for k in range(k0, start[b + 1]):
-            if not near[k - k0]:
-                continue
+            near[nn] = k
+            nn += 1 - ((max(pax[k], pbx[k]) < xlo) | (min(pax[k], pbx[k]) > xhi)
+                       | (max(pay[k], pby[k]) < ylo) | (min(pay[k], pby[k]) > yhi))
+        for c in range(nn):
+            k = near[c]
             r = items[k]
             if seen[r] == stamp:
                 continue                       # s itself, or met in another band
@@ -371,10 +383,8 @@ def _counts_along(cov, kk, n, m, crt, crs, covs):
         t3 = k3 / (n - 1)
         c3 = cov
         for c in range(m):
-            if tk < crt[c] < t3:
-                c3 += crs[c]
-            elif t3 < crt[c] < tk:
-                c3 -= crs[c]
+            # branch-free: at most one of the two holds
+            c3 += crs[c] * (((tk < crt[c]) & (crt[c] < t3)) - ((t3 < crt[c]) & (crt[c] < tk)))
         covs[k3] = c3
 
 
@@ -409,6 +419,52 @@ def _seg_dists(px, py, pk, k0, k1, sx, sy, out):
         out[k - k0] = np.sqrt(ex * ex + ey * ey)
 
 
+@njit(cache=True, nogil=True, error_model="numpy")
+def _piece_dists(px, py, ax, ay, bx, by, n, sx, sy, out):
+    """:func:`_seg_dist` from ``p`` to each of the ``n`` equal pieces of segment ``ab``
+    into ``out[:n]``, the same operations branch-free (as :func:`_seg_dists`)."""
+    px, py = px * sx, py * sy
+    for kk in range(n):
+        t0 = kk / n
+        t1 = (kk + 1) / n
+        cx, cy = (ax + t0 * (bx - ax)) * sx, (ay + t0 * (by - ay)) * sy
+        gx, gy = (ax + t1 * (bx - ax)) * sx, (ay + t1 * (by - ay)) * sy
+        dx, dy = gx - cx, gy - cy
+        dd = dx * dx + dy * dy
+        tt = ((px - cx) * dx + (py - cy) * dy) / dd
+        t = min(max(tt, 0.0), 1.0) if dd > 0 else 0.0
+        ex, ey = px - cx - t * dx, py - cy - t * dy
+        out[kk] = np.sqrt(ex * ex + ey * ey)
+
+
+@njit(cache=True, nogil=True)
+def _count_in(d, k0, k1, lo, hi):
+    """How many of ``d[k0:k1]`` are in ``[lo, hi)``."""
+    c = 0
+    for k in range(k0, k1):
+        c += (d[k] >= lo) & (d[k] < hi)
+    return c
+
+
+@njit(cache=True, nogil=True)
+def _sort_stable(d, p, g, n):
+    """Sort ``d[:n]`` ascending, ``p`` and ``g`` alongside; equal values keep their order.
+    Insertion for the few candidates a round usually has, else a merge sort."""
+    if n <= 32:
+        for a in range(1, n):
+            da, pa, ga = d[a], p[a], g[a]
+            c = a
+            while c > 0 and d[c - 1] > da:
+                d[c], p[c], g[c] = d[c - 1], p[c - 1], g[c - 1]
+                c -= 1
+            d[c], p[c], g[c] = da, pa, ga
+    else:
+        o = np.argsort(d[:n], kind="mergesort")
+        d[:n] = d[:n][o]
+        p[:n] = p[:n][o]
+        g[:n] = g[:n][o]
+
+
 #: Height of the bands, raster pixels.
 BAND = 4.0
 
@@ -435,7 +491,7 @@ def outer_pieces(seg, q, qthird, max_len, raster, steps, ratio, margin):
     seen = np.full(n_seg, -1, np.int64)
     crt = np.empty(n_seg)
     crs = np.empty(n_seg, np.int64)
-    near = np.empty(max(int(np.max(start[1:] - start[:-1])), 1), np.bool_)
+    near = np.empty(max(int(np.max(start[1:] - start[:-1])), 1), np.int64)
     has_raster = raster.shape[0] > 0
     j = 0
     for s in range(n_seg):
@@ -518,24 +574,34 @@ def outer_distances(q, qthird, pts, sx, sy, max_len, raster, steps, ratio, margi
     start, items, nb, pk = _bands(q, nrm, BAND)
     counts, offset, total = _pieces(q, max_len)
     state = np.full(total, -1, np.int8)          # -1 not yet judged, 0 inner, 1 outer
-    stamp = np.full(n_seg, -1, np.int64)
+    taken = np.full(n_seg, -1, np.int64)         # the last point that took up each segment
     seen = np.full(n_seg, -1, np.int64)
     scanned = np.zeros(n_seg, np.bool_)
     n_scans = 0
     crt = np.empty(n_seg)
     crs = np.empty(n_seg, np.int64)
     covs = np.empty(int(counts.max()), np.int64)
-    cand_d = np.empty(n_seg)
-    cand_s = np.empty(n_seg, np.int64)
     piece_d = np.empty(int(counts.max()))
-    band_d = np.empty(int(np.max(start[1:] - start[:-1])))
-    near_band = np.empty(band_d.shape[0], np.bool_)
+    near_band = np.empty(max(int(np.max(start[1:] - start[:-1])), 1), np.int64)
+    # a point's gathered bands, in gather order: each one's distances in gd (from
+    # g_off[g]), its band and best when gathered
+    n_items = start[-1]
+    gd = np.empty(n_items)
+    g_off = np.empty(nb + 1, np.int64)
+    g_band = np.empty(nb, np.int64)
+    g_best = np.empty(nb)
+    # the candidates of one round: distance, position in gd, gather step
+    act_d = np.empty(n_items)
+    act_p = np.empty(n_items, np.int64)
+    act_g = np.empty(n_items, np.int64)
     for i in range(n_pts):
         px, py = pts[i, 0], pts[i, 1]
         b0 = min(max(int(np.floor(py / BAND)), 0), nb - 1)
         lo_b, hi_b = b0, b0 - 1                    # bands gathered so far: none
         best = np.inf
-        nc = 0
+        ng = 0
+        g_off[0] = 0
+        lb_prev = -np.inf
         # A point outside the shadow needs no classification: the nearest point of the
         # shadow is on the boundary of the point's own (outside) region, and every
         # silhouette segment lies in the shadow, so the nearest segment is outer.
@@ -557,53 +623,62 @@ def outer_distances(q, qthird, pts, sx, sy, max_len, raster, steps, ratio, margi
             else:
                 b = -1
             if b >= 0:
-                _seg_dists(px, py, pk, start[b], start[b + 1], sx, sy, band_d)
-                for k in range(start[b], start[b + 1]):
-                    s = items[k]
-                    if stamp[s] == i:
-                        continue
-                    stamp[s] = i
-                    ax, bx = pk[0, k], pk[2, k]
-                    if (min(ax, bx) - px) * sx >= best or (px - max(ax, bx)) * sx >= best:
-                        continue                   # too far sideways
-                    d = band_d[k - start[b]]
-                    if d < best:
-                        cand_d[nc] = d
-                        cand_s[nc] = s
-                        nc += 1
+                off = g_off[ng]
+                _seg_dists(px, py, pk, start[b], start[b + 1], sx, sy, gd[off:])
+                g_band[ng] = b
+                g_best[ng] = best
+                g_off[ng + 1] = off + start[b + 1] - start[b]
+                ng += 1
             # every segment not gathered lies in a band beyond lo_b .. hi_b
             lb = np.inf
             if lo_b > 0:
                 lb = min(lb, max(py - lo_b * BAND, 0.0) * sy)
             if hi_b < nb - 1:
                 lb = min(lb, max((hi_b + 1) * BAND - py, 0.0) * sy)
-            # judge the gathered segments nearer than that, nearest first
-            while True:
-                j = -1
-                dj = min(lb, best)
-                for c in range(nc):
-                    if cand_d[c] < dj:
-                        dj = cand_d[c]
-                        j = c
-                if j < 0:
+            # Judge the gathered segments nearer than that (and than best), nearest
+            # first, ties in gather order: listed once per round and sorted, rather than
+            # searched for one by one. lb only grows and best only falls, so in the
+            # bands gathered before, only distances from the last round's lb on are new.
+            dj = min(lb, best)
+            na = 0
+            for g in range(ng):
+                lo_d = -np.inf if (b >= 0 and g == ng - 1) else lb_prev
+                if _count_in(gd, g_off[g], g_off[g + 1], lo_d, dj) == 0:
+                    continue                       # the usual case, in a pass that vectorises
+                for p in range(g_off[g], g_off[g + 1]):
+                    d = gd[p]
+                    act_d[na] = d                  # listed branch-free
+                    act_p[na] = p
+                    act_g[na] = g
+                    na += (d < dj) & (d >= lo_d)
+            lb_prev = lb
+            _sort_stable(act_d, act_p, act_g, na)
+            for a in range(na):
+                if act_d[a] >= best:
                     break
-                s = cand_s[j]
-                cand_d[j] = np.inf
+                g = act_g[a]
+                k = start[g_band[g]] + act_p[a] - g_off[g]
+                s = items[k]
+                # A segment in several bands has the same distance in each, so its first
+                # gathering comes first; it counts there, unless too far sideways for
+                # the best of that time.
+                if taken[s] == i:
+                    continue
+                taken[s] = i
+                ax, bx = pk[0, k], pk[2, k]
+                if (min(ax, bx) - px) * sx >= g_best[g] or (px - max(ax, bx)) * sx >= g_best[g]:
+                    continue
                 ax, ay = q[s, 0, 0], q[s, 0, 1]
                 bx, by = q[s, 1, 0], q[s, 1, 1]
                 n = counts[s]
-                for kk in range(n):
-                    t0 = kk / n
-                    t1 = (kk + 1) / n
-                    piece_d[kk] = _seg_dist(px, py, ax + t0 * (bx - ax), ay + t0 * (by - ay),
-                                            ax + t1 * (bx - ax), ay + t1 * (by - ay), sx, sy)
+                _piece_dists(px, py, ax, ay, bx, by, n, sx, sy, piece_d)
                 while True:
                     kk = -1
                     dk = best
                     for k2 in range(n):
-                        if piece_d[k2] < dk:
-                            dk = piece_d[k2]
-                            kk = k2
+                        lt = piece_d[k2] < dk      # selects, not branches
+                        dk = piece_d[k2] if lt else dk
+                        kk = k2 if lt else kk
                     if kk < 0:
                         break
                     piece_d[kk] = np.inf
