@@ -16,9 +16,9 @@ and intervertebral angles pooled over levels), each also split by straight and s
 spines.
 
 ``--calibrate`` also prints, per component, the variance factor that would put 95 % of
-the edge-refined poses' errors within ±1.96 SD of their covariance before the edge
-stage's factor (``uncertainty.IMAGE_VARIANCE_FACTOR``), over all the patients and per
-system and per half of the patients (``-a``, ``-b``): one half's factor checked on the
+the refined poses' errors within ±1.96 SD of their covariance before their image stage's
+factor (``uncertainty.IMAGE_VARIANCE_FACTOR``), per image stage and system, over both
+halves of the patients and per half (``-a``, ``-b``): one half's factor checked on the
 other half is a held-out test of the calibration.
 """
 from __future__ import annotations
@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     _draws.add_arguments(ap)
     ap.add_argument("--draws", type=int, default=20, help="click draws per patient (at least 20)")
     ap.add_argument("--calibrate", action="store_true",
-                    help="also print the edge stage's variance factors that the draws call for")
+                    help="also print the image stages' variance factors that the draws call for")
     a = ap.parse_args(argv)
     _draws.check_arguments(ap, a)
     recs = _draws.run_draws(a.work, _draws.chosen(a.patients), draws=a.draws, levels=a.levels,
@@ -97,24 +97,22 @@ def main(argv=None) -> int:
 
 
 def _print_calibration(recs):
-    """The edge stage's variance factors (``uncertainty.IMAGE_VARIANCE_FACTOR``) that the
+    """The image stages' variance factors (``uncertainty.IMAGE_VARIANCE_FACTOR``) that the
     draws call for: per component, (95th percentile of |error| / SD before the factor,
-    over 1.96)²."""
-    groups = {"all": lambda p: True, "eos": lambda p: p.modality == "eos",
-              "conventional": lambda p: p.modality == "conventional",
-              "-a": lambda p: p.name.endswith("-a"), "-b": lambda p: p.name.endswith("-b")}
-    print("\nThe edge stage's variance factors for 95 % within ±1.96 SD (edge-refined level poses)")
-    print(f"{'patients':<16}{'n':>6}" + "".join(f"{c:>8}" for c in COMP))
-    for name, keep in groups.items():
-        z = [np.asarray(r["err"]) * np.sqrt(np.asarray(r["scale"])) / np.asarray(r["sd"])
-             for p, _, rec in recs if keep(p) for r in rec["levels"].values()
-             if r.get("method") == "edges" and r.get("scale") is not None]
-        if not z:
-            continue
-        z = np.abs(np.array(z))
-        f = (np.quantile(z, 0.95, axis=0) / 1.96) ** 2
-        print(f"{name:<16}{len(z):>6}" + "".join(f"{x:>8.2f}" for x in f))
-
+    over 1.96)², over the level poses each stage refined, per system and half."""
+    halves = {"both halves": ("-a", "-b"), "-a": ("-a",), "-b": ("-b",)}
+    print("\nImage stages' variance factors for 95 % within ±1.96 SD (the level poses each refined)")
+    print(f"{'stage':<11}{'system':<14}{'patients':<13}{'n':>6}" + "".join(f"{c:>8}" for c in COMP))
+    for method in ("edges", "intensity"):
+        for system in ("eos", "conventional"):
+            for name, ends in halves.items():
+                z = [np.asarray(r["err"]) * np.sqrt(np.asarray(r["scale"])) / np.asarray(r["sd"])
+                     for p, _, rec in recs if p.modality == system and p.name.endswith(ends)
+                     for r in rec["levels"].values() if r.get("method") == method and r.get("scale") is not None]
+                if not z:
+                    continue
+                f = (np.quantile(np.abs(np.array(z)), 0.95, axis=0) / 1.96) ** 2
+                print(f"{method:<11}{system:<14}{name:<13}{len(z):>6}" + "".join(f"{x:>8.2f}" for x in f))
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -44,14 +44,14 @@ per view over the case's refined levels (:func:`sign_pairs`), each level's ``N_b
 own; :func:`fit_covariance` alone uses the fit's own points.
 
 The image term also carries errors that no residual shows as noise, the same at every
-click draw (the model's surface against the radiograph's edge). For the edge stage they
-are a calibrated variance factor per component (:data:`IMAGE_VARIANCE_FACTOR`), measured
-against the truth on simulated patients. One case cannot measure them: the fit to the
+click draw (the model's surface against the radiograph's edge). They are a calibrated
+variance factor per component, image stage and system (:data:`IMAGE_VARIANCE_FACTOR`),
+measured against the truth on simulated patients. One case cannot measure them: the fit to the
 picked points alone is an unbiased measurement of the same pose, but the refined fits'
 disagreement with it is mostly the picked points' own noise, so 17 levels leave the
 image term's variance factor an SD of about 4, and a picked-only covariance a tenth too
-small reads as a factor two too large. For the other image stages (the intensity match)
-the disagreement is all there is: with the picked-only variance ``a`` and the refined
+small reads as a factor two too large. Where no factor is calibrated the disagreement
+is all there is: with the picked-only variance ``a`` and the refined
 ``r``, the difference ``Δ`` (refined − picked-only pose; the refined fit uses the same
 picked points) has the variance ``(a − r)²/a + s² r (a − r)/a`` when the image term's
 errors have ``s²`` times their nominal variance. :func:`image_scale` solves
@@ -63,8 +63,8 @@ the intensity match (:mod:`spinereport.intensity`) minimises the picked points' 
 plus the image term, so its information is the picked points' (their covariance at the
 matched pose, as above) plus the image term's Gauss–Newton curvature
 (``ImageMatch.curvature``, its residuals' variance over one independent sample per
-smoothing area); a centre-only level has the curvature alone. Their disagreement with the
-picked-only fits scales them as the image contours' (:func:`image_scale`).
+smoothing area); a centre-only level has the curvature alone. Their covariance is then
+scaled by the match's own :data:`IMAGE_VARIANCE_FACTOR`.
 
 What is not in the covariance: the models' own shape error, the calibration's error
 (conventional system), and the errors all levels share (the image contours' offsets per
@@ -456,11 +456,16 @@ def sd_of(cov) -> np.ndarray:
 MIN_SCALE_LEVELS = 3
 
 #: Variance factors (rx, ry, rz, tx, ty, tz; at least 1) of the covariance of a level
-#: refined by an image stage, per stage: the image term's systematic error. Calibrated so
-#: that 95 % of the edge-refined poses' errors lie within ±1.96 SD, over simulated
-#: patients (``benchmarks/uncertainty.py --calibrate`` prints them;
+#: refined by an image stage, per (stage, modality): the image term's systematic error.
+#: Calibrated so that 95 % of the refined poses' errors lie within ±1.96 SD over
+#: simulated patients, per system (``benchmarks/uncertainty.py --calibrate`` prints them;
 #: ``benchmarks/README.md``). A stage without an entry is scaled by :func:`image_scale`.
-IMAGE_VARIANCE_FACTOR = {"edges": (1.15, 1.45, 1.15, 1.0, 1.1, 1.0)}
+IMAGE_VARIANCE_FACTOR = {
+    ("edges", "eos"): (1.0, 1.2, 1.0, 1.0, 1.0, 1.0),
+    ("edges", "conventional"): (1.35, 1.65, 1.3, 1.2, 1.5, 1.15),
+    ("intensity", "eos"): (2.3, 1.6, 1.4, 1.35, 1.85, 3.4),
+    ("intensity", "conventional"): (3.25, 1.7, 1.6, 1.5, 2.3, 8.0),
+}
 
 
 def pose_difference(T, T0) -> np.ndarray:
@@ -558,7 +563,7 @@ def level_uncertainties(case, acquisition, results: dict, *, options, caches: di
     every refined level together (pairs within a level), so that its tail is not lost
     in one level's noise, and each level's design effect takes its own pairs. The
     covariances of the levels an image stage refined are then scaled per component by
-    the stage's :data:`IMAGE_VARIANCE_FACTOR`; a stage without one, with at least
+    the stage's :data:`IMAGE_VARIANCE_FACTOR` for the case's system; a stage without one, with at least
     :data:`MIN_SCALE_LEVELS` such levels, by :func:`image_scale`, from their disagreement
     with the fits to the picked points alone (``LevelResult.picked_pose``).
 
@@ -621,9 +626,10 @@ def level_uncertainties(case, acquisition, results: dict, *, options, caches: di
     refined = [lv for lv, u in out.items() if results[lv].image_refined and np.isfinite(u.cov).all()]
     for method in sorted({results[lv].image_method for lv in refined}):
         group = [lv for lv in refined if results[lv].image_method == method]
-        if method in IMAGE_VARIANCE_FACTOR:
+        factor = IMAGE_VARIANCE_FACTOR.get((method, case.modality))
+        if factor is not None:
             for lv in group:
-                out[lv] = out[lv].scaled(np.maximum(IMAGE_VARIANCE_FACTOR[method], 1.0))
+                out[lv] = out[lv].scaled(np.maximum(factor, 1.0))
             continue
         group = [lv for lv in group if results[lv].picked_pose is not None]
         if len(group) < MIN_SCALE_LEVELS:

@@ -202,8 +202,8 @@ def auto_fit(lumbar_eos_dir):
 def test_edge_refined_levels_take_the_edge_stage_variance_factor(auto_fit):
     from spinereport.uncertainty import IMAGE_VARIANCE_FACTOR
 
-    _, _, base = auto_fit
-    factor = np.maximum(IMAGE_VARIANCE_FACTOR["edges"], 1.0)
+    case, _, base = auto_fit
+    factor = np.maximum(IMAGE_VARIANCE_FACTOR["edges", case.modality], 1.0)
     for lv, r in base.levels.items():
         assert r.image_method == "edges", lv
         np.testing.assert_allclose(r.uncertainty.image_scale, factor)
