@@ -46,17 +46,13 @@ own; :func:`fit_covariance` alone uses the fit's own points.
 The image term also carries errors that no residual shows as noise, the same at every
 click draw (the model's surface against the radiograph's edge). They are a calibrated
 variance factor per component, image stage and system (:data:`IMAGE_VARIANCE_FACTOR`),
-measured against the truth on simulated patients. One case cannot measure them: the fit to the
-picked points alone is an unbiased measurement of the same pose, but the refined fits'
-disagreement with it is mostly the picked points' own noise, so 17 levels leave the
-image term's variance factor an SD of about 4, and a picked-only covariance a tenth too
-small reads as a factor two too large. Where no factor is calibrated the disagreement
-is all there is: with the picked-only variance ``a`` and the refined
-``r``, the difference ``Δ`` (refined − picked-only pose; the refined fit uses the same
-picked points) has the variance ``(a − r)²/a + s² r (a − r)/a`` when the image term's
-errors have ``s²`` times their nominal variance. :func:`image_scale` solves
-``Σ_l Δ_lk² / var(Δ_lk; s_k²) = n`` per component over the case's ``n`` refined levels
-for ``s_k² ≥ 1``, and scales each level's refined variance by ``r/a + s_k² (1 − r/a)``.
+measured against the truth on simulated patients. One case cannot measure them: the
+fit to the picked points alone is an unbiased measurement of the same pose, but the
+refined fit's difference from it (of variance ``(a − r)²/a + s² r (a − r)/a`` when the
+image term's errors have ``s²`` times their nominal variance, ``a`` and ``r`` the
+picked-only and refined variances) is mostly the picked points' own noise: ``r`` is a
+tenth of ``a``, so 17 levels leave ``s²`` an SD of about 4, and a picked-only variance a
+tenth too small reads as an ``s²`` two larger.
 
 **Intensity-matched levels** (:func:`with_image_match`): the pose of a level refined by
 the intensity match (:mod:`spinereport.intensity`) minimises the picked points' term
@@ -66,7 +62,8 @@ matched pose, as above) plus the image term's Gauss–Newton curvature
 smoothing area); a centre-only level has the curvature alone. Their covariance is then
 scaled by the match's own :data:`IMAGE_VARIANCE_FACTOR`.
 
-What is not in the covariance: the models' own shape error, the calibration's error
+What is not in the covariance but through those factors: the models' own shape
+error. What is not in it at all: the calibration's error
 (conventional system), and the errors all levels share (the image contours' offsets per
 view).
 
@@ -91,7 +88,7 @@ from .silhouette import outline_signed_distances
 __all__ = ["PoseUncertainty", "Linearisation", "fit_covariance", "linearise", "covariance_from",
            "level_uncertainties", "with_image_match", "residual_sd", "robust_sd", "sign_pairs", "sign_correlation",
            "design_effect",
-           "sign_design_effect", "pose_difference", "image_scale", "propagate", "perturbed", "linear_cov", "sd_of",
+           "sign_design_effect", "propagate", "perturbed", "linear_cov", "sd_of",
            "GAUSS_DENSITY"]
 
 #: ``2 f(0) σ`` for Gaussian errors: ``sqrt(2 / π)``.
@@ -123,7 +120,7 @@ class PoseUncertainty:
     design_effect: dict = field(default_factory=dict)
     parameters: dict = field(default_factory=dict)
     #: ``(6,)`` the factor each component's variance was scaled by for the image term's
-    #: systematic error (:func:`image_scale`); ones for a fit to the picked points alone.
+    #: systematic error (:data:`IMAGE_VARIANCE_FACTOR`); ones for a fit to the picked points alone.
     image_scale: np.ndarray = field(default_factory=lambda: np.ones(6))
 
     def scaled(self, factors) -> "PoseUncertainty":
@@ -452,83 +449,17 @@ def sd_of(cov) -> np.ndarray:
     return np.sqrt(np.where(c < 0, 0.0, c))
 
 
-#: The image term's scale is estimated from at least this many refined levels.
-MIN_SCALE_LEVELS = 3
-
 #: Variance factors (rx, ry, rz, tx, ty, tz; at least 1) of the covariance of a level
 #: refined by an image stage, per (stage, modality): the image term's systematic error.
 #: Calibrated so that 95 % of the refined poses' errors lie within ±1.96 SD over
 #: simulated patients, per system (``benchmarks/uncertainty.py --calibrate`` prints them;
-#: ``benchmarks/README.md``). A stage without an entry is scaled by :func:`image_scale`.
+#: ``benchmarks/README.md``).
 IMAGE_VARIANCE_FACTOR = {
     ("edges", "eos"): (1.0, 1.2, 1.0, 1.0, 1.0, 1.0),
     ("edges", "conventional"): (1.35, 1.65, 1.3, 1.2, 1.5, 1.15),
     ("intensity", "eos"): (2.3, 1.6, 1.4, 1.35, 1.85, 3.4),
     ("intensity", "conventional"): (3.25, 1.7, 1.6, 1.5, 2.3, 8.0),
 }
-
-
-def pose_difference(T, T0) -> np.ndarray:
-    """``(6,)`` the fit parameters that move ``T0`` to ``T``
-    (:func:`spinereport.fitting.pose_from_params`): turns about the world axes, deg, x
-    first, and the translation, mm."""
-    from scipy.spatial.transform import Rotation
-
-    T, T0 = np.asarray(T, dtype=np.float64), np.asarray(T0, dtype=np.float64)
-    return np.r_[Rotation.from_matrix(T[:3, :3] @ T0[:3, :3].T).as_euler("xyz", degrees=True), T[:3, 3] - T0[:3, 3]]
-
-
-def image_scale(deltas, picked_var, refined_var, *, max_scale: float = 1e4) -> np.ndarray:
-    """How much the image-refined fits' variances must grow for their disagreement with
-    the fits to the picked points alone to be what the two SDs say.
-
-    A refined fit uses the picked points too, so it is not independent of the
-    picked-only fit: if its covariance is right, ``Δ`` (refined − picked-only) has the
-    variance ``a − r`` per component (``a`` the picked-only variance, ``r`` the
-    refined's). If instead the image term's errors have ``s²`` times their nominal
-    variance, the refined fit's variance is ``r²/a + s² r (a − r)/a`` and ``Δ``'s is
-    ``(a − r)²/a + s² r (a − r)/a`` (the refined fit as the weighted mean of the picked
-    points' estimate and the image term's). Per component, ``s²`` solves the moment
-    equation ``Σ_l Δ_l² / var(Δ_l; s²) = n`` over the ``n`` levels where ``a > r``, at
-    least 1; each level's variance factor is then ``r/a + s² (1 − r/a)`` (between 1 and
-    ``s²``: the picked points' share of the refined fit needs none).
-
-    Parameters
-    ----------
-    deltas, picked_var, refined_var : (n, 6) arrays
-
-    Returns
-    -------
-    (n, 6) float64
-        Each level's variance factor per component (1 where nothing is estimated).
-    """
-    D = np.asarray(deltas, dtype=np.float64).reshape(-1, 6)
-    P = np.asarray(picked_var, dtype=np.float64).reshape(-1, 6)
-    R = np.asarray(refined_var, dtype=np.float64).reshape(-1, 6)
-    out = np.ones(D.shape)
-    for k in range(6):
-        ok = (np.isfinite(D[:, k]) & np.isfinite(P[:, k]) & np.isfinite(R[:, k]) & (R[:, k] > 0)
-              & (P[:, k] > R[:, k]))
-        n = int(ok.sum())
-        if n < MIN_SCALE_LEVELS:
-            continue
-        d2, a, r = D[ok, k] ** 2, P[ok, k], R[ok, k]
-
-        def excess(s2):
-            return float(np.sum(d2 / ((a - r) ** 2 / a + s2 * r * (a - r) / a))) - n
-
-        if excess(1.0) <= 0:
-            continue
-        lo, hi = 1.0, 2.0
-        while excess(hi) > 0 and hi < max_scale:
-            lo, hi = hi, hi * 2.0
-        for _ in range(60):
-            mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if excess(mid) > 0 else (lo, mid)
-        s2 = 0.5 * (lo + hi)
-        share = np.where(ok, np.clip(R[:, k] / np.where(P[:, k] > 0, P[:, k], np.inf), 0.0, 1.0), 0.0)
-        out[:, k] = share + s2 * (1.0 - share)
-    return out
 
 
 def with_image_match(u: PoseUncertainty, r) -> PoseUncertainty:
@@ -562,10 +493,8 @@ def level_uncertainties(case, acquisition, results: dict, *, options, caches: di
     edge detector more than of one vertebra: it is estimated per view from the pairs of
     every refined level together (pairs within a level), so that its tail is not lost
     in one level's noise, and each level's design effect takes its own pairs. The
-    covariances of the levels an image stage refined are then scaled per component by
-    the stage's :data:`IMAGE_VARIANCE_FACTOR` for the case's system; a stage without one, with at least
-    :data:`MIN_SCALE_LEVELS` such levels, by :func:`image_scale`, from their disagreement
-    with the fits to the picked points alone (``LevelResult.picked_pose``).
+    covariance of a level an image stage refined is then scaled per component by that
+    stage's :data:`IMAGE_VARIANCE_FACTOR` for the case's system.
 
     Parameters
     ----------
@@ -620,39 +549,9 @@ def level_uncertainties(case, acquisition, results: dict, *, options, caches: di
             effects = {g: design_effect(count, n, rho[g]) for g, (count, _t, n) in pairs.get(lv, {}).items()}
             out[lv] = covariance_from(lin, effects)
         out[lv] = with_image_match(out[lv], results[lv])
-    # the image term's systematic error, per image stage (the default runs the match where
-    # the edges were declined): its calibrated factor, or the refined fits against the
-    # picked-only ones
-    refined = [lv for lv, u in out.items() if results[lv].image_refined and np.isfinite(u.cov).all()]
-    for method in sorted({results[lv].image_method for lv in refined}):
-        group = [lv for lv in refined if results[lv].image_method == method]
-        factor = IMAGE_VARIANCE_FACTOR.get((method, case.modality))
-        if factor is not None:
-            for lv in group:
-                out[lv] = out[lv].scaled(np.maximum(factor, 1.0))
-            continue
-        group = [lv for lv in group if results[lv].picked_pose is not None]
-        if len(group) < MIN_SCALE_LEVELS:
-            continue
-        deltas, pv, rv, scaled = [], [], [], []
-        for lv in group:
-            r = results[lv]
-            views = [ViewData(v, acquisition.cameras[v], case.points[lv][v].contour, case.spacing_mm) for v in VIEWS]
-            try:
-                up = covariance_from(linearise(case.models[lv], views, r.picked_pose,
-                                               picked=[len(v.contour) for v in views],
-                                               up=raster_factor(views, options.report_raster_mm),
-                                               active_deg=options.active_deg, active_cache=(caches or {}).get(lv)))
-            except (ValueError, np.linalg.LinAlgError):
-                continue
-            deltas.append(pose_difference(r.pose, r.picked_pose))
-            pv.append(np.diag(up.cov))
-            rv.append(np.diag(out[lv].cov))
-            scaled.append(lv)
-        if not scaled:
-            continue
-        factors = dict(zip(scaled, image_scale(deltas, pv, rv)))
-        largest = np.max(list(factors.values()), axis=0)
-        for lv in group:              # a level without its picked-only fit: the largest
-            out[lv] = out[lv].scaled(factors.get(lv, largest))
+    # the image term's systematic error: its stage's calibrated factor for this system
+    for lv, u in out.items():
+        r = results[lv]
+        if r.image_refined and np.isfinite(u.cov).all():
+            out[lv] = u.scaled(np.maximum(IMAGE_VARIANCE_FACTOR[r.image_method, case.modality], 1.0))
     return out

@@ -71,4 +71,3 @@ def test_same_ct_must_be_a_boolean(tmp_path, value):
     (case_dir / "case.toml").write_text(toml)
     with pytest.raises(CaseError, match="models.same_ct"):
         read_case(case_dir)
-

@@ -143,38 +143,6 @@ def test_propagate_wraps_periodic_outputs():
     assert pose_from_params(np.zeros(6), T) == pytest.approx(T)
 
 
-def test_image_scale_from_the_disagreement_with_the_picked_fits():
-    from spinereport.uncertainty import image_scale
-
-    rng = np.random.default_rng(4)
-    n = 4000
-    a = np.full((n, 6), 0.09)                       # the picked points' estimate: SD 0.3
-    b = np.full((n, 6), 0.0125)                     # the image term's, as its curvature says ...
-    s2 = np.r_[[1.0] * 3, [4.0] * 3]                # ... but half the components' is twice as wide
-    x_c = rng.normal(0, np.sqrt(a))                 # errors of the picked-only fits
-    x_i = rng.normal(0, np.sqrt(b * s2))
-    w = b / (a + b)
-    final = w * x_c + (1 - w) * x_i                 # the refined fit uses the picked points too
-    r = a * b / (a + b)                             # its nominal variance
-    f = image_scale(final - x_c, a, r)
-    assert f.shape == (n, 6) and (f >= 1.0).all()
-    np.testing.assert_allclose(f[:, :3], 1.0, atol=0.3)        # honest components: no inflation
-    true_var = w ** 2 * a + (1 - w) ** 2 * b * s2
-    np.testing.assert_allclose(f[:, 3:] * r[:, 3:], true_var[:, 3:], rtol=0.25)
-    z = final / np.sqrt(f * r)                                  # the scaled SDs are calibrated
-    np.testing.assert_allclose(np.sqrt((z ** 2).mean(axis=0)), 1.0, atol=0.12)
-    # too few levels: nothing estimated
-    np.testing.assert_array_equal(image_scale(final[:2] - x_c[:2], a[:2], r[:2]), np.ones((2, 6)))
-
-
-def test_pose_difference_inverts_pose_from_params():
-    from spinereport.uncertainty import pose_difference
-
-    T0 = pose([10, -5, 30], [1, 2, 3])
-    p = np.array([0.3, -0.2, 0.5, 0.1, -0.4, 0.2])
-    np.testing.assert_allclose(pose_difference(pose_from_params(p, T0), T0), p, atol=1e-12)
-
-
 def test_an_intensity_match_adds_its_curvature():
     from spinereport.results import ImageMatch, LevelResult
     from spinereport.uncertainty import PoseUncertainty, with_image_match
