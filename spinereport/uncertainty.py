@@ -62,10 +62,9 @@ matched pose, as above) plus the image term's Gauss–Newton curvature
 smoothing area); a centre-only level has the curvature alone. Their covariance is then
 scaled by the match's own :data:`IMAGE_VARIANCE_FACTOR`.
 
-What is not in the covariance but through those factors: the models' own shape
-error. What is not in it at all: the calibration's error
-(conventional system), and the errors all levels share (the image contours' offsets per
-view).
+The models' own shape error enters only through those factors. Not in the covariance
+at all: the calibration's error (conventional system), and the errors all levels share
+(the image contours' offsets per view).
 
 **Propagation** (:func:`propagate`): linearised. A function of several levels' poses is
 differentiated by central differences, each level's pose moved along its own fit
