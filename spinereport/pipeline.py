@@ -66,11 +66,12 @@ class RunOptions:
     #: :mod:`spinereport.intensity`), ``"edges+intensity"`` (the edges' refit, then the
     #: match from it), or ``"auto"``: the edges, then the match for the levels the edges
     #: did not refine and for the centre-only levels. Auto by default: where the edges
-    #: follow the outlines they are two to four times cheaper and their SDs are
-    #: calibrated, and where they do not (models from a thick-sliced CT, cluttered
-    #: radiographs) the match still gains over the picked points alone. The match alone
-    #: is the more accurate in the coronal tilt, the axial rotation and the lateral
-    #: translation, but its SDs are too small (``benchmarks/README.md``).
+    #: follow the outlines they are two to four times cheaper and their SDs'
+    #: calibration is checked on held-out patients, and where they do not (models from a
+    #: thick-sliced CT, cluttered radiographs) the match still gains over the picked
+    #: points alone. The match alone is the more accurate in the coronal tilt, the axial
+    #: rotation and the lateral translation, but costs about 3.4 s more per 24 levels and
+    #: its SDs are calibrated on 4 simulated patients only (``benchmarks/README.md``).
     image_method: str = "auto"
     #: The intensity stage's settings.
     match: MatchOptions = field(default_factory=MatchOptions)
@@ -78,8 +79,7 @@ class RunOptions:
     #: outline leaves a vertebra's coronal tilt and axial rotation least determined, and a
     #: reference's turn is multiplied by the distance to every level of its region; the
     #: match also sees its end plates and pedicles. Off by default: the references'
-    #: sagittal tilt gets worse, and their SDs come out too small (``benchmarks/README.md``,
-    #: "The image stages over Table 1").
+    #: sagittal tilt gets worse (``benchmarks/README.md``, "The image stages over Table 1").
     image_match_references: bool = False
     #: Image contour (edge stage) rounds, for the other levels and for the references.
     image_rounds: int = 2
