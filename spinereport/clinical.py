@@ -54,21 +54,29 @@ Definitions (degrees; ``wrap`` puts a difference into (−180°, 180°])
   Cobb, so it is never smaller.
 
 Uncertainty: with ``covariances`` (level -> 6×6, the fit's parameters about each pose,
-:mod:`spinereport.uncertainty`; the levels' fits independent), the per-level angles,
-the sagittal curves and the intervertebral angles get their SD by linear propagation
-through their formulas; the parameters that depend on which levels are the ends and the
-apex (the Cobb angles, the apical axial rotation, the plane of maximum curvature) get
-theirs from :data:`CURVE_DRAWS` draws of all the poses from their covariances, each draw
+:mod:`spinereport.uncertainty`; the levels' fits independent), the per-level angles, the
+sagittal curves and the intervertebral angles get their SD by linear propagation through
+their formulas; the parameters that depend on which levels are the ends and the apex
+(the Cobb angles, the apical axial rotation, the plane of maximum curvature) get theirs
+from :data:`CURVE_DRAWS` draws of all the poses from their covariances, each draw
 choosing its own ends and apex (a seeded stream: the same case gives the same SDs), so
 that two near-equal candidates for an end vertebra show in the SD. Their SDs are taken
-about the estimate: the apical rotation's and the plane's orientation as the draws' root
-mean square about it; a Cobb angle's as ``sqrt(SD_draws² + (2b)²)``, ``b`` the draws'
-mean excess over the estimate. A maximum over pairs of noisy tilts is biased upward
-(most on a straight spine), and the draws repeat only part of that bias on top of an
-estimate that has already taken its largest noisy pair: on simulated tilts (5–24
-levels, noise 0.1–1°) twice their excess covers the error 92–96 % of the time on curved
-or naturally uneven spines (83–95 % on exactly equal tilts), against 50–89 % for the
-draws' spread alone. The quarter turn is held. Without covariances, SDs are NaN.
+about the estimate. The apical rotation's and the plane's (orientation and Cobb) are the
+95th percentile of the draws' absolute difference from it, over 1.96: the SD of the
+normal error with the same 95 % interval. A change of end vertebra or apex moves these
+by a step (a neighbour's axial rotation, another plane), so their draws are a narrow
+peak with steps beside it; an RMS would spread those steps over every case where the
+draws switch at all, while the quantile counts them only where the draws take them often
+enough to matter. (The plane's Cobb is a maximum over orientations of the end
+vertebrae's relative tilt, which the kyphosis between them keeps far from zero, so it is
+not biased as a maximum over noisy pairs is.) A coronal Cobb angle's SD is
+``sqrt(SD_draws² + (k b)²)``, ``b`` the draws' mean excess over the estimate and ``k``
+:data:`MAXIMUM_BIAS_FACTOR`. A maximum over pairs of noisy tilts is biased upward (most
+on a straight spine), and the draws repeat only part of that bias on top of an estimate
+that has already taken its largest noisy pair. On simulated tilts (5–24 levels, noise
+0.1–1°) that covers the error 90–95 % of the time on straight spines and 93–97.5 % on
+curved or naturally uneven ones, against 50–89 % for the draws' spread alone. The
+quarter turn is held. Without covariances, SDs are NaN.
 """
 from __future__ import annotations
 
@@ -530,11 +538,7 @@ def spine_parameters(poses: dict, anatomical: dict | None = None, *, covariances
         draws = _curve_set(level_angles(Rs), Cs, Rs)
 
         def spread_of(key, period=360.0, maximum=False):
-            # about the estimate, not about the draws' mean. A maximum over pairs of noisy
-            # tilts (a Cobb angle) is biased upward, most on a straight spine; the draws'
-            # mean excess b over the estimate shows the bias only in part (the estimate
-            # has already taken the largest of its noisy pairs), so its SD is
-            # sqrt(SD_draws² + (MAXIMUM_BIAS_FACTOR b)²)
+            # about the estimate, not about the draws' mean (module docstring)
             x = draws[key] - est[key][0]
             x = np.mod(x + period / 2, period) - period / 2
             x = x[np.isfinite(x)]
@@ -542,9 +546,10 @@ def spine_parameters(poses: dict, anatomical: dict | None = None, *, covariances
                 return NAN
             if maximum:
                 return float(np.sqrt(np.var(x, ddof=1) + (MAXIMUM_BIAS_FACTOR * np.mean(x)) ** 2))
-            return float(np.sqrt(np.mean(x ** 2)))
+            return float(np.quantile(np.abs(x), 0.95) / 1.96)
 
-        spread = {k: spread_of(k, maximum=True) for k in ("cobb", "pmc_cobb", "above", "below")}
+        spread = {k: spread_of(k, maximum=True) for k in ("cobb", "above", "below")}
+        spread["pmc_cobb"] = spread_of("pmc_cobb")
         spread["apical"] = spread_of("apical")
         spread["pmc_alpha"] = spread_of("pmc_alpha", 180.0)
 

@@ -253,6 +253,24 @@ def test_sd_of_a_near_tie_end_vertebra_covers_the_other_choice():
     assert spine_parameters(q, covariances=cov).apical_axial_rotation.sd < 0.4
 
 
+def test_sd_of_a_rarely_switched_end_vertebra_stays_the_click_noises():
+    """The lower end's tilt 0.6° from its neighbour's (the draws take the neighbour about
+    2 % of the time, too rarely for a 95 % interval): the apical rotation's SD stays
+    the click noise's; at 0.3° (about 14 % of the draws) it covers the other choice."""
+    names = ["T9", "T10", "T11", "T12", "L1"]
+    cov = {lv: np.diag([0.2, 0.2, 0.2, 0.1, 0.1, 0.1]) ** 2 for lv in names}
+
+    def apical(gap):
+        p = spine(names, coronal=[10.0, 4.0, -2.0, -9.0, -9.0 + gap], axial=[0.0, 8.0, 14.0, 0.0, 6.0],
+                  x=[0.0, 5.0, 8.0, 3.0, 0.0])
+        return spine_parameters(p, covariances=cov).apical_axial_rotation
+
+    rare, often = apical(0.6), apical(0.3)
+    assert rare.deg == often.deg == pytest.approx(14.0)
+    assert rare.sd < 0.35
+    assert 1.96 * often.sd > 3.0                            # 14 − (0 + 6) / 2 − 14 = −3 with L1
+
+
 def test_anatomical_frames_sources():
     from types import SimpleNamespace
 
