@@ -8,7 +8,9 @@ else there touched (:mod:`spinereport.outputs`), and returns the contract's exit
 """
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
+import gc
 import shutil
 import time
 import traceback
@@ -342,6 +344,23 @@ class ReportError(Exception):
 RUN_OUTPUTS = ("results.json", "report.html", "report.pdf", "figures")
 
 
+@contextlib.contextmanager
+def _few_collections(gen0: int = 10_000):
+    """Run the body with the cyclic garbage collector scanning less: the objects that
+    exist on entry (the modules imported, mostly) are set aside until the exit, so full
+    collections do not walk them again and again, and the youngest generation is
+    collected every ``gen0`` allocations instead of 700. A run makes few reference cycles,
+    so memory barely grows; thresholds and the set-aside objects are restored on exit."""
+    thresholds = gc.get_threshold()
+    gc.freeze()
+    gc.set_threshold(max(gen0, thresholds[0]), *thresholds[1:])
+    try:
+        yield
+    finally:
+        gc.set_threshold(*thresholds)
+        gc.unfreeze()
+
+
 def run_to_dir(case_dir, out_dir, *, options: RunOptions = RunOptions(), log=None) -> int:
     """Run one case and write its outputs into ``out_dir`` beside whatever else is there.
 
@@ -356,6 +375,12 @@ def run_to_dir(case_dir, out_dir, *, options: RunOptions = RunOptions(), log=Non
     Returns 0 when every level was fitted, 1 when any failed. CaseError and
     :class:`~spinereport.outputs.OutputError` propagate.
     """
+    with _few_collections():  # the run makes few cycles; the collector need not scan so often
+        return _run_to_dir(case_dir, out_dir, options=options, log=log)
+
+
+def _run_to_dir(case_dir, out_dir, *, options: RunOptions, log) -> int:
+    """:func:`run_to_dir`'s work."""
     checked = check_output_dir(out_dir, inputs=[case_dir])
     out = checked.path
     remove_stale_staging(out)
