@@ -600,12 +600,44 @@ def assemble(case, acquisition, result, figs: FigureSet, out_dir, *,
     return out
 
 
+def _import_weasyprint():
+    """Import WeasyPrint, first without ``ctypes.util.find_library``.
+
+    WeasyPrint loads each native library (Pango, HarfBuzz, fontconfig, ...) by trying
+    several names in turn, and cffi passes every name that dlopen does not take to
+    ``find_library``, which runs ldconfig, gcc and ld for it: a fifth of a second of CPU
+    in subprocesses. Each list also holds the library's soname, which dlopen takes as it
+    is, so on Linux the same libraries load without it. Should that fail (the message
+    WeasyPrint prints then is held back), the import runs again as usual.
+    """
+    import sys
+
+    if "weasyprint" in sys.modules:
+        return sys.modules["weasyprint"]
+    import contextlib
+    import ctypes.util
+    import io
+
+    find_library = ctypes.util.find_library
+    ctypes.util.find_library = lambda name: None
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            import weasyprint
+        return weasyprint
+    except OSError:
+        pass
+    finally:
+        ctypes.util.find_library = find_library
+    import weasyprint
+
+    return weasyprint
+
+
 def write_pdf(html_path, pdf_path) -> Path:
     """Print an HTML file (and the images it links, relative to it) to PDF, atomically."""
     import logging
 
-    import weasyprint
-
+    weasyprint = _import_weasyprint()
     logging.getLogger("weasyprint").setLevel(logging.ERROR)
     logging.getLogger("fontTools").setLevel(logging.ERROR)
     html_path, pdf_path = Path(html_path), Path(pdf_path)
