@@ -162,19 +162,29 @@ def main(argv=None) -> int:
     from .interrupt import Terminated, handling_signals, reraise_if_stopping
 
     args = build_parser(_command_of(argv)).parse_args(argv)
-    with handling_signals():
-        try:
+    try:
+        with handling_signals():
             try:
-                return int(args.func(args))
-            except Exception as exc:  # a stop that surfaced wrapped (see spinereport.interrupt)
-                reraise_if_stopping(exc)
-                raise
-        except Terminated:
-            print("spinereport: terminated", file=sys.stderr)
-            return 128 + signal.SIGTERM
-        except KeyboardInterrupt:
-            print("spinereport: interrupted", file=sys.stderr)
-            return 130
+                try:
+                    return int(args.func(args))
+                except Exception as exc:  # a stop that surfaced wrapped (see spinereport.interrupt)
+                    reraise_if_stopping(exc)
+                    raise
+            except Terminated:
+                print("spinereport: terminated", file=sys.stderr)
+                return 128 + signal.SIGTERM
+            except KeyboardInterrupt:
+                print("spinereport: interrupted", file=sys.stderr)
+                return 130
+    finally:
+        if argv is None:
+            # Run as the program, which exits next: the objects left are set aside so that
+            # the interpreter's shutdown does not walk the whole heap (numba's, scipy's,
+            # the run's) in its garbage collections; the OS reclaims the memory. Called
+            # with arguments (from Python), the caller's process goes on and is left alone.
+            import gc
+
+            gc.freeze()
 
 
 if __name__ == "__main__":
