@@ -56,12 +56,17 @@ import functools
 import math
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy import ndimage
 
-from .drr import BoneVolume, Grid, render
 from .fitting import pose_from_params
+
+# The DRR renderer, and scipy.ndimage, are imported where a match runs: the pipeline
+# imports this module for its options, and a run whose levels the edges all refine
+# never matches.
+if TYPE_CHECKING:
+    from .drr import BoneVolume, Grid
 
 __all__ = ["IntensityOptions", "VolumePyramid", "ViewImage", "Neighbour", "ViewPatch", "ImageTerm",
            "ClickTerm", "LinearisedTerm", "CentreTerm", "PriorTerm", "Registration", "levenberg_marquardt", "register",
@@ -135,6 +140,8 @@ def gradient_field(img: np.ndarray, sigma: float) -> np.ndarray:
     """Gaussian-derivative gradient (d/dcolumn, d/drow) of the last two axes of ``img``,
     stacked first: ``(2, ...)``, per sample (``scipy.ndimage.gaussian_filter`` with
     ``order`` (0, 1) and (1, 0), edges repeated, truncated at 3 SD)."""
+    from scipy import ndimage
+
     g, dg = _gauss_kernels(float(sigma))
     rows, cols = img.ndim - 2, img.ndim - 1
     sr = ndimage.correlate1d(img, g, axis=rows, mode="nearest")
@@ -237,6 +244,8 @@ def build_patches(volume: VolumePyramid, views, pose, *, spacing_mm: float, neig
                   options: IntensityOptions = IntensityOptions(), extra_pad_mm: float = 0.0) -> list[ViewPatch]:
     """The :class:`ViewPatch` of each view at ``pose`` for one pyramid level (the region
     widened by ``extra_pad_mm`` beyond ``options.pad_mm``)."""
+    from .drr import Grid, render
+
     pose = np.asarray(pose, dtype=np.float64)
     P, _ = volume.base.points
     sub = P[:: max(1, len(P) // 4000)]
@@ -282,6 +291,8 @@ class ImageTerm:
         self.n_samples = sum(p.weight.size for p in self.patches)
 
     def _predicted(self, patch: ViewPatch, pose, jacobian: bool):
+        from .drr import render
+
         D, J = render(patch.volume, patch.camera, pose, patch.grid, jacobian=jacobian)
         self.renders += 1
         g = gradient_field(D + patch.background, self.options.sigma)

@@ -29,7 +29,6 @@ from scipy.spatial.transform import Rotation
 
 from .calibration import Acquisition
 from .case import VIEWS, Case
-from .drr import BoneVolume
 from .edges import contour_points, detect_view, spread_mm
 from .fitting import PoseCost, ViewData, raster_factor, refine_vertebra
 from .geometry import triangulate
@@ -301,6 +300,8 @@ class MatchOptions:
 def level_volume(case: Case, level: str, options: MatchOptions, source: str) -> tuple[VolumePyramid, str]:
     """The level's :class:`~spinereport.intensity.VolumePyramid` from ``source``:
     ``"ct"`` (the case's CT within the level's label) or ``"mesh"`` (the model)."""
+    from .drr import BoneVolume   # with scipy.ndimage: only where a match runs (see intensity)
+
     m = case.models[level]
     if source == "ct":
         ct = case.ct.get(level)
