@@ -29,9 +29,19 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _run(args) -> int:
-    from .case import CaseError
-    from .outputs import OutputError
-    from .pipeline import ReportError, RunOptions, run_to_dir
+    import gc
+
+    # The numerical modules' import makes a million objects and next to no garbage: the
+    # collector would only walk them, again and again, while they load.
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        from .case import CaseError
+        from .outputs import OutputError
+        from .pipeline import ReportError, RunOptions, run_to_dir
+    finally:
+        if enabled:
+            gc.enable()
 
     def log(msg):
         if args.verbose:
