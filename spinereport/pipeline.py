@@ -12,6 +12,7 @@ import contextlib
 import datetime as _dt
 import gc
 import shutil
+import threading
 import time
 import traceback
 from dataclasses import asdict, dataclass, field, replace
@@ -344,21 +345,35 @@ class ReportError(Exception):
 RUN_OUTPUTS = ("results.json", "report.html", "report.pdf", "figures")
 
 
+#: :func:`_few_collections`' state: runs in progress in this process (a Dask worker may
+#: run several in threads) and the thresholds to restore when the last one ends.
+_collections_lock = threading.Lock()
+_collections_state = {"runs": 0, "thresholds": None}
+
+
 @contextlib.contextmanager
 def _few_collections(gen0: int = 10_000):
     """Run the body with the cyclic garbage collector scanning less: the objects that
     exist on entry (the modules imported, mostly) are set aside until the exit, so full
     collections do not walk them again and again, and the youngest generation is
     collected every ``gen0`` allocations instead of 700. A run makes few reference cycles,
-    so memory barely grows; thresholds and the set-aside objects are restored on exit."""
-    thresholds = gc.get_threshold()
-    gc.freeze()
-    gc.set_threshold(max(gen0, thresholds[0]), *thresholds[1:])
+    so memory barely grows; thresholds and the set-aside objects are restored when the
+    last run of the process in progress ends."""
+    st = _collections_state
+    with _collections_lock:
+        if st["runs"] == 0:
+            st["thresholds"] = gc.get_threshold()
+            gc.freeze()
+            gc.set_threshold(max(gen0, st["thresholds"][0]), *st["thresholds"][1:])
+        st["runs"] += 1
     try:
         yield
     finally:
-        gc.set_threshold(*thresholds)
-        gc.unfreeze()
+        with _collections_lock:
+            st["runs"] -= 1
+            if st["runs"] == 0:
+                gc.set_threshold(*st["thresholds"])
+                gc.unfreeze()
 
 
 def run_to_dir(case_dir, out_dir, *, options: RunOptions = RunOptions(), log=None) -> int:
