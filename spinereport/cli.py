@@ -29,19 +29,12 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _run(args) -> int:
-    import gc
+    from . import collector
 
-    # The numerical modules' import makes a million objects and next to no garbage: the
-    # collector would only walk them, again and again, while they load.
-    enabled = gc.isenabled()
-    gc.disable()
-    try:
+    with collector.paused():  # the numerical modules' import makes next to no garbage
         from .case import CaseError
         from .outputs import OutputError
         from .pipeline import ReportError, RunOptions, run_to_dir
-    finally:
-        if enabled:
-            gc.enable()
 
     def log(msg):
         if args.verbose:
@@ -187,14 +180,10 @@ def main(argv=None) -> int:
                 print("spinereport: interrupted", file=sys.stderr)
                 return 130
     finally:
-        if argv is None:
-            # Run as the program, which exits next: the objects left are set aside so that
-            # the interpreter's shutdown does not walk the whole heap (numba's, scipy's,
-            # the run's) in its garbage collections; the OS reclaims the memory. Called
-            # with arguments (from Python), the caller's process goes on and is left alone.
-            import gc
+        if argv is None:  # run as the program, which exits next; a caller from Python goes on
+            from .collector import freeze_before_exit
 
-            gc.freeze()
+            freeze_before_exit()
 
 
 if __name__ == "__main__":

@@ -8,11 +8,8 @@ else there touched (:mod:`spinereport.outputs`), and returns the contract's exit
 """
 from __future__ import annotations
 
-import contextlib
 import datetime as _dt
-import gc
 import shutil
-import threading
 import time
 import traceback
 from dataclasses import asdict, dataclass, field, replace
@@ -25,6 +22,7 @@ from .calibration import Acquisition, build_cameras
 from .axes import model_anatomical_frame
 from .case import MIN_CONTOUR_POINTS, VIEWS, Case, read_case
 from .clinical import anatomical_frames, clinical_result
+from .collector import few_collections
 from .edges import EdgeOptions
 from .fitting import FitOptions, fit_vertebra
 from .geometry import triangulate
@@ -345,37 +343,6 @@ class ReportError(Exception):
 RUN_OUTPUTS = ("results.json", "report.html", "report.pdf", "figures")
 
 
-#: :func:`_few_collections`' state: runs in progress in this process (a Dask worker may
-#: run several in threads) and the thresholds to restore when the last one ends.
-_collections_lock = threading.Lock()
-_collections_state = {"runs": 0, "thresholds": None}
-
-
-@contextlib.contextmanager
-def _few_collections(gen0: int = 10_000):
-    """Run the body with the cyclic garbage collector scanning less: the objects that
-    exist on entry (the modules imported, mostly) are set aside until the exit, so full
-    collections do not walk them again and again, and the youngest generation is
-    collected every ``gen0`` allocations instead of 700. A run makes few reference cycles,
-    so memory barely grows; thresholds and the set-aside objects are restored when the
-    last run of the process in progress ends."""
-    st = _collections_state
-    with _collections_lock:
-        if st["runs"] == 0:
-            st["thresholds"] = gc.get_threshold()
-            gc.freeze()
-            gc.set_threshold(max(gen0, st["thresholds"][0]), *st["thresholds"][1:])
-        st["runs"] += 1
-    try:
-        yield
-    finally:
-        with _collections_lock:
-            st["runs"] -= 1
-            if st["runs"] == 0:
-                gc.set_threshold(*st["thresholds"])
-                gc.unfreeze()
-
-
 def run_to_dir(case_dir, out_dir, *, options: RunOptions = RunOptions(), log=None) -> int:
     """Run one case and write its outputs into ``out_dir`` beside whatever else is there.
 
@@ -390,7 +357,7 @@ def run_to_dir(case_dir, out_dir, *, options: RunOptions = RunOptions(), log=Non
     Returns 0 when every level was fitted, 1 when any failed. CaseError and
     :class:`~spinereport.outputs.OutputError` propagate.
     """
-    with _few_collections():  # the run makes few cycles; the collector need not scan so often
+    with few_collections():  # the run makes few reference cycles (spinereport.collector)
         return _run_to_dir(case_dir, out_dir, options=options, log=log)
 
 

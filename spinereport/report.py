@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import os
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -601,36 +602,38 @@ def assemble(case, acquisition, result, figs: FigureSet, out_dir, *,
 
 
 def _import_weasyprint():
-    """Import WeasyPrint, first without ``ctypes.util.find_library``.
+    """Import WeasyPrint, first without ``ctypes.util.find_library`` in this thread.
 
     WeasyPrint loads each native library (Pango, HarfBuzz, fontconfig, ...) by trying
     several names in turn, and cffi passes every name that dlopen does not take to
     ``find_library``, which runs ldconfig, gcc and ld for it: a fifth of a second of CPU
     in subprocesses. Each list also holds the library's soname, which dlopen takes as it
-    is, so on Linux the same libraries load without it. Should that fail (the message
-    WeasyPrint prints then is held back), the import runs again as usual.
+    is, so on Linux the same libraries load without it. Other threads keep the real
+    ``find_library`` meanwhile (PyOpenGL finds OSMesa with it). Should the import fail
+    so, it runs again as usual (WeasyPrint's own message then shows twice).
     """
+    import ctypes.util
     import sys
 
-    if "weasyprint" in sys.modules:
-        return sys.modules["weasyprint"]
-    import contextlib
-    import ctypes.util
-    import io
-
-    find_library = ctypes.util.find_library
-    ctypes.util.find_library = lambda name: None
-    try:
-        with contextlib.redirect_stdout(io.StringIO()):
+    with _WEASYPRINT_IMPORT:
+        if "weasyprint" in sys.modules:
+            return sys.modules["weasyprint"]
+        find_library, me = ctypes.util.find_library, threading.get_ident()
+        ctypes.util.find_library = lambda name: None if threading.get_ident() == me else find_library(name)
+        try:
             import weasyprint
-        return weasyprint
-    except OSError:
-        pass
-    finally:
-        ctypes.util.find_library = find_library
-    import weasyprint
+            return weasyprint
+        except OSError:
+            pass
+        finally:
+            ctypes.util.find_library = find_library
+        import weasyprint
 
-    return weasyprint
+        return weasyprint
+
+
+#: One thread at a time imports WeasyPrint (:func:`_import_weasyprint`).
+_WEASYPRINT_IMPORT = threading.Lock()
 
 
 def write_pdf(html_path, pdf_path) -> Path:
