@@ -578,7 +578,8 @@ def register(volume: VolumePyramid, views, pose, *, neighbours=(), terms=(), sta
     starts : sequence of (label, (4, 4)), optional
         Starts tried at the coarsest level (default ``pose`` alone). The one of lowest
         cost and the best of those that ended elsewhere are both taken to the next
-        level, where the lower cost wins; the loser's similarity there is the
+        level, with the first start as it was when every start ended away from it; the
+        lowest cost there wins, and the best loser's similarity there is the
         ``runner_up`` (an ambiguity measure).
     """
     t0 = time.perf_counter()
@@ -609,19 +610,27 @@ def register(volume: VolumePyramid, views, pose, *, neighbours=(), terms=(), sta
     levels = list(zip(o.spacings_mm, o.iterations))[1:]
     if many:
         # The best start and the best one that ended elsewhere go on to the next level,
-        # again on common samples; the lower cost there wins.
+        # again on common samples, and so does the first start as it was, when the
+        # coarsest level moved every start away from it: that level's blurred samples can
+        # hold an optimum that a neighbouring bone made (a scapula, a rib), where the
+        # finer ones do not. The lowest cost there wins.
         other = next((e for e in ends[1:] if _apart(e[2].pose, best.pose)), None)
-        if other is not None and levels:
+        first = starts[0][1]
+        unmoved = None if any(not _apart(e[2].pose, first) for e in ends) else (starts[0][0], first)
+        if (other is not None or unmoved is not None) and levels:
             sp, n_it = levels[0]
             img = ImageTerm(build_patches(volume, views, best.pose, spacing_mm=sp, neighbours=neighbours,
                                           options=o, extra_pad_mm=pad), o)
-            a = levenberg_marquardt([img] + level_terms(best.pose), best.pose, iterations=n_it, tol=o.tol)
-            b = levenberg_marquardt([img] + level_terms(other[2].pose), other[2].pose, iterations=n_it, tol=o.tol)
+            goes_on = [(label, best.pose)] + ([(other[1], other[2].pose)] if other is not None else []) + (
+                [unmoved] if unmoved is not None else [])
+            fits = sorted(((r.value, lbl, r) for lbl, P in goes_on
+                           for r in [levenberg_marquardt([img] + level_terms(P), P, iterations=n_it, tol=o.tol)]),
+                          key=lambda x: x[0])
             renders += img.renders
-            if b.value < a.value:
-                a, b, label = b, a, other[1]
+            _, label, a = fits[0]
+            b = next((f[2] for f in fits[1:] if _apart(f[2].pose, a.pose)), None)
             best_sim = img.similarity(a.pose)
-            if _apart(a.pose, b.pose):
+            if b is not None:
                 runner, runner_pose = img.similarity(b.pose), b.pose
             best = a
             iters.append(best.iterations)

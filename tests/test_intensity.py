@@ -135,3 +135,32 @@ def test_centre_term_pulls_the_origin_onto_the_picked_centres(lumbar):
     start = pose_from_params([0, 0, 0, 3.0, -2.0, 4.0], T)
     res = levenberg_marquardt([term, PriorTerm(start, (1.0,) * 3 + (np.inf,) * 3)], start, iterations=20, tol=1e-6)
     assert np.linalg.norm(res.pose[:3, 3] - T[:3, 3]) < 0.01
+
+
+def test_a_start_the_coarsest_level_leads_astray_goes_on_as_it_was(lumbar):
+    # A broad shadow of the vertebra turned 5° about its axis (a neighbouring bone's, as
+    # the coarsest samples see it) draws every start there at the coarsest level; the
+    # finer samples prefer the true pose, so the first start goes on to them unmoved.
+    from scipy import ndimage
+    from spinereport.drr import render
+    from spinereport.refine import _twisted
+
+    case, acq, views = lumbar
+    lv = "L3"
+    m = case.models[lv]
+    bone = BoneVolume.from_mesh(m.vertices, m.faces, voxel_mm=1.0, cortex_mm=1.0, cortex_ratio=4.0)
+    T = case.truth[lv]
+    decoy_pose = pose_from_params([0, 0, 5.0, 0, 0, 0], T)
+    decoyed = []
+    for v in views:
+        img = np.asarray(v.image, float)
+        grid = Grid(0.0, 0.0, 1.0, img.shape)
+        decoy = render(bone, v.camera, decoy_pose, grid)[0]
+        own = render(bone, v.camera, T, grid)[0]
+        decoy = ndimage.gaussian_filter(decoy, 6.0 / case.spacing_mm[0]) * (np.ptp(img) / own.max())
+        decoyed.append(ViewImage(v.name, v.camera, (img + decoy).astype(np.float32), v.spacing_mm))
+    starts = [(f"turned {a:+.0f}°", _twisted(T, a)) for a in (0.0, -8.0, 8.0, -16.0, 16.0)]
+    reg = register(VolumePyramid(bone), decoyed, T, starts=starts, options=IntensityOptions())
+    rot, t = _err(reg.pose, T)
+    assert reg.similarity >= reg.similarity_start - 0.005
+    assert rot.max() < 1.0 and t.max() < 0.6, (rot, t)
