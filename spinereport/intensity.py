@@ -97,8 +97,10 @@ class IntensityOptions:
     #: A level stops when a step moves less than this (degrees and mm).
     tol: float = 0.003
     #: With several starts, the coarsest level's region is widened by this, so that the
-    #: same samples serve every start.
+    #: same samples serve every start; and at most this many of its distinct ends go on
+    #: to the next level.
     start_pad_mm: float = 5.0
+    coarse_candidates: int = 3
     #: The match's quality (similarity, curvature) is taken on the finest level whose
     #: samples are at least this far apart, so that it compares between pyramids.
     quality_mm: float = 0.7
@@ -576,11 +578,11 @@ def register(volume: VolumePyramid, views, pose, *, neighbours=(), terms=(), sta
     terms : sequence
         Other cost terms (:class:`ClickTerm`, :class:`CentreTerm`, :class:`PriorTerm`).
     starts : sequence of (label, (4, 4)), optional
-        Starts tried at the coarsest level (default ``pose`` alone). The one of lowest
-        cost and the best of those that ended elsewhere are both taken to the next
-        level, with the first start as it was when every start ended away from it; the
-        lowest cost there wins, and the best loser's similarity there is the
-        ``runner_up`` (an ambiguity measure).
+        Starts tried at the coarsest level (default ``pose`` alone). Its distinct ends
+        of lowest cost (at most ``coarse_candidates``) are taken to the next level, with
+        the first start as it was when every start ended away from it; the lowest cost
+        there wins, and the best of the others that ended elsewhere gives the
+        ``runner_up`` (its similarity there: an ambiguity measure).
     """
     t0 = time.perf_counter()
     o = options
@@ -609,30 +611,30 @@ def register(volume: VolumePyramid, views, pose, *, neighbours=(), terms=(), sta
     iters.append(best.iterations)
     levels = list(zip(o.spacings_mm, o.iterations))[1:]
     if many:
-        # The best start and the best one that ended elsewhere go on to the next level,
-        # again on common samples, and so does the first start as it was, when the
-        # coarsest level moved every start away from it: that level's blurred samples can
-        # hold an optimum that a neighbouring bone made (a scapula, a rib), where the
-        # finer ones do not. The lowest cost there wins.
-        other = next((e for e in ends[1:] if _apart(e[2].pose, best.pose)), None)
-        first = starts[0][1]
-        unmoved = None if any(not _apart(e[2].pose, first) for e in ends) else (starts[0][0], first)
-        if (other is not None or unmoved is not None) and levels:
+        # The coarsest level's distinct ends (more than 2° or 2 mm apart), the best
+        # ``coarse_candidates`` of them, go on to the next level, and so does the first
+        # start as it was when the coarsest level moved every start away from it: blurred
+        # samples can hold optima that a neighbouring bone made (a scapula, a rib), where
+        # finer ones do not. There, on common samples, the lowest cost wins.
+        goes_on = [(label, best.pose)]
+        for e in ends[1:]:
+            if len(goes_on) < o.coarse_candidates and all(_apart(e[2].pose, P) for _, P in goes_on):
+                goes_on.append((e[1], e[2].pose))
+        if not any(not _apart(e[2].pose, starts[0][1]) for e in ends):
+            goes_on.append(starts[0])
+        if len(goes_on) > 1 and levels:
             sp, n_it = levels[0]
             img = ImageTerm(build_patches(volume, views, best.pose, spacing_mm=sp, neighbours=neighbours,
                                           options=o, extra_pad_mm=pad), o)
-            goes_on = [(label, best.pose)] + ([(other[1], other[2].pose)] if other is not None else []) + (
-                [unmoved] if unmoved is not None else [])
             fits = sorted(((r.value, lbl, r) for lbl, P in goes_on
                            for r in [levenberg_marquardt([img] + level_terms(P), P, iterations=n_it, tol=o.tol)]),
                           key=lambda x: x[0])
             renders += img.renders
-            _, label, a = fits[0]
-            b = next((f[2] for f in fits[1:] if _apart(f[2].pose, a.pose)), None)
-            best_sim = img.similarity(a.pose)
-            if b is not None:
-                runner, runner_pose = img.similarity(b.pose), b.pose
-            best = a
+            _, label, best = fits[0]
+            best_sim = img.similarity(best.pose)
+            rival = next((f[2] for f in fits[1:] if _apart(f[2].pose, best.pose)), None)
+            if rival is not None:
+                runner, runner_pose = img.similarity(rival.pose), rival.pose
             iters.append(best.iterations)
             levels = levels[1:]
         else:
