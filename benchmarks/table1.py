@@ -120,14 +120,16 @@ def _draw_points(case_dir: Path, draw: int):
 
 
 def _with_points(case, raw):
-    """``case`` with its picks replaced by ``raw`` (points.json's content)."""
+    """``case`` with its picks replaced by ``raw`` (points.json's content). A level with a
+    model keeps no problem of the picks it had: only the new picks' own."""
     from dataclasses import replace
 
     from spinereport.case import _read_picks
 
     if raw is None:
         return case
-    points, problems, centre_only = {}, {lv: p for lv, p in case.level_problems.items()}, set()
+    points, centre_only = {}, set()
+    problems = {lv: p for lv, p in case.level_problems.items() if lv not in case.models}
     for lv in case.models:
         picks, problem, few = _read_picks(case, lv, raw.get(lv))
         if picks:
