@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from spinereport.sim.operator import (Operator, draw_operator, pick_centre_operator, pick_visible,
+from spinereport.sim.operator import (Operator, draw_operator, on_radiograph, pick_centre_operator, pick_visible,
                                       visible_outline)
 from spinereport.sim.torso import box_mesh
 
@@ -77,3 +77,18 @@ def test_centre_picks_are_one_to_three_mm_off():
     d = [np.linalg.norm(pick_centre_operator(cam, c, op, (0.2, 0.2), rng=np.random.default_rng(s)) - true) * 0.2
          for s in range(100)]
     assert min(d) >= 1.0 - 1e-9 and max(d) <= 3.0 + 1e-9
+
+
+def test_an_outline_beyond_the_radiographs_edge_is_not_picked():
+    # the square's right edge (x = 140 px) lies beyond an image 120 px wide
+    uv, F, own = _square()
+    vo = visible_outline(uv, F, own, (0, 0), (0.1, 0.1), threshold=0.6)
+    shape = (200, 120)
+    seen = on_radiograph(vo, shape)
+    assert 0 < len(seen.points) < len(vo.points)
+    assert seen.points[:, 0].max() <= 119.0 and len(seen.normals) == len(seen.corner) == len(seen.points)
+    assert on_radiograph(vo, (200, 200)) is vo
+    slips = Operator(bias_mm=0.5, noise_mm=0.3, n_points=24, corner_weight=1.0, slip_rate=0.5, slip_mm=(2.0, 4.0))
+    for s in range(20):
+        p = pick_visible(seen, slips, (0.1, 0.1), rng=np.random.default_rng(s), shape=shape)
+        assert (p >= 0.0).all() and (p[:, 0] <= 119.0).all() and (p[:, 1] <= 199.0).all()

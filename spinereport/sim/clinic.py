@@ -235,7 +235,7 @@ def operator_points(shot: Shot, cams, spacing_mm, *, levels, W, verts, n: int, r
     """``n`` operators' picks of every level in both views (:class:`Draw` each), on the
     outlines where each vertebra's own shadow reaches ``visible_mm`` of bone."""
     from ..models import mesh_edges
-    from .operator import draw_operator, pick_centre_operator, pick_visible, visible_outline
+    from .operator import draw_operator, on_radiograph, pick_centre_operator, pick_visible, visible_outline
 
     outlines = {}
     for lv in levels:
@@ -246,8 +246,9 @@ def operator_points(shot: Shot, cams, spacing_mm, *, levels, W, verts, n: int, r
             if view not in shot.own[lv]:
                 raise ValueError(f"{lv} is outside the {view} radiograph")
             r0, c0, img = shot.own[lv][view]
-            outlines[lv, view] = visible_outline(cam.project(Vw), v.faces, img, (r0, c0), spacing_mm, edges=e,
-                                                 threshold=visible_mm)
+            outlines[lv, view] = on_radiograph(visible_outline(cam.project(Vw), v.faces, img, (r0, c0), spacing_mm,
+                                                               edges=e, threshold=visible_mm),
+                                               np.shape(shot.images[view]))
     draws = []
     for _ in range(n):
         op = draw_operator(rng)
@@ -255,7 +256,7 @@ def operator_points(shot: Shot, cams, spacing_mm, *, levels, W, verts, n: int, r
         for lv in levels:
             pts[lv] = {}
             for view, cam in cams.items():
-                cont = pick_visible(outlines[lv, view], op, spacing_mm, rng=rng)
+                cont = pick_visible(outlines[lv, view], op, spacing_mm, rng=rng, shape=np.shape(shot.images[view]))
                 if len(cont) < 6:
                     raise RuntimeError(f"{lv} {view}: the visible outline is too short to pick on")
                 cen = pick_centre_operator(cam, W[lv][:3, 3], op, spacing_mm, rng=rng)

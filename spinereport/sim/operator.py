@@ -40,7 +40,7 @@ from ..models import mesh_edges
 from ..silhouette import outer_segments
 
 __all__ = ["VISIBLE_MM", "outline_points", "pick_contour", "pick_centre", "detect_markers", "Operator", "draw_operator",
-           "VisibleOutline", "visible_outline", "pick_visible", "pick_centre_operator"]
+           "VisibleOutline", "visible_outline", "on_radiograph", "pick_visible", "pick_centre_operator"]
 
 
 #: The clinic world's operators see a vertebra's edge where its own shadow (line integral
@@ -277,7 +277,17 @@ def visible_outline(uv, faces, own, origin, spacing_mm, *, edges=None, threshold
     return VisibleOutline(Pv / sc, Nv, np.clip(corner, 0.0, 1.0))
 
 
-def pick_visible(outline: VisibleOutline, operator: Operator, spacing_mm, *, rng) -> np.ndarray:
+def on_radiograph(outline: VisibleOutline, shape) -> VisibleOutline:
+    """The part of ``outline`` on a radiograph of ``shape`` ``(rows, columns)``: a process
+    that runs beyond the image's edge is not there to pick."""
+    last = np.array([shape[1], shape[0]], float) - 1.0
+    seen = ((outline.points >= 0.0) & (outline.points <= last)).all(axis=1)
+    if seen.all():
+        return outline
+    return VisibleOutline(outline.points[seen], outline.normals[seen], outline.corner[seen])
+
+
+def pick_visible(outline: VisibleOutline, operator: Operator, spacing_mm, *, rng, shape=None) -> np.ndarray:
     """One operator's contour picks on a :class:`VisibleOutline`, pixels ``(k, 2)``.
 
     Points are chosen by a weighted farthest-point rule (the next point is the one
@@ -285,7 +295,8 @@ def pick_visible(outline: VisibleOutline, operator: Operator, spacing_mm, *, rng
     corner * 4``), so picks crowd where the outline turns; each is moved
     ``operator.bias_mm`` along the outward normal, by the point noise, and with
     probability ``slip_rate`` by a gross slip. Returns fewer points than
-    ``operator.n_points`` only when the visible outline is that short.
+    ``operator.n_points`` only when the visible outline is that short. With ``shape``
+    (the radiograph's rows, columns), a pick pushed beyond its edge stays on it.
     """
     P = outline.points
     if len(P) == 0:
@@ -308,7 +319,10 @@ def pick_visible(outline: VisibleOutline, operator: Operator, spacing_mm, *, rng
         ang = rng.uniform(0.0, 2 * np.pi, slip.sum())
         mag = rng.uniform(*operator.slip_mm, slip.sum())
         pts[slip] += np.c_[np.cos(ang), np.sin(ang)] * mag[:, None]
-    return pts / sc
+    pts = pts / sc
+    if shape is not None:
+        pts = np.clip(pts, 0.0, np.array([shape[1], shape[0]], float) - 1.0)
+    return pts
 
 
 def pick_centre_operator(camera, centre_world, operator: Operator, spacing_mm, *, rng) -> np.ndarray:
