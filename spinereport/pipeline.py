@@ -81,7 +81,9 @@ class RunOptions:
     #: reference's turn is multiplied by the distance to every level of its region; the
     #: match also sees its end plates and pedicles. Off by default: the references'
     #: sagittal tilt gets worse (``benchmarks/README.md``, "The image stages over Table 1").
-    image_match_references: bool = False
+    #: True matches every reference; a collection of level names, those of them that are
+    #: references.
+    image_match_references: bool | tuple = False
     #: Image contour (edge stage) rounds, for the other levels and for the references.
     image_rounds: int = 2
     image_reference_rounds: int = 2
@@ -248,7 +250,8 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
         if intensity:
             for lv in case.centre_only:
                 del results[lv]
-            refs = set(case.references.values()) if options.image_match_references else set()
+            m = options.image_match_references
+            refs = set(case.references.values()) & (set(case.references.values()) if m is True else set(m or ()))
             refine_with_intensity(ctx, results, levels=[
                 lv for lv, r in results.items() if not r.image_refined or lv in refs] if method == "auto" else None)
         if quick:

@@ -226,3 +226,12 @@ def test_under_auto_the_references_alone_can_be_matched_after_their_edges(auto_f
             assert not np.allclose(r.pose, base.levels[lv].pose)
         else:
             assert r.image_method == "edges" and np.allclose(r.pose, base.levels[lv].pose), lv
+
+
+def test_only_the_references_named_are_matched(auto_fit):
+    from spinereport.pipeline import fit_case
+
+    case, acq, base = auto_fit
+    res = fit_case(case, acq, options=RunOptions(report=False, image_match_references=("T12", "L4")))
+    for lv, r in res.levels.items():        # L5, the one reference here, is not named; L4 is no reference
+        assert r.image_method == "edges" and np.allclose(r.pose, base.levels[lv].pose), lv
