@@ -60,6 +60,11 @@ def _variant(image_contours: bool, image_method: str, match_references: bool) ->
     return image_contours and (image_method != "auto" or match_references)
 
 
+def _references(text: str) -> tuple:
+    """``--match-references``' levels: ``"T12,L5"`` -> ``("T12", "L5")``."""
+    return tuple(x.strip() for x in text.split(",") if x.strip())
+
+
 def check_arguments(ap, a):
     """Refuse what :func:`run_draws` cannot do, as an argument error."""
     if a.recompute and _variant(not a.no_image_contours, a.image_method, a.match_references):
@@ -76,8 +81,9 @@ def add_arguments(ap):
     ap.add_argument("--no-image-contours", action="store_true", help="the picked points alone")
     ap.add_argument("--image-method", default="auto", choices=("auto", "edges", "intensity", "edges+intensity"),
                     help="the image stage (RunOptions.image_method); other than auto, its draws are kept apart")
-    ap.add_argument("--match-references", action="store_true",
-                    help="under auto, match the references too (RunOptions.image_match_references; kept apart)")
+    ap.add_argument("--match-references", nargs="?", const=True, default=False, type=_references,
+                    metavar="LEVELS", help="under auto, match the references too, or those of LEVELS (comma-separated; "
+                    "RunOptions.image_match_references; kept apart)")
     ap.add_argument("--first-draw", type=int, default=0)
     ap.add_argument("--recompute", action="store_true",
                     help="recompute the SDs and parameters from the stored fits (no refitting)")
@@ -180,7 +186,7 @@ def _refit_free(case, acq, fits, options):
 
 def run_draws(work: Path, patients, *, draws: int, levels: str, pixel_mm=None, image_contours=True,
               first_draw: int = 0, recompute: bool = False, log=None, image_method: str = "auto",
-              match_references: bool = False):
+              match_references: bool | tuple = False):
     """Records ``(patient, draw, record)`` of every patient and draw (computed or reused;
     with ``recompute``, what follows the fits is computed again from the stored fits).
     ``image_method`` and ``match_references`` are the run's options of those names; the
@@ -197,7 +203,8 @@ def run_draws(work: Path, patients, *, draws: int, levels: str, pixel_mm=None, i
     options = RunOptions(image_contours=image_contours, report=False, image_method=image_method,
                          image_match_references=match_references)
     suffix = "clicks" if not image_contours else "image" + (
-        f"-{image_method.replace('+', '-')}" if image_method != "auto" else "") + ("-refs" if match_references else "")
+        f"-{image_method.replace('+', '-')}" if image_method != "auto" else "") + (
+        "" if not match_references else "-refs" if match_references is True else "-refs-" + "-".join(match_references))
     for p in patients:
         d = case_dir(work, p, levels, pixel_mm)
         store = d.parent / f"{d.name}-draws-{suffix}"
