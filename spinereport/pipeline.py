@@ -250,8 +250,9 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
         if intensity:
             for lv in case.centre_only:
                 del results[lv]
-            m = options.image_match_references
-            refs = set(case.references.values()) & (set(case.references.values()) if m is True else set(m or ()))
+            refs = set(case.references.values())
+            if options.image_match_references is not True:
+                refs &= set(options.image_match_references or ())
             refine_with_intensity(ctx, results, levels=[
                 lv for lv, r in results.items() if not r.image_refined or lv in refs] if method == "auto" else None)
         if quick:

@@ -277,11 +277,15 @@ def visible_outline(uv, faces, own, origin, spacing_mm, *, edges=None, threshold
     return VisibleOutline(Pv / sc, Nv, np.clip(corner, 0.0, 1.0))
 
 
+def _last_pixel(shape) -> np.ndarray:
+    """``[column, row]`` of the last pixel of an image of ``shape`` ``(rows, columns)``."""
+    return np.array([shape[1], shape[0]], float) - 1.0
+
+
 def on_radiograph(outline: VisibleOutline, shape) -> VisibleOutline:
     """The part of ``outline`` on a radiograph of ``shape`` ``(rows, columns)``: a process
     that runs beyond the image's edge is not there to pick."""
-    last = np.array([shape[1], shape[0]], float) - 1.0
-    seen = ((outline.points >= 0.0) & (outline.points <= last)).all(axis=1)
+    seen = ((outline.points >= 0.0) & (outline.points <= _last_pixel(shape))).all(axis=1)
     if seen.all():
         return outline
     return VisibleOutline(outline.points[seen], outline.normals[seen], outline.corner[seen])
@@ -321,7 +325,7 @@ def pick_visible(outline: VisibleOutline, operator: Operator, spacing_mm, *, rng
         pts[slip] += np.c_[np.cos(ang), np.sin(ang)] * mag[:, None]
     pts = pts / sc
     if shape is not None:
-        pts = np.clip(pts, 0.0, np.array([shape[1], shape[0]], float) - 1.0)
+        pts = np.clip(pts, 0.0, _last_pixel(shape))
     return pts
 
 
