@@ -39,7 +39,12 @@ from .levels import level_index
 from .results import ImageMatch, LevelResult
 
 __all__ = ["StageContext", "MatchOptions", "IntensityStage", "picked_views", "level_volume", "refine_with_edges",
-           "refine_with_intensity", "polish_unrefined"]
+           "refine_with_intensity", "polish_unrefined", "HELD_SD_DEG"]
+
+#: SD (deg) of the prior that keeps a matched reference's held turns at the edges'
+#: (:attr:`MatchOptions.reference_held_axes`): a hold, not a measurement; the held
+#: turns' uncertainty is the edges' fit's.
+HELD_SD_DEG = 0.02
 
 
 @dataclass
@@ -291,10 +296,20 @@ class MatchOptions:
     #: Passes over the case: a second one re-matches every level with its neighbours'
     #: shadows at their matched poses.
     passes: int = 1
+    #: A reference vertebra the edges refined keeps the edges' turn about these world
+    #: axes ("x", "y", "z") when it is matched: its sagittal tilt (about x) is decided by
+    #: its outline better than by the match, which matters most there, since every
+    #: level's relative pose in its region carries the reference's tilt
+    #: (``benchmarks/README.md``). The held turns' uncertainty is the edges'
+    #: (:func:`spinereport.uncertainty.with_held_turns`).
+    reference_held_axes: tuple = ("x",)
 
     def __post_init__(self):
         if self.ct_drr not in ("compare", "ct", "mesh"):
             raise ValueError(f"ct_drr must be 'compare', 'ct' or 'mesh', got {self.ct_drr!r}")
+        bad = [a for a in self.reference_held_axes if a not in ("x", "y", "z")]
+        if bad:
+            raise ValueError(f"reference_held_axes takes 'x', 'y' or 'z', got {bad[0]!r}")
 
 
 def level_volume(case: Case, level: str, options: MatchOptions, source: str) -> tuple[VolumePyramid, str]:
@@ -402,7 +417,9 @@ class IntensityStage:
     picked points in the cost (:class:`~spinereport.intensity.ClickTerm`, their noise
     from their own fit's residuals); a match is kept unless a view's similarity ends
     below ``min_similarity`` or it raises the points' χ² beyond ``click_chi2_limit`` (the
-    reason then goes to ``image_match.note``). Then every centre-only level of
+    reason then goes to ``image_match.note``). A reference the edges refined keeps
+    their turns about ``reference_held_axes`` (:class:`~spinereport.intensity.PriorTerm`
+    about the edges' pose). Then every centre-only level of
     ``ctx.case.centre_only`` gets a result, nearest to the posed levels first: matched
     from its triangulated centre and the starts of :func:`_centre_starts` (the first
     turned about its axis), with its centres in the cost, ``doubtful`` with the reason
@@ -502,9 +519,15 @@ class IntensityStage:
             return
         click, n_points = self._click_term(level, base)
         chi_start = click.chi2(base)
+        terms = [click]
+        held = self._held(level, r, earlier)
+        if held is not None:
+            match.held_axes, match.held_pose, match.held_contour_px = held
+            terms.append(PriorTerm(match.held_pose, tuple(HELD_SD_DEG if a in match.held_axes else np.inf
+                                                          for a in "xyz") + (np.inf,) * 3))
         try:
             # each source's match; the one whose similarity ends highest stands
-            reg, vol = max(((register(v[0], self.views, r.pose, neighbours=self.neighbours(level), terms=[click],
+            reg, vol = max(((register(v[0], self.views, r.pose, neighbours=self.neighbours(level), terms=terms,
                                       options=self.intensity_options(level)), v) for v in vols),
                            key=lambda rv: rv[0].similarity)
             match.source = vol[1]
@@ -553,6 +576,19 @@ class IntensityStage:
         r.image_contour_px = {}                  # the pose is the match's, not an edge refit's
         ctx.say(f"{level}: matched to the radiographs ({match.source} DRR): similarity {reg.similarity_start:.3f} "
                 f"-> {reg.similarity:.3f}, picked points' χ² {rise:+.1f}, D_mean {r.d_mean_mm:.3f} mm")
+
+    def _held(self, level, r, earlier):
+        """``(axes, edges' pose, edges' image contour points)`` whose turns the match of a
+        reference refined by the edges keeps (from an earlier pass's match on a later
+        pass), or None."""
+        axes = tuple(self.o.reference_held_axes)
+        if level not in self.refs or not axes:
+            return None
+        if earlier is not None and earlier.held_axes:
+            return earlier.held_axes, earlier.held_pose, earlier.held_contour_px
+        if r.image_refined and r.image_method == "edges":
+            return axes, np.array(r.pose, dtype=np.float64), dict(r.image_contour_px)
+        return None
 
     def _fill(self, match, level, reg, t_cpu, earlier=None) -> None:
         """The match's quality from a :class:`~spinereport.intensity.Registration`, and

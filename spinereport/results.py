@@ -58,7 +58,10 @@ class ImageMatch:
     ``curvature``: ``(6, 6)`` the image term's information matrix about the matched pose
     (the inverse covariance behind ``sd``, per degree and mm squared), for the pose's
     covariance (:func:`spinereport.uncertainty.level_uncertainties`); not written to
-    results.json."""
+    results.json. ``held_axes``: the world axes ("x", "y", "z") about which the match
+    kept the edges' turn (a reference vertebra, :attr:`spinereport.refine.MatchOptions.reference_held_axes`);
+    ``held_pose`` and ``held_contour_px`` (view -> pixels): the edges' pose and image
+    contour points, for the held turns' uncertainty (not written to results.json)."""
 
     source: str = ""
     refined: bool = False
@@ -74,6 +77,9 @@ class ImageMatch:
     seconds: float = NAN
     note: str = ""
     curvature: np.ndarray | None = None
+    held_axes: tuple = ()
+    held_pose: np.ndarray | None = None
+    held_contour_px: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
         return {"source": self.source, "refined": bool(self.refined), "similarity": _num(self.similarity),
@@ -83,7 +89,7 @@ class ImageMatch:
                 "click_chi2_rise": _num(self.click_chi2_rise), "click_chi2_limit": _num(self.click_chi2_limit),
                 "click_sigma_mm": _num(self.click_sigma_mm), "click_points": int(self.click_points),
                 "centre_offset_mm": _num(self.centre_offset_mm), "seconds": _num(self.seconds),
-                "note": self.note}
+                "held_axes": list(self.held_axes), "note": self.note}
 
 
 @dataclass

@@ -60,7 +60,9 @@ plus the image term, so its information is the picked points' (their covariance 
 matched pose, as above) plus the image term's Gauss–Newton curvature
 (``ImageMatch.curvature``, its residuals' variance over one independent sample per
 smoothing area); a centre-only level has the curvature alone. Their covariance is then
-scaled by the match's own :data:`IMAGE_VARIANCE_FACTOR`.
+scaled by the match's own :data:`IMAGE_VARIANCE_FACTOR`. A reference whose match kept
+the edges' turns about some axes (:func:`with_held_turns`) takes the edges' covariance
+for those turns, and the match's for the rest given them.
 
 The models' own shape error enters only through those factors. Not in the covariance
 at all: the calibration's error (conventional system), and the errors all levels share
@@ -85,8 +87,8 @@ from .fitting import PoseCost, pose_from_params
 from .silhouette import outline_signed_distances
 
 __all__ = ["PoseUncertainty", "Linearisation", "fit_covariance", "linearise", "covariance_from",
-           "level_uncertainties", "with_image_match", "residual_sd", "robust_sd", "sign_pairs", "sign_correlation",
-           "design_effect",
+           "level_uncertainties", "with_image_match", "with_held_turns", "residual_sd", "robust_sd", "sign_pairs",
+           "sign_correlation", "design_effect",
            "sign_design_effect", "propagate", "perturbed", "linear_cov", "sd_of",
            "GAUSS_DENSITY"]
 
@@ -485,6 +487,46 @@ def with_image_match(u: PoseUncertainty, r) -> PoseUncertainty:
                            dict(u.parameters), u.image_scale.copy())
 
 
+def with_held_turns(u: PoseUncertainty, held: PoseUncertainty, components, *, factors=1.0,
+                    held_factors=1.0) -> PoseUncertainty:
+    """The covariance of a matched pose whose ``components`` (indices of ``(rx, ..., tz)``)
+    were held at another fit's values (a reference's turns at the edges'; see
+    :attr:`spinereport.refine.MatchOptions.reference_held_axes`).
+
+    ``u``: the match's covariance as if nothing were held (unscaled), ``held``: the
+    other fit's (unscaled); ``factors`` and ``held_factors``: their
+    :data:`IMAGE_VARIANCE_FACTOR`. The match's free components respond to the held ones
+    by ``b = Σ_fh Σ_hh⁻¹`` (``Σ`` its unscaled covariance: the weights it minimised with),
+    so their error is the match's own error less ``b`` times its held components' error
+    (of the scaled covariance ``Σ'``), plus ``b`` times the other fit's error ``V``:
+    ``Σ'_ff − b Σ'_hf − Σ'_fh bᵀ + b (Σ'_hh + V) bᵀ``; the held components' covariance is
+    ``V``, and their cross-covariance ``b V``. The two fits' errors are taken as
+    independent. ``u`` scaled by ``factors`` alone where ``held`` is unknown."""
+    h = np.asarray(sorted(set(int(k) for k in components)), dtype=int)
+    f = np.setdiff1d(np.arange(6), h)
+    scaled = u.scaled(np.maximum(np.broadcast_to(factors, 6), 1.0))
+    if not len(h):
+        return scaled
+    other = held.scaled(np.maximum(np.broadcast_to(held_factors, 6), 1.0))
+    if not (np.isfinite(u.cov).all() and np.isfinite(other.cov).all()):
+        return scaled
+    S, Ss, V = u.cov, scaled.cov, other.cov[np.ix_(h, h)]
+    try:
+        b = S[np.ix_(f, h)] @ np.linalg.inv(S[np.ix_(h, h)])
+    except np.linalg.LinAlgError:
+        return scaled
+    own = (Ss[np.ix_(f, f)] - b @ Ss[np.ix_(h, f)] - Ss[np.ix_(f, h)] @ b.T + b @ Ss[np.ix_(h, h)] @ b.T)
+    cov = np.zeros((6, 6))
+    cov[np.ix_(h, h)] = V
+    cov[np.ix_(f, h)] = b @ V
+    cov[np.ix_(h, f)] = (b @ V).T
+    cov[np.ix_(f, f)] = own + b @ V @ b.T
+    image_scale = scaled.image_scale.copy()
+    image_scale[h] = other.image_scale[h]
+    return PoseUncertainty(0.5 * (cov + cov.T), dict(u.residual_sd_mm), dict(u.points), dict(u.design_effect),
+                           dict(u.parameters), image_scale)
+
+
 def level_uncertainties(case, acquisition, results: dict, *, options, caches: dict | None = None) -> dict:
     """The covariance of every fitted level's pose, from the points of its final fit.
 
@@ -514,43 +556,56 @@ def level_uncertainties(case, acquisition, results: dict, *, options, caches: di
     from .case import VIEWS
     from .fitting import ViewData, raster_factor
 
-    lins, pairs = {}, {}
-    for lv, r in results.items():
-        if r.status != "ok" or r.pose is None:
-            continue
+    def linearised(lv, pose, image_px):
         picked = [case.points[lv][v].contour for v in VIEWS]
-        if min(len(p) for p in picked) < 3:       # a centre-only level: its match alone (below)
-            lins[lv] = None
-            continue
-        extra = [r.image_contour_px.get(v, np.zeros((0, 2))) if r.image_refined else np.zeros((0, 2)) for v in VIEWS]
+        extra = [image_px.get(v, np.zeros((0, 2))) for v in VIEWS]
         views = [ViewData(v, acquisition.cameras[v], np.vstack([p, e]), case.spacing_mm)
                  for v, p, e in zip(VIEWS, picked, extra)]
         try:
-            lins[lv] = linearise(case.models[lv], views, r.pose, picked=[len(p) for p in picked],
-                                 up=raster_factor(views, options.report_raster_mm), active_deg=options.active_deg,
-                                 active_cache=(caches or {}).get(lv))
+            lin = linearise(case.models[lv], views, pose, picked=[len(p) for p in picked],
+                            up=raster_factor(views, options.report_raster_mm), active_deg=options.active_deg,
+                            active_cache=(caches or {}).get(lv))
         except (ValueError, np.linalg.LinAlgError):
+            return None
+        for g, (pts, signed) in lin.image.items():
+            pairs.setdefault(lv, {})[g] = sign_pairs(pts, signed)
+        return lin
+
+    lins, held, pairs = {}, {}, {}
+    for lv, r in results.items():
+        if r.status != "ok" or r.pose is None:
+            continue
+        if min(len(case.points[lv][v].contour) for v in VIEWS) < 3:   # a centre-only level: its match alone
             lins[lv] = None
             continue
-        for g, (pts, signed) in lins[lv].image.items():
-            pairs.setdefault(lv, {})[g] = sign_pairs(pts, signed)
+        lins[lv] = linearised(lv, r.pose, r.image_contour_px if r.image_refined else {})
+        m = r.image_match
+        if lins[lv] is not None and r.image_refined and m is not None and m.refined and m.held_axes:
+            # the edges' fit whose turns the match held: its image points pool with the others'
+            held[lv] = linearised(lv, m.held_pose, m.held_contour_px)
     pooled = {}
     for by_group in pairs.values():
         for g, (count, total, _n) in by_group.items():
             c, t = pooled.get(g, (0.0, 0.0))
             pooled[g] = (c + count, t + total)
     rho = {g: sign_correlation(c, t) for g, (c, t) in pooled.items()}
+    effects = {lv: {g: design_effect(count, n, rho[g]) for g, (count, _t, n) in by_group.items()}
+               for lv, by_group in pairs.items()}
     out = {}
     for lv, lin in lins.items():
-        if lin is None:
-            out[lv] = PoseUncertainty.unknown()
-        else:
-            effects = {g: design_effect(count, n, rho[g]) for g, (count, _t, n) in pairs.get(lv, {}).items()}
-            out[lv] = covariance_from(lin, effects)
+        out[lv] = PoseUncertainty.unknown() if lin is None else covariance_from(lin, effects.get(lv))
         out[lv] = with_image_match(out[lv], results[lv])
     # the image term's systematic error: its stage's calibrated factor for this system
     for lv, u in out.items():
         r = results[lv]
-        if r.image_refined and np.isfinite(u.cov).all():
-            out[lv] = u.scaled(np.maximum(IMAGE_VARIANCE_FACTOR[r.image_method, case.modality], 1.0))
+        if not (r.image_refined and np.isfinite(u.cov).all()):
+            continue
+        factors = IMAGE_VARIANCE_FACTOR[r.image_method, case.modality]
+        if lv in held:
+            axes = ["xyz".index(a) for a in r.image_match.held_axes]
+            edges = PoseUncertainty.unknown() if held[lv] is None else covariance_from(held[lv], effects.get(lv))
+            out[lv] = with_held_turns(u, edges, axes, factors=factors,
+                                      held_factors=IMAGE_VARIANCE_FACTOR["edges", case.modality])
+        else:
+            out[lv] = u.scaled(np.maximum(factors, 1.0))
     return out

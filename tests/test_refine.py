@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 from spinereport.case import CaseError, read_case
 from spinereport.calibration import build_cameras
 from spinereport.pipeline import RunOptions, run_case, run_to_dir
-from spinereport.refine import IntensityStage, MatchOptions, StageContext
+from spinereport.refine import HELD_SD_DEG, IntensityStage, MatchOptions, StageContext
 
 
 def _copy(src, dst, *, ct=False):
@@ -226,6 +226,32 @@ def test_under_auto_the_references_alone_can_be_matched_after_their_edges(auto_f
             assert not np.allclose(r.pose, base.levels[lv].pose)
         else:
             assert r.image_method == "edges" and np.allclose(r.pose, base.levels[lv].pose), lv
+
+
+def _world_turn_deg(P, Q):
+    """The turn (deg) about the world axes from pose ``Q`` to pose ``P``, as a rotation vector."""
+    return Rotation.from_matrix(P[:3, :3] @ Q[:3, :3].T).as_rotvec(degrees=True)
+
+
+def test_a_matched_reference_keeps_the_edges_sagittal_tilt_and_its_uncertainty(auto_fit):
+    from spinereport.pipeline import fit_case
+
+    case, acq, base = auto_fit
+    edges = base.levels["L5"]
+    held = fit_case(case, acq, options=RunOptions(report=False, image_match_references=True)).levels["L5"]
+    free = fit_case(case, acq, options=RunOptions(report=False, image_match_references=True,
+                                                  match=MatchOptions(reference_held_axes=()))).levels["L5"]
+    assert held.image_method == free.image_method == "intensity"
+    turn_held, turn_free = _world_turn_deg(held.pose, edges.pose), _world_turn_deg(free.pose, edges.pose)
+    # held within the hold's SD, where the free match turns it further
+    assert abs(turn_held[0]) < HELD_SD_DEG and abs(turn_free[0]) > 5 * abs(turn_held[0]), (turn_held, turn_free)
+    assert np.abs(turn_held[1:]).max() > 5 * HELD_SD_DEG          # the other turns are the match's
+    assert held.image_match.held_axes == ("x",) and free.image_match.held_axes == ()
+    assert held.to_json()["image_match"]["held_axes"] == ["x"]
+    # the held tilt's variance is the edges' fit's; the free components' are the match's
+    np.testing.assert_allclose(held.uncertainty.cov[0, 0], edges.uncertainty.cov[0, 0], rtol=1e-9)
+    assert not np.isclose(free.uncertainty.cov[0, 0], edges.uncertainty.cov[0, 0], rtol=1e-3)
+    assert np.all(np.linalg.eigvalsh(held.uncertainty.cov) > 0)
 
 
 def test_only_the_references_named_are_matched(auto_fit):

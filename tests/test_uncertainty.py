@@ -167,3 +167,32 @@ def test_an_intensity_match_adds_its_curvature():
                   LevelResult("L3", "ok", pose=np.eye(4), image_refined=True, image_method="intensity",
                               image_match=ImageMatch(refined=True))):
         assert with_image_match(picked, other) is picked
+
+
+def test_held_turns_take_the_other_fits_variance_and_move_the_rest():
+    """A linear match ``y = θ + e`` minimised with its weights ``Σ⁻¹`` while ``θ_h`` is
+    held at another fit's estimate: the errors of many draws against the covariance."""
+    from spinereport.uncertainty import PoseUncertainty, with_held_turns
+
+    rng = np.random.default_rng(7)
+    A = rng.normal(size=(6, 6))
+    S = A @ A.T + 0.3 * np.eye(6)                       # the match's nominal covariance
+    factors = np.array([2.0, 1.5, 1.0, 3.0, 1.2, 1.0])  # its errors' true variance / nominal
+    V = np.diag([0.04, 0.09, 1.0, 1.0, 1.0, 1.0])       # the other fit's
+    h, f = np.array([0, 1]), np.arange(2, 6)
+    f2 = np.sqrt(factors)
+    n = 200000
+    e = rng.multivariate_normal(np.zeros(6), S * f2[:, None] * f2[None, :], size=n)
+    eh = rng.multivariate_normal(np.zeros(2), V[np.ix_(h, h)], size=n)
+    H = np.linalg.inv(S)
+    # minimise (y - θ)ᵀ H (y - θ) over θ_f with θ_h = truth + eh (truth 0, y = e)
+    err = np.zeros((n, 6))
+    err[:, h] = eh
+    err[:, f] = e[:, f] - (np.linalg.solve(H[np.ix_(f, f)], H[np.ix_(f, h)]) @ (eh - e[:, h]).T).T
+    u = with_held_turns(PoseUncertainty(S), PoseUncertainty(V), [1, 0], factors=factors, held_factors=1.0)
+    np.testing.assert_allclose(u.cov, np.cov(err.T), rtol=0.02, atol=0.005 * np.sqrt(np.outer(u.sd, u.sd)).max())
+    np.testing.assert_allclose(u.image_scale, [1.0, 1.0, 1.0, 3.0, 1.2, 1.0])
+    # nothing held, or the other fit unknown: the match's own, scaled
+    for other, comps in ((PoseUncertainty(V), []), (PoseUncertainty.unknown(), [0])):
+        np.testing.assert_allclose(with_held_turns(PoseUncertainty(S), other, comps, factors=factors).cov,
+                                   S * f2[:, None] * f2[None, :], rtol=1e-12)
