@@ -51,24 +51,21 @@ PATIENTS = (
 )
 
 
-RECOMPUTE_REFUSED = ("--recompute keeps no intensity match's curvature: refit --image-method or "
-                     "--match-references draws instead (without --recompute)")
+RECOMPUTE_REFUSED = ("these draws were stored without their intensity matches' curvatures: refit them "
+                     "(without --recompute)")
 
 
-def _variant(image_contours: bool, image_method: str, match_references: bool) -> bool:
-    """Whether the draws are of an image stage other than the default's."""
-    return image_contours and (image_method != "auto" or match_references)
-
-
-def _references(text: str) -> tuple:
-    """``--match-references``' levels: ``"T12,L5"`` -> ``("T12", "L5")``."""
+def references_arg(text: str):
+    """``--match-references``' value: ``"T12,L5"`` -> ``("T12", "L5")``, ``"all"`` -> True,
+    ``"none"`` -> False."""
+    if text.strip().lower() in ("all", "none"):
+        return text.strip().lower() == "all"
     return tuple(x.strip() for x in text.split(",") if x.strip())
 
 
-def check_arguments(ap, a):
-    """Refuse what :func:`run_draws` cannot do, as an argument error."""
-    if a.recompute and _variant(not a.no_image_contours, a.image_method, a.match_references):
-        ap.error(RECOMPUTE_REFUSED)
+def references_text(value) -> str:
+    """``--match-references``' value as given: ``"T12,L5"``, ``"all"`` or ``"none"``."""
+    return "all" if value is True else "none" if value is False else ",".join(value)
 
 
 def add_arguments(ap):
@@ -81,9 +78,9 @@ def add_arguments(ap):
     ap.add_argument("--no-image-contours", action="store_true", help="the picked points alone")
     ap.add_argument("--image-method", default="auto", choices=("auto", "edges", "intensity", "edges+intensity"),
                     help="the image stage (RunOptions.image_method); other than auto, its draws are kept apart")
-    ap.add_argument("--match-references", nargs="?", const=True, default=False, type=_references,
-                    metavar="LEVELS", help="under auto, match the references too, or those of LEVELS (comma-separated; "
-                    "RunOptions.image_match_references; kept apart)")
+    ap.add_argument("--match-references", default=None, type=references_arg, metavar="LEVELS|all|none",
+                    help="under auto, the references matched after their edges (comma-separated levels, all or none; "
+                    "RunOptions.image_match_references; default the run's, T12 and L5; given, kept apart)")
     ap.add_argument("--first-draw", type=int, default=0)
     ap.add_argument("--recompute", action="store_true",
                     help="recompute the SDs and parameters from the stored fits (no refitting)")
@@ -155,6 +152,12 @@ def _fits(result) -> dict:
                             "picked_pose": None if r.picked_pose is None else np.asarray(r.picked_pose).tolist(),
                             "image_px": {v: np.asarray(p).tolist() for v, p in r.image_contour_px.items()},
                             "d_mean_mm": r.d_mean_mm, "seconds": r.seconds})
+            m = r.image_match
+            if r.image_method == "intensity" and m is not None and m.refined and m.curvature is not None:
+                out[lv]["match"] = {
+                    "curvature": np.asarray(m.curvature).tolist(), "held_axes": list(m.held_axes),
+                    "held_pose": None if m.held_pose is None else np.asarray(m.held_pose).tolist(),
+                    "held_px": {v: np.asarray(p).tolist() for v, p in m.held_contour_px.items()}}
     return out
 
 
@@ -169,28 +172,38 @@ def _stored_method(fit) -> str:
 def _refit_free(case, acq, fits, options):
     """The case result from stored fits (:func:`spinereport.pipeline.case_result`)."""
     from spinereport.pipeline import case_result
-    from spinereport.results import LevelResult
+    from spinereport.results import ImageMatch, LevelResult
 
     levels = {}
     for lv, f in fits.items():
         if f["status"] != "ok":
             levels[lv] = LevelResult(lv, "failed", reason=f["reason"])
             continue
+        method = f.get("image_method", _stored_method(f))
+        match = None
+        if f["refined"] and method == "intensity":
+            if "match" not in f:
+                raise ValueError(RECOMPUTE_REFUSED)
+            m = f["match"]
+            match = ImageMatch(refined=True, curvature=np.asarray(m["curvature"]), held_axes=tuple(m["held_axes"]),
+                               held_pose=None if m["held_pose"] is None else np.asarray(m["held_pose"]),
+                               held_contour_px={v: np.asarray(p) for v, p in m["held_px"].items()})
         levels[lv] = LevelResult(lv, "ok", pose=np.asarray(f["pose"]), d_mean_mm=f["d_mean_mm"],
-                                 seconds=f["seconds"], image_refined=f["refined"],
-                                 image_method=f.get("image_method", _stored_method(f)),
+                                 seconds=f["seconds"], image_refined=f["refined"], image_method=method,
                                  picked_pose=None if f.get("picked_pose") is None else np.asarray(f["picked_pose"]),
-                                 image_contour_px={v: np.asarray(p) for v, p in f["image_px"].items()})
+                                 image_contour_px={v: np.asarray(p) for v, p in f["image_px"].items()},
+                                 image_match=match)
     return case_result(case, acq, levels, options=options)
 
 
 def run_draws(work: Path, patients, *, draws: int, levels: str, pixel_mm=None, image_contours=True,
               first_draw: int = 0, recompute: bool = False, log=None, image_method: str = "auto",
-              match_references: bool | tuple = False):
+              match_references: bool | tuple | None = None):
     """Records ``(patient, draw, record)`` of every patient and draw (computed or reused;
     with ``recompute``, what follows the fits is computed again from the stored fits).
-    ``image_method`` and ``match_references`` are the run's options of those names; the
-    draws of each such variant are stored apart from the default's."""
+    ``image_method`` and ``match_references`` are the run's options of those names
+    (``match_references`` None: the run's default); the draws of each such variant are
+    stored apart from the default's."""
     from spinereport.calibration import build_cameras
     from spinereport.case import VIEWS, Picks, read_case
     from spinereport.pipeline import RunOptions, fit_case
@@ -198,13 +211,12 @@ def run_draws(work: Path, patients, *, draws: int, levels: str, pixel_mm=None, i
 
     log = log or (lambda m: print(m, file=sys.stderr, flush=True))
     out = []
-    if recompute and _variant(image_contours, image_method, match_references):
-        raise ValueError(RECOMPUTE_REFUSED)
     options = RunOptions(image_contours=image_contours, report=False, image_method=image_method,
-                         image_match_references=match_references)
+                         **({} if match_references is None else {"image_match_references": match_references}))
+    refs = ("" if match_references is None else "-refs" if match_references is True
+            else "-refs-none" if match_references is False else "-refs-" + "-".join(match_references))
     suffix = "clicks" if not image_contours else "image" + (
-        f"-{image_method.replace('+', '-')}" if image_method != "auto" else "") + (
-        "" if not match_references else "-refs" if match_references is True else "-refs-" + "-".join(match_references))
+        f"-{image_method.replace('+', '-')}" if image_method != "auto" else "") + refs
     for p in patients:
         d = case_dir(work, p, levels, pixel_mm)
         store = d.parent / f"{d.name}-draws-{suffix}"

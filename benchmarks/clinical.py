@@ -3,7 +3,7 @@
 
 usage: benchmarks/clinical.py [--draws 5] [--patients all] [--levels T1-L5] [--work DIR]
                               [--pixel-mm MM] [--no-image-contours]
-                              [--image-method METHOD] [--match-references]
+                              [--image-method METHOD] [--match-references LEVELS|all|none]
 
 For every simulated patient of ``_draws.PATIENTS`` (normal and scoliotic spines, EOS
 and the rotating table) and every click draw, the case is fitted and its clinical
@@ -35,11 +35,14 @@ def main(argv=None) -> int:
     _draws.add_arguments(ap)
     ap.add_argument("--draws", type=int, default=5, help="click draws per patient (at least 5)")
     a = ap.parse_args(argv)
-    _draws.check_arguments(ap, a)
-    recs = _draws.run_draws(a.work, _draws.chosen(a.patients), draws=a.draws, levels=a.levels,
-                            pixel_mm=a.pixel_mm, image_contours=not a.no_image_contours, first_draw=a.first_draw,
-                            image_method=a.image_method, match_references=a.match_references,
-                            recompute=a.recompute)
+    try:
+        recs = _draws.run_draws(a.work, _draws.chosen(a.patients), draws=a.draws, levels=a.levels,
+                                pixel_mm=a.pixel_mm, image_contours=not a.no_image_contours,
+                                first_draw=a.first_draw,
+                                image_method=a.image_method, match_references=a.match_references,
+                                recompute=a.recompute)
+    except ValueError as exc:                     # stored fits a recompute cannot redo
+        ap.error(str(exc))
     groups = defaultdict(lambda: defaultdict(list))
     ends = defaultdict(lambda: [0, 0, 0])
     seconds = []
@@ -58,8 +61,9 @@ def main(argv=None) -> int:
                 ends[key][1] += est[:2] == tru[:2]
                 ends[key][2] += est[2] == tru[2]
     path = "picked points alone" if a.no_image_contours else "picked points and image contours"
-    if not a.no_image_contours and (a.image_method != "auto" or a.match_references):
-        path += f" ({a.image_method}" + (", references matched)" if a.match_references else ")")
+    if not a.no_image_contours and (a.image_method != "auto" or a.match_references is not None):
+        path += f" ({a.image_method}" + ("" if a.match_references is None else
+                                         f", references matched: {_draws.references_text(a.match_references)}") + ")"
     n_pat = len({p.name for p, _, _ in recs})
     print(f"Clinical parameters: estimate - truth (deg), {len(recs)} fits of {n_pat} patients "
           f"({path}; levels {a.levels}; median fit {np.median(seconds):.1f} s)")

@@ -28,7 +28,7 @@ usage: benchmarks/table1.py [--world clinic|clean] [--patients 3] [--draws 5]
                             [--first-seed 2000] [--levels C3-L5] [--pixel-mm MM]
                             [--methods both|plain|image] [--systems eos,conventional]
                             [--rig RIG] [--visible-mm MM] [--reference-points N]
-                            [--image-method auto|edges|intensity|edges+intensity] [--match-references]
+                            [--image-method auto|edges|intensity|edges+intensity] [--match-references LEVELS|all|none]
                             [--work out/table1] [--json OUT.json] [--quick]
                             [--ct-protocol P [P ...]] [--bone-density adult]
 """
@@ -48,6 +48,10 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from spinereport.sim.simulate import simulate_case  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from _draws import references_arg as _draws_references  # noqa: E402
+from _draws import references_text as _references_text  # noqa: E402
 
 REGIONS = ("cervical", "thoracic", "lumbar")
 STATS = ("mean", "sd", "rmse")
@@ -262,8 +266,9 @@ def main(argv=None) -> int:
                     help="bone of the clinical CTs (with --ct-protocol)")
     ap.add_argument("--image-method", default=None, choices=("auto", "edges", "intensity", "edges+intensity"),
                     help="the image stage of the image method (RunOptions.image_method; default the run's)")
-    ap.add_argument("--match-references", action="store_true",
-                    help="under auto, match the references too (RunOptions.image_match_references)")
+    ap.add_argument("--match-references", default=None, type=_draws_references, metavar="LEVELS|all|none",
+                    help="under auto, the references matched after their edges (comma-separated levels, all or "
+                         "none; RunOptions.image_match_references; default the run's, T12 and L5)")
     ap.add_argument("--quick", action="store_true",
                     help="for development: one patient, two draws, T10-L5 at 0.5 mm")
     a = ap.parse_args(argv)
@@ -287,8 +292,8 @@ def main(argv=None) -> int:
         run_options["image_reference_points"] = a.reference_points
     if a.image_method is not None:
         run_options["image_method"] = a.image_method
-    if a.match_references:
-        run_options["image_match_references"] = True
+    if a.match_references is not None:
+        run_options["image_match_references"] = a.match_references
     t0 = time.perf_counter()
     out = {}
     for protocol in a.ct_protocol or [None]:
@@ -310,8 +315,8 @@ def main(argv=None) -> int:
             vis += f", references' image points at most {a.reference_points}"
         if a.image_method is not None:
             vis += f", image stage {a.image_method}"
-        if a.match_references:
-            vis += ", references matched"
+        if a.match_references is not None:
+            vis += f", references matched: {_references_text(a.match_references)}"
         head = (f"world {a.world}{vis}: {a.patients} patient(s) x {a.draws} draw(s) per system, "
                 f"seeds {seeds[0]}-{seeds[-1]}, "
                 f"levels {a.levels}, pixel {str(a.pixel_mm) + ' mm' if a.pixel_mm else 'the paper' + chr(39) + 's'}, "

@@ -76,14 +76,16 @@ class RunOptions:
     image_method: str = "auto"
     #: The intensity stage's settings.
     match: MatchOptions = field(default_factory=MatchOptions)
-    #: Under ``auto``, match the reference vertebrae too, from their edges' refit. An
-    #: outline leaves a vertebra's coronal tilt and axial rotation least determined, and a
-    #: reference's turn is multiplied by the distance to every level of its region; the
-    #: match also sees its end plates and pedicles. Off by default: the references'
-    #: sagittal tilt gets worse (``benchmarks/README.md``, "The image stages over Table 1").
-    #: True matches every reference; a collection of level names, those of them that are
-    #: references.
-    image_match_references: bool | tuple = False
+    #: Under ``auto``, which reference vertebrae are matched too, from their edges' refit:
+    #: a collection of level names (those of them that are references), True for every
+    #: reference, False for none. An outline leaves a vertebra's coronal tilt and axial
+    #: rotation least determined, and a reference's turn is multiplied by the distance to
+    #: every level of its region; the match also sees its end plates and pedicles, and
+    #: keeps the edges' sagittal tilt (:attr:`MatchOptions.reference_held_axes`), which the
+    #: outline decides better. T12 and L5 by default: C7's region is short, and matching
+    #: C7 made the cervical sagittal tilt worse (``benchmarks/README.md``, "The image
+    #: stages over Table 1").
+    image_match_references: bool | tuple = ("T12", "L5")
     #: Image contour (edge stage) rounds, for the other levels and for the references.
     image_rounds: int = 2
     image_reference_rounds: int = 2

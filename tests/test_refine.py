@@ -191,12 +191,13 @@ def test_which_drrs_a_level_is_matched_with(lumbar_eos_ct_dir, tmp_path, setting
 
 @pytest.fixture(scope="module")
 def auto_fit(lumbar_eos_dir):
-    """The simulated lumbar EOS case and its fit under the default options."""
+    """The simulated lumbar EOS case and its fit under ``auto`` with no reference matched:
+    the edges' refits alone (every level's edges hold here)."""
     from spinereport.pipeline import fit_case
 
     case = read_case(lumbar_eos_dir)
     acq = build_cameras(case)
-    return case, acq, fit_case(case, acq, options=RunOptions(report=False))
+    return case, acq, fit_case(case, acq, options=RunOptions(report=False, image_match_references=False))
 
 
 def test_edge_refined_levels_take_the_edge_stage_variance_factor(auto_fit):
@@ -238,9 +239,9 @@ def test_a_matched_reference_keeps_the_edges_sagittal_tilt_and_its_uncertainty(a
 
     case, acq, base = auto_fit
     edges = base.levels["L5"]
-    held = fit_case(case, acq, options=RunOptions(report=False, image_match_references=True)).levels["L5"]
-    free = fit_case(case, acq, options=RunOptions(report=False, image_match_references=True,
-                                                  match=MatchOptions(reference_held_axes=()))).levels["L5"]
+    held = fit_case(case, acq, options=RunOptions(report=False)).levels["L5"]      # the default
+    free = fit_case(case, acq, options=RunOptions(report=False, match=MatchOptions(reference_held_axes=()))
+                    ).levels["L5"]
     assert held.image_method == free.image_method == "intensity"
     turn_held, turn_free = _world_turn_deg(held.pose, edges.pose), _world_turn_deg(free.pose, edges.pose)
     # held within the hold's SD, where the free match turns it further
