@@ -111,7 +111,8 @@ def _responses(e, t, sig, box):
     return step, layer
 
 
-def fit_edges(profiles, t, sigma, limit, *, layer=None, box=None, valid=None, n_grid: int = 21) -> EdgeFit:
+def fit_edges(profiles, t, sigma, limit, *, layer=None, box=None, valid=None, centre=None,
+              n_grid: int = 21) -> EdgeFit:
     """The blurred-edge model (module docstring) fitted to each profile.
 
     Parameters
@@ -122,8 +123,8 @@ def fit_edges(profiles, t, sigma, limit, *, layer=None, box=None, valid=None, n_
     sigma : (n,) array
         Gaussian blur along each normal, mm.
     limit : (n,) array
-        The offset is searched within ``±limit`` mm, on ``n_grid`` even steps (then refined
-        by a parabola through the best and its neighbours).
+        The offset is searched within ``centre ± limit`` mm, on ``n_grid`` even steps (then
+        refined by a parabola through the best and its neighbours).
     layer : (n,) array, optional
         The cortical layer's ``A`` (HU·mm) where it is known; NaN or absent: fitted.
     box : (n,) array, optional
@@ -131,6 +132,8 @@ def fit_edges(profiles, t, sigma, limit, *, layer=None, box=None, valid=None, n_
         seen along the normal); default none.
     valid : (n, k) bool array, optional
         Samples to use (default all).
+    centre : (n,) array, optional
+        Centre of each search window, mm (default 0).
 
     Returns
     -------
@@ -140,6 +143,7 @@ def fit_edges(profiles, t, sigma, limit, *, layer=None, box=None, valid=None, n_
     n, k = p.shape
     sig = np.asarray(sigma, float)[:, None]
     lim = np.asarray(limit, float)
+    mid = np.zeros(len(lim)) if centre is None else np.asarray(centre, float)
     u = np.linspace(-1.0, 1.0, n_grid)
     cost = np.full((n_grid, n), np.inf)
     pars = np.zeros((n_grid, n, 3))
@@ -152,7 +156,7 @@ def fit_edges(profiles, t, sigma, limit, *, layer=None, box=None, valid=None, n_
     known = np.zeros(n, bool) if layer is None else np.isfinite(np.asarray(layer, float))
     A_known = np.where(known, np.nan_to_num(np.asarray(layer, float) if layer is not None else 0.0), 0.0)
     for g, ug in enumerate(u):
-        e = (ug * lim)[:, None]
+        e = (mid + ug * lim)[:, None]
         w = np.exp(-0.5 * ((tt - e) / (2.5 * sig + 0.5 * bx + 1.0)) ** 2) * ok_s
         X1, X2 = _responses(e, tt, sig, bx)
         # where the layer is known, fit (1, X1) to the profile less the layer
@@ -180,7 +184,7 @@ def fit_edges(profiles, t, sigma, limit, *, layer=None, box=None, valid=None, n_
     best = np.argmin(cost, axis=0)
     cols = np.arange(n)
     found = np.isfinite(cost[best, cols])
-    off = u[best] * lim
+    off = mid + u[best] * lim
     # parabolic refinement between the neighbours on the grid
     b0 = np.clip(best, 1, n_grid - 2)
     c_m, c_0, c_p = cost[b0 - 1, cols], cost[b0, cols], cost[b0 + 1, cols]
@@ -256,7 +260,7 @@ def estimate_blur(profiles, t, limit, slice_cos, *, valid=None, min_profiles: in
 
 
 def edge_offsets(hu, affine, points, normals, *, max_shift_voxels: float = 1.0, others=None,
-                 max_profiles: int = 3000, rng_seed: int = 0):
+                 joint_reach_voxels: float = 2.0, max_profiles: int = 3000, rng_seed: int = 0):
     """Where the bone's edge lies along each normal, and how far to trust it.
 
     Parameters
@@ -270,6 +274,11 @@ def edge_offsets(hu, affine, points, normals, *, max_shift_voxels: float = 1.0, 
     others : (nx, ny, nz) bool array, optional
         Other structures' labels: a profile is cut where it runs into one (a joint), and
         trusted only if it still sees the soft tissue beyond the edge.
+    joint_reach_voxels : float
+        Where another structure's label begins within ``max_shift_voxels`` beyond a point,
+        the two labels touch across a joint (a facet joint, a disc one slice thick) and
+        this one may hold part of the joint's space: the edge is searched from this many
+        voxels inside the point up to where the other label begins.
     max_profiles : int
         At most this many points are fitted (an even subset); the others get NaN.
 
@@ -308,8 +317,21 @@ def edge_offsets(hu, affine, points, normals, *, max_shift_voxels: float = 1.0, 
     if not np.isfinite(sz):
         sz = float(max(sxy, default[2]))
     sig = np.sqrt(sxy ** 2 * (1 - nz[sel] ** 2) + sz ** 2 * nz[sel] ** 2)
-    fit = fit_edges(prof, t, sig, limit[sel], valid=valid)
+    # the search window [lo, hi] of each profile; at a joint it reaches further inside and
+    # ends where the other label begins, its samples moved with it
+    lim = limit[sel]
     t_end = np.where(valid, t[None, :], -np.inf).max(1)          # the last sample used
+    joint = t_end < lim
+    lo = np.where(joint, -float(joint_reach_voxels) * lim, -lim)
+    hi = np.where(joint, np.clip(t_end, lo + 0.2, lim), lim)
+    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    T = np.array(np.broadcast_to(t, prof.shape))
+    if joint.any():
+        T[joint] = t[None, :] + mid[joint, None]
+        prof[joint] = sample_profiles_at(hu, A, V[sel][joint], N[sel][joint], T[joint])
+        valid[joint] = _clear_of(others, A, V[sel][joint], N[sel][joint], T[joint])
+    fit = fit_edges(prof, T, sig, half, centre=mid, valid=valid)
+    t_end = np.where(valid, T, -np.inf).max(1)
     # Along the slices of a thick-slice CT, a slice holds the edge and the cortex together:
     # those profiles are sampled on the slice planes themselves (no interpolation between
     # slices), each slice seen as a box of its thickness along the normal, and the layer's
@@ -330,19 +352,22 @@ def edge_offsets(hu, affine, points, normals, *, max_shift_voxels: float = 1.0, 
         # 0.1-0.2 mm outward on the simulator: along these normals it is smaller)
         no = nz[sel][oblique]
         sig_o = sxy * np.sqrt(1 - no ** 2)
-        refit = fit_edges(prof[oblique], t, sig_o, limit[sel][oblique], layer=np.full(oblique.sum(), A_ref),
-                          box=W * no, valid=valid[oblique])
+        refit = fit_edges(prof[oblique], T[oblique], sig_o, half[oblique], layer=np.full(oblique.sum(), A_ref),
+                          box=W * no, valid=valid[oblique], centre=mid[oblique])
         sig[oblique] = np.sqrt(sig_o ** 2 + (W * no) ** 2 / 12.0)
         for name in ("offset", "r2", "inside", "outside", "layer"):
             getattr(fit, name)[oblique] = getattr(refit, name)
     if along.any():
         idx = sel[along]
-        tk, ok_k = _slice_plane_offsets(A, V[idx], N[idx], reach)
+        m_k = mid[along][:, None]
+        tk, ok_k = _slice_plane_offsets(A, V[idx], N[idx], reach + float(np.abs(m_k).max()))
+        ok_k &= np.abs(tk - m_k) <= reach
         pk = sample_profiles_at(hu, A, V[idx], N[idx], tk)
         ok_k &= _clear_of(others, A, V[idx], N[idx], tk)
         nzs = nz[idx]
         sig_k = np.sqrt(sxy ** 2 * (1 - nzs ** 2) + (0.1 * W * nzs) ** 2)
-        refit = fit_edges(pk, tk, sig_k, limit[idx], layer=np.full(len(idx), A_ref), box=W * nzs, valid=ok_k)
+        refit = fit_edges(pk, tk, sig_k, half[along], layer=np.full(len(idx), A_ref), box=W * nzs, valid=ok_k,
+                          centre=mid[along])
         t_end[along] = np.where(ok_k, tk, -np.inf).max(1)
         sig[along] = np.sqrt(sig_k ** 2 + (W * nzs) ** 2 / 12.0)
         for name in ("offset", "r2", "inside", "outside", "layer"):
@@ -351,7 +376,8 @@ def edge_offsets(hu, affine, points, normals, *, max_shift_voxels: float = 1.0, 
     noise = _noise_sd(hu)
     w = np.clip((np.nan_to_num(fit.r2, nan=0.0) - 0.7) / 0.2, 0.0, 1.0)
     w *= contrast > max(80.0, 5.0 * noise)
-    w *= np.abs(np.nan_to_num(fit.offset, nan=1e9)) < limit[sel] - 0.05
+    o = np.nan_to_num(fit.offset, nan=1e9)
+    w *= (o > lo + 0.05) & (o < hi - 0.05)
     # the soft tissue outside must be seen: enough samples beyond the edge before another
     # structure's label begins (a joint)
     w *= t_end - np.nan_to_num(fit.offset, nan=np.inf) >= np.maximum(1.0, 1.5 * sig)

@@ -128,6 +128,29 @@ def test_edges_down_the_slices_are_found_beside_a_lower_neighbour():
         assert abs(np.median(off[cap]) + 1.0) < 0.45                 # the edge lies 1 mm inside
 
 
+def test_a_label_a_slice_too_far_into_a_joint_comes_back_to_the_edge():
+    """A ball on 2.5 mm slices, its label a slice (2.5 mm) too large at the caps, where the
+    next vertebrae's labels begin 0.3 mm further: the labels touch across the joint. The
+    profiles there are cut at once and their edge lies a whole voxel inside, so they are
+    searched from two voxels inside up to the other label; with one voxel, as elsewhere,
+    only those whose edge the noise puts within it are trusted, half of them and short of
+    the edge."""
+    centre = np.array([0.3, -0.2, 0.4])
+    hu, A, z = _slice_ct((0.7, 0.7, 2.5), centre=centre, rng=np.random.default_rng(4))
+    ball = trimesh.creation.icosphere(subdivisions=4, radius=14.5)
+    V, N = ball.vertices + centre, ball.vertex_normals
+    others = np.zeros(hu.shape, bool)
+    others[:, :, np.abs(z - centre[2]) > 14.8] = True
+    cap = np.abs(N[:, 2]) > 0.9
+    assert cap.sum() > 50
+    off, w, _ = ce.edge_offsets(hu, A, V, N, others=others)
+    assert (w[cap] > 0).mean() > 0.9
+    assert abs(np.median(off[cap][w[cap] > 0]) + 2.5) < 0.4          # the edge lies 2.5 mm inside
+    off1, w1, _ = ce.edge_offsets(hu, A, V, N, others=others, joint_reach_voxels=1.0)
+    assert (w1[cap] > 0).mean() < 0.7
+    assert np.median(off1[cap][w1[cap] > 0]) > -2.1
+
+
 def test_edge_model_finds_a_thin_cortex_edge_where_half_maximum_does_not():
     """Profiles across a blurred thin cortex over low-density bone: the fitted edge is
     within 0.1 mm, the half-maximum crossing lies outside by more than 0.3 mm."""
