@@ -86,6 +86,28 @@ def add_arguments(ap):
                     help="recompute the SDs and parameters from the stored fits (no refitting)")
 
 
+def draws_from_arguments(ap, a):
+    """:func:`run_draws` with the arguments of :func:`add_arguments` (and ``--draws``);
+    stored fits that a recompute cannot redo are an argument error."""
+    try:
+        return run_draws(a.work, chosen(a.patients), draws=a.draws, levels=a.levels, pixel_mm=a.pixel_mm,
+                         image_contours=not a.no_image_contours, first_draw=a.first_draw,
+                         image_method=a.image_method, match_references=a.match_references, recompute=a.recompute)
+    except ValueError as exc:
+        ap.error(str(exc))
+
+
+def describe(a) -> str:
+    """What the draws were fitted with, in words (for the printed titles)."""
+    if a.no_image_contours:
+        return "picked points alone"
+    path = "picked points and image contours"
+    if a.image_method != "auto" or a.match_references is not None:
+        path += f" ({a.image_method}" + ("" if a.match_references is None else
+                                         f", references matched: {references_text(a.match_references)}") + ")"
+    return path
+
+
 def chosen(spec: str):
     if spec == "all":
         return list(PATIENTS)

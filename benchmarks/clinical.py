@@ -35,14 +35,7 @@ def main(argv=None) -> int:
     _draws.add_arguments(ap)
     ap.add_argument("--draws", type=int, default=5, help="click draws per patient (at least 5)")
     a = ap.parse_args(argv)
-    try:
-        recs = _draws.run_draws(a.work, _draws.chosen(a.patients), draws=a.draws, levels=a.levels,
-                                pixel_mm=a.pixel_mm, image_contours=not a.no_image_contours,
-                                first_draw=a.first_draw,
-                                image_method=a.image_method, match_references=a.match_references,
-                                recompute=a.recompute)
-    except ValueError as exc:                     # stored fits a recompute cannot redo
-        ap.error(str(exc))
+    recs = _draws.draws_from_arguments(ap, a)
     groups = defaultdict(lambda: defaultdict(list))
     ends = defaultdict(lambda: [0, 0, 0])
     seconds = []
@@ -60,10 +53,7 @@ def main(argv=None) -> int:
                 ends[key][0] += 1
                 ends[key][1] += est[:2] == tru[:2]
                 ends[key][2] += est[2] == tru[2]
-    path = "picked points alone" if a.no_image_contours else "picked points and image contours"
-    if not a.no_image_contours and (a.image_method != "auto" or a.match_references is not None):
-        path += f" ({a.image_method}" + ("" if a.match_references is None else
-                                         f", references matched: {_draws.references_text(a.match_references)}") + ")"
+    path = _draws.describe(a)
     n_pat = len({p.name for p, _, _ in recs})
     print(f"Clinical parameters: estimate - truth (deg), {len(recs)} fits of {n_pat} patients "
           f"({path}; levels {a.levels}; median fit {np.median(seconds):.1f} s)")

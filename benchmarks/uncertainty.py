@@ -57,14 +57,7 @@ def main(argv=None) -> int:
     ap.add_argument("--calibrate", action="store_true",
                     help="also print the image stages' variance factors that the draws call for")
     a = ap.parse_args(argv)
-    try:
-        recs = _draws.run_draws(a.work, _draws.chosen(a.patients), draws=a.draws, levels=a.levels,
-                                pixel_mm=a.pixel_mm, image_contours=not a.no_image_contours,
-                                first_draw=a.first_draw,
-                                image_method=a.image_method, match_references=a.match_references,
-                                recompute=a.recompute)
-    except ValueError as exc:                     # stored fits a recompute cannot redo
-        ap.error(str(exc))
+    recs = _draws.draws_from_arguments(ap, a)
     rows = defaultdict(list)
     for p, k, rec in recs:
         for lv, r in rec["levels"].items():
@@ -80,10 +73,7 @@ def main(argv=None) -> int:
             key = name if name in CLINICAL else (f"{parts[0]}.*.{parts[2]}" if len(parts) == 3 else name)
             rows[key].append((err, sd))
             rows[f"{key} [{p.kind}]"].append((err, sd))
-    path = "picked points alone" if a.no_image_contours else "picked points and image contours"
-    if not a.no_image_contours and (a.image_method != "auto" or a.match_references is not None):
-        path += f" ({a.image_method}" + ("" if a.match_references is None else
-                                         f", references matched: {_draws.references_text(a.match_references)}") + ")"
+    path = _draws.describe(a)
     n_pat = len({p.name for p, _, _ in recs})
     print(f"Coverage of ±1.96 SD: {len(recs)} fits of {n_pat} patients ({path}; levels {a.levels})")
     print(f"{'component':<44}{'n':>6}{'cover %':>9}{'rms z':>8}{'med SD':>10}{'RMSE':>10}")
