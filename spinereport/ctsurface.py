@@ -22,12 +22,13 @@ Three ways to make one vertebra's closed surface (:data:`SURFACE_MODES`):
     resolution along that direction, which the matching itself estimates; on thick slices,
     a slice's box along the normal: :mod:`spinereport._ctedges`); where the match is good
     the edge's offset is taken, never more than ``max_shift_voxels`` (along the normal)
-    from the label boundary, and the offsets are averaged over 2.5 mm of surface, weighted
-    by how well each matched. A profile that runs into another structure's label (a joint)
-    is cut there; where that label begins within reach, the two labels touch across the
-    joint (a facet, a thoracic disc one thick slice deep) and this one may hold the
-    joint's space, so the edge is searched from two voxels inside. Where the CT shows no edge (cancellous bone as dark as soft tissue, a
-    joint gap hidden in the neighbour's label) the label's boundary stays. The moved
+    from the label boundary (at a joint, below, up to two voxels inward), and the offsets
+    are averaged over 2.5 mm of surface, weighted by how well each matched. A profile that
+    runs into another structure's label (a joint) is cut there; where that label begins
+    within reach, the two labels touch across the joint (a facet, a thoracic disc one
+    thick slice deep) and this one may hold the joint's space, so the edge is searched
+    from two voxels inside. Where the CT shows no edge (cancellous bone as dark as soft
+    tissue, a joint gap hidden in the neighbour's label) the label's boundary stays. The moved
     surface is built as the zero level of the label's signed distance less the offsets,
     so it is always a closed manifold.
 
