@@ -109,16 +109,24 @@ def _slice_ct(spacing, radius=12.0, centre=(0.3, -0.2, 0.4), *, blur=0.8, cortex
     return hu.astype(np.float32), A, z
 
 
+def _ball_between_neighbours(slice_mm, *, label_radius, gap_mm, seed):
+    """A ball of radius 12 mm on slices of ``slice_mm`` (0.7 mm pixels; :func:`_slice_ct`),
+    its label's surface a sphere of ``label_radius`` (points and outward normals), and the
+    next vertebrae's labels beyond ``gap_mm`` from its centre along the slice axis: the
+    CT, its affine, the points, the normals and the others' labels."""
+    centre = np.array([0.3, -0.2, 0.4])
+    hu, A, z = _slice_ct((0.7, 0.7, slice_mm), centre=centre, rng=np.random.default_rng(seed))
+    ball = trimesh.creation.icosphere(subdivisions=4, radius=label_radius)
+    others = np.zeros(hu.shape, bool)
+    others[:, :, np.abs(z - centre[2]) > gap_mm] = True
+    return hu, A, ball.vertices + centre, ball.vertex_normals, others
+
+
 def test_edges_down_the_slices_are_found_beside_a_lower_neighbour():
     """A ball on 3 mm slices, its label 1 mm too large, the next vertebrae's labels 5 mm
     above and below it: profiles down the slice axis are cut where they reach the lower
     neighbour, as those up it are at the upper one, so both faces are fitted alike."""
-    centre = np.array([0.3, -0.2, 0.4])
-    hu, A, z = _slice_ct((0.7, 0.7, 3.0), centre=centre, rng=np.random.default_rng(3))
-    ball = trimesh.creation.icosphere(subdivisions=4, radius=13.0)
-    V, N = ball.vertices + centre, ball.vertex_normals
-    others = np.zeros(hu.shape, bool)
-    others[:, :, np.abs(z - centre[2]) > 17.0] = True
+    hu, A, V, N, others = _ball_between_neighbours(3.0, label_radius=13.0, gap_mm=17.0, seed=3)
     alone, _, _ = ce.edge_offsets(hu, A, V, N)
     off, w, _ = ce.edge_offsets(hu, A, V, N, others=others)
     for cap in (N[:, 2] > 0.9, N[:, 2] < -0.9):
@@ -135,12 +143,7 @@ def test_a_label_a_slice_too_far_into_a_joint_comes_back_to_the_edge():
     searched from two voxels inside up to the other label; with one voxel, as elsewhere,
     only those whose edge the noise puts within it are trusted, half of them and short of
     the edge."""
-    centre = np.array([0.3, -0.2, 0.4])
-    hu, A, z = _slice_ct((0.7, 0.7, 2.5), centre=centre, rng=np.random.default_rng(4))
-    ball = trimesh.creation.icosphere(subdivisions=4, radius=14.5)
-    V, N = ball.vertices + centre, ball.vertex_normals
-    others = np.zeros(hu.shape, bool)
-    others[:, :, np.abs(z - centre[2]) > 14.8] = True
+    hu, A, V, N, others = _ball_between_neighbours(2.5, label_radius=14.5, gap_mm=14.8, seed=4)
     cap = np.abs(N[:, 2]) > 0.9
     assert cap.sum() > 50
     off, w, _ = ce.edge_offsets(hu, A, V, N, others=others)
