@@ -27,7 +27,7 @@ L5), system, method and component (rx, ry, rz in degrees, tx, ty, tz in mm), it 
 usage: benchmarks/table1.py [--world clinic|clean] [--patients 3] [--draws 5]
                             [--first-seed 2000] [--levels C3-L5] [--pixel-mm MM]
                             [--methods both|plain|image] [--systems eos,conventional]
-                            [--rig RIG] [--visible-mm MM] [--reference-points N]
+                            [--rig RIG] [--visible-mm MM] [--operators-without HABITS] [--reference-points N]
                             [--image-method auto|edges|intensity|edges+intensity] [--match-references LEVELS|all|none]
                             [--work out/table1] [--json OUT.json] [--quick]
                             [--ct-protocol P [P ...]] [--bone-density adult]
@@ -147,12 +147,14 @@ def _with_points(case, raw):
 
 def run_benchmark(work: Path, *, world: str, seeds, draws: int, levels: str, pixel_mm=None,
                   methods=("plain", "image"), systems=("eos", "conventional"), rig=None, log=print,
-                  ct_protocol=None, bone_density="adult", visible_mm=None, run_options=None) -> dict:
+                  ct_protocol=None, bone_density="adult", visible_mm=None, operators_without=(),
+                  run_options=None) -> dict:
     """Simulate, fit every draw of every patient; return region -> system -> method -> summary.
 
     With ``ct_protocol``, the cases' models come from ``spinereport models`` on a clinical
     CT of that protocol and ``bone_density``; otherwise the paper's threshold models.
-    ``visible_mm``: the clinic world's operators' edge (``simulate_case``'s).
+    ``visible_mm``: the clinic world's operators' edge, ``operators_without`` the habits
+    they are drawn without (``simulate_case``'s).
     ``run_options``: more ``RunOptions`` fields for every fit (a dict)."""
     from spinereport.calibration import build_cameras
     from spinereport.case import read_case
@@ -171,6 +173,8 @@ def run_benchmark(work: Path, *, world: str, seeds, draws: int, levels: str, pix
                     kw["rig"] = rig
                 if world == "clinic" and visible_mm is not None:
                     kw["visible_mm"] = visible_mm
+                if world == "clinic" and operators_without:
+                    kw["operators_without"] = tuple(operators_without)
                 simulate_case(case_dir, modality=modality, levels=levels, seed=seed, mode="phantom",
                               pixel_mm=pixel_mm, overwrite=True, **kw)
                 log(f"simulated {case_dir.name} in {time.perf_counter() - t:.0f} s")
@@ -256,6 +260,9 @@ def main(argv=None) -> int:
     ap.add_argument("--visible-mm", type=float, default=None,
                     help="clinic world: the shadow (mm of bone) the operators see as a vertebra's edge "
                          "(default the simulator's, spinereport.sim.operator.VISIBLE_MM)")
+    ap.add_argument("--operators-without", default="", metavar="HABITS",
+                    help="clinic world: the operators drawn without these habits (comma-separated: "
+                         "bias, slips, corners, centres), to measure what each costs")
     ap.add_argument("--work", type=Path, default=None,
                     help="where the simulated cases are kept and reused (default out/table1-<world>)")
     ap.add_argument("--json", type=Path, default=None, help="also write the statistics here")
@@ -286,6 +293,13 @@ def main(argv=None) -> int:
     for p in a.ct_protocol or []:
         if p not in CT_PROTOCOLS:
             ap.error(f"--ct-protocol {p!r}: choose from {', '.join(CT_PROTOCOLS)}")
+    from spinereport.sim.operator import HABITS
+
+    without = tuple(sorted(x.strip() for x in a.operators_without.split(",") if x.strip()))
+    if set(without) - set(HABITS):
+        ap.error(f"--operators-without takes {', '.join(HABITS)}, got {a.operators_without!r}")
+    if without and a.world != "clinic":
+        ap.error("--operators-without belongs to the clinic world")
     seeds = list(range(a.first_seed, a.first_seed + a.patients))
     run_options = {}
     if a.reference_points is not None:
@@ -302,15 +316,20 @@ def main(argv=None) -> int:
             work = work.with_name(f"{work.name}-{protocol}-{a.bone_density}")
         if a.visible_mm is not None:
             work = work.with_name(f"{work.name}-visible-{a.visible_mm:g}")
+        if without:
+            work = work.with_name(f"{work.name}-without-{'-'.join(without)}")
         work.mkdir(parents=True, exist_ok=True)
         stats = run_benchmark(work, world=a.world, seeds=seeds, draws=a.draws, levels=a.levels,
                               pixel_mm=a.pixel_mm, methods=methods, systems=systems, rig=a.rig,
                               log=lambda m: print(m, file=sys.stderr, flush=True),
                               ct_protocol=protocol, bone_density=a.bone_density, visible_mm=a.visible_mm,
+                              operators_without=without,
                               run_options=run_options)
         models = ("the paper's threshold models" if protocol is None else
                   f"models from spinereport models on a clinical CT ({protocol}, {a.bone_density} bone)")
         vis = f", operators' edge at {a.visible_mm:g} mm of bone" if a.visible_mm is not None else ""
+        if without:
+            vis += f", operators without {', '.join(without)}"
         if a.reference_points is not None:
             vis += f", references' image points at most {a.reference_points}"
         if a.image_method is not None:

@@ -92,3 +92,49 @@ def test_an_outline_beyond_the_radiographs_edge_is_not_picked():
     for s in range(20):
         p = pick_visible(seen, slips, (0.1, 0.1), rng=np.random.default_rng(s), shape=shape)
         assert (p >= 0.0).all() and (p[:, 0] <= 119.0).all() and (p[:, 1] <= 199.0).all()
+
+
+def test_habits_can_be_left_out_one_by_one():
+    from spinereport.sim.operator import HABITS, without_habits
+
+    op = Operator(bias_mm=0.4, noise_mm=0.3, corner_weight=2.0)
+    assert without_habits(op) == op
+    bare = without_habits(op, HABITS)
+    assert (bare.bias_mm, bare.slip_rate, bare.corner_weight, bare.centre_mm) == (0.0, 0.0, 0.0, (0.0, 0.0))
+    assert bare.noise_mm == op.noise_mm and bare.n_points == op.n_points
+    assert without_habits(op, ["slips"]).bias_mm == 0.4
+    with pytest.raises(ValueError, match="unknown operator habits"):
+        without_habits(op, ["shaky"])
+
+
+def test_a_vertebras_own_shadow_has_a_real_bones_sharp_edge():
+    """The operators' shadow of a 20 mm cube at the EOS isocentre: the rays' 20 mm inside
+    it, and the outline where 0.6 mm shows just outside the cube's projected outline, by
+    the detector's blur (across the scan, and the slot's 0.5 mm aperture along it), the
+    same all along each side."""
+    from types import SimpleNamespace
+
+    from spinereport.geometry import EOSView
+    from spinereport.sim.clinic import _own_shadow
+    from spinereport.sim.detector import detector_for
+    from spinereport.sim.drr import crop_camera
+
+    px = 1 / 5.6
+    cam = EOSView("frontal", 1300.0, 987.0, 150.0, 600, (px, px))
+    V, F = box_mesh((0.0, 0.0, 50.0), (10.0, 10.0, 10.0))
+    uv = cam.project(V)
+    (c0, r0), (c1, r1) = np.floor(uv.min(axis=0)).astype(int) - 20, np.ceil(uv.max(axis=0)).astype(int) + 20
+    own = _own_shadow(SimpleNamespace(vertices=V, faces=F), np.eye(4), crop_camera(cam, r0, c0),
+                      (r1 - r0, c1 - c0), detector_for("eos", "frontal"), (px, px))
+    centre = cam.project(np.array([[0.0, 0.0, 50.0]]))[0]
+    assert own[int(centre[1]) - r0, int(centre[0]) - c0] == pytest.approx(20.0, abs=0.01)
+    vo = visible_outline(uv, F, own, (r0, c0), (px, px), threshold=0.6)
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    mid = np.abs(vo.points - (lo + hi) / 2) < 0.4 * (hi - lo)             # away from the corners
+    sides = {"left": (lo[0] - vo.points[:, 0], mid[:, 1]), "right": (vo.points[:, 0] - hi[0], mid[:, 1]),
+             "top": (lo[1] - vo.points[:, 1], mid[:, 0]), "bottom": (vo.points[:, 1] - hi[1], mid[:, 0])}
+    for name, (outside_px, along) in sides.items():
+        d = outside_px[along & (outside_px > -5)] * px                   # mm outside this side
+        limits = (0.1, 0.4) if name in ("left", "right") else (0.3, 0.7)
+        assert len(d) > 50 and limits[0] < d.min() and d.max() < limits[1], (name, d.min(), d.max())
+        assert np.ptp(d) < 0.05, name

@@ -14,7 +14,8 @@ It puts together, for one simulated patient:
    (:mod:`.rigs`), through the clinic's beam and detector (:mod:`.detector`);
 3. the operators (:func:`operator_points`): each draws their habits
    (:func:`~spinereport.sim.operator.draw_operator`) and picks on the outline as it is
-   visible in the radiograph (:func:`~spinereport.sim.operator.visible_outline`).
+   visible in the radiograph (:func:`~spinereport.sim.operator.visible_outline`), on the
+   vertebra's own shadow as sharp as a real bone's (:func:`_own_shadow`).
 """
 from __future__ import annotations
 
@@ -67,8 +68,9 @@ def patient_vertebrae(levels, anatomy: str, *, rng) -> dict:
 class Shot:
     """The clinic world's radiographs and what the operators need of them.
 
-    ``own[level][view]`` is ``(row0, col0, image)``: the vertebra's own shadow (mm of
-    cortical bone) in a window of the radiograph, blurred by the detector's core.
+    ``own[level][view]`` is ``(row0, col0, image)``: the vertebra's own shadow in a
+    window of the radiograph (mm of bone along each ray inside its true surface, blurred
+    by the detector's core: :func:`_own_shadow`).
     """
 
     images: dict
@@ -194,7 +196,8 @@ def radiographs(cams, shape, spacing_mm, *, modality, levels, all_vertebrae, sta
             drr.add_volume(coarse, drr.crop_camera(cam, r0, c0, factor=f), mu, sv.affine, w2v, step_mm=step_mm)
             crop = drr.upsample(coarse, (r1 - r0, c1 - c0), f)
             bone[r0:r1, c0:c1] += crop
-            own[lv][view] = (r0, c0, _core_blur(crop, det, spacing_mm))
+            own[lv][view] = (r0, c0, _own_shadow(all_vertebrae[lv], poses[lv], drr.crop_camera(cam, r0, c0),
+                                                 crop.shape, det, spacing_mm))
         paths["bone"] = paths["bone"] + bone
         paths["water"] = paths["water"] - _SOFT_WATER * bone
         if markers:
@@ -208,6 +211,20 @@ def radiographs(cams, shape, spacing_mm, *, modality, levels, all_vertebrae, sta
     desc = {"arms": arms, "habitus": torso.habitus, "rig": rig_name, "ball_radius_mm": ball_r,
             "detectors": dets, "torso_parts": len(torso.parts)}
     return Shot(images, markers, own, desc)
+
+
+def _own_shadow(vertebra, pose, camera, shape, det, spacing_mm) -> np.ndarray:
+    """A vertebra's own shadow as an operator sees it, mm of bone: the path of each ray
+    inside its true surface at ``pose`` (local anatomical -> world), blurred by the
+    detector's core. A real bone's edge is as sharp as its cortex and the detector make
+    it; the CT sub-volume the radiograph is made of (voxels of 0.6 x 0.6 x 1 mm) would
+    blur it further and move the visible edge by the local thickness."""
+    from . import drr
+
+    V = vertebra.vertices @ pose[:3, :3].T + pose[:3, 3]
+    sharp = np.zeros(shape, np.float64)
+    drr.add_mesh(sharp, camera, V, vertebra.faces)
+    return _core_blur(sharp, det, spacing_mm)
 
 
 def _core_blur(img, det, spacing_mm):
@@ -231,11 +248,14 @@ class Draw:
 
 
 def operator_points(shot: Shot, cams, spacing_mm, *, levels, W, verts, n: int, rng,
-                    visible_mm: float = VISIBLE_MM) -> list:
+                    visible_mm: float = VISIBLE_MM, without=()) -> list:
     """``n`` operators' picks of every level in both views (:class:`Draw` each), on the
-    outlines where each vertebra's own shadow reaches ``visible_mm`` of bone."""
+    outlines where each vertebra's own shadow reaches ``visible_mm`` of bone; the
+    operators are drawn as ever, then lose the habits ``without``
+    (:func:`~spinereport.sim.operator.without_habits`)."""
     from ..models import mesh_edges
-    from .operator import draw_operator, on_radiograph, pick_centre_operator, pick_visible, visible_outline
+    from .operator import (draw_operator, on_radiograph, pick_centre_operator, pick_visible, visible_outline,
+                           without_habits)
 
     outlines = {}
     for lv in levels:
@@ -251,7 +271,7 @@ def operator_points(shot: Shot, cams, spacing_mm, *, levels, W, verts, n: int, r
                                                np.shape(shot.images[view]))
     draws = []
     for _ in range(n):
-        op = draw_operator(rng)
+        op = without_habits(draw_operator(rng), without)
         pts = {}
         for lv in levels:
             pts[lv] = {}

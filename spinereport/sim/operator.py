@@ -21,9 +21,9 @@ The clinic world's operators (:class:`Operator`, :func:`draw_operator`,
   number of points, a taste for corners, and occasional gross slips (about one point in
   40 off by 2-4 mm);
 * they pick on the outline **as it is visible in the radiograph**: along each normal of
-  the true outline, where the vertebra's own shadow (its line integral, blurred by the
-  detector) first reaches a visible bone thickness; where it never does (a thin process
-  edge-on) they pick nothing;
+  the true outline, where the vertebra's own shadow (the rays' paths inside its true
+  surface, blurred by the detector) first reaches a visible bone thickness; where it
+  never does (a thin process edge-on) they pick nothing;
 * their points are spread unevenly, denser where the outline turns (the body's
   corners, the processes' tips);
 * their body centres are off by 1-3 mm, in any direction.
@@ -40,11 +40,12 @@ from ..models import mesh_edges
 from ..silhouette import outer_segments
 
 __all__ = ["VISIBLE_MM", "outline_points", "pick_contour", "pick_centre", "detect_markers", "Operator", "draw_operator",
-           "VisibleOutline", "visible_outline", "on_radiograph", "pick_visible", "pick_centre_operator"]
+           "HABITS", "without_habits", "VisibleOutline", "visible_outline", "on_radiograph", "pick_visible",
+           "pick_centre_operator"]
 
 
-#: The clinic world's operators see a vertebra's edge where its own shadow (line integral
-#: blurred by the detector) reaches this thickness of bone, mm.
+#: The clinic world's operators see a vertebra's edge where its own shadow (the rays'
+#: paths inside it, blurred by the detector) reaches this thickness of bone, mm.
 VISIBLE_MM = 0.6
 
 
@@ -172,6 +173,26 @@ def draw_operator(rng) -> Operator:
     18-24 points, corner weight 1.5-5."""
     return Operator(bias_mm=float(rng.uniform(-0.5, 0.5)), noise_mm=float(rng.uniform(0.25, 0.45)),
                     n_points=int(rng.integers(18, 25)), corner_weight=float(rng.uniform(1.5, 5.0)))
+
+
+#: The habits an operator can be drawn without (to measure what each costs), and the
+#: :class:`Operator` fields that leave them out.
+HABITS = {"bias": {"bias_mm": 0.0}, "slips": {"slip_rate": 0.0}, "corners": {"corner_weight": 0.0},
+          "centres": {"centre_mm": (0.0, 0.0)}}
+
+
+def without_habits(operator: Operator, names=()) -> Operator:
+    """``operator`` without the habits ``names`` (keys of :data:`HABITS`): no bias, no
+    slips, evenly spread points, body centres on the true centroid's projection."""
+    from dataclasses import replace
+
+    unknown = set(names) - set(HABITS)
+    if unknown:
+        raise ValueError(f"unknown operator habits {sorted(unknown)}; known: {', '.join(HABITS)}")
+    fields = {}
+    for n in names:
+        fields.update(HABITS[n])
+    return replace(operator, **fields)
 
 
 @dataclass(frozen=True)

@@ -80,7 +80,7 @@ CONVENTIONAL_DEFAULTS = dict(source_to_detector_mm=2000.0, table_axis_to_detecto
                              detector_centre_height_mm=1250.0, blur_mm=0.35, photons=2.0e4)
 
 #: Version of the simulator's output; demo cases written by another version are remade.
-SIM_VERSION = 6
+SIM_VERSION = 7
 
 #: The simulated worlds: today's kind one, and one as hard as the clinic (:mod:`.clinic`).
 WORLDS = ("clean", "clinic")
@@ -251,7 +251,7 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
                   models: str = "threshold", ct_protocol: str = "spine-1.0", bone_density: str = "adult",
                   write_ct: bool = False, overwrite: bool = False, verbose: bool = False,
                   world: str = "clean", operators: int = 1, rig: str | None = None,
-                  arms: str | None = None, visible_mm: float = VISIBLE_MM) -> Path:
+                  arms: str | None = None, visible_mm: float = VISIBLE_MM, operators_without=()) -> Path:
     """Write a simulated case with ground truth.
 
     Parameters
@@ -337,6 +337,10 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
         Clinic world: the thickness of the vertebra's own shadow (mm of bone, blurred by
         the detector) that the operators see as its edge
         (:func:`~spinereport.sim.operator.visible_outline`).
+    operators_without : sequence of str
+        Clinic world: habits the operators are drawn without (keys of
+        :data:`~spinereport.sim.operator.HABITS`: ``bias``, ``slips``, ``corners``,
+        ``centres``), to measure what each costs.
     arms : {"forward", "clavicles"}, optional
         Clinic world: the standing arm position (default: drawn from the seed; the
         rotating table's subject holds the clavicles).
@@ -377,14 +381,19 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
         raise ValueError(f"world must be one of {WORLDS}, got {world!r}")
     if not (isinstance(operators, (int, np.integer)) and operators >= 1):
         raise ValueError(f"operators must be a positive integer, got {operators!r}")
-    if world == "clean" and (rig is not None or arms is not None):
-        raise ValueError("rig and arms belong to the clinic world (world='clinic')")
+    if world == "clean" and (rig is not None or arms is not None or operators_without):
+        raise ValueError("rig, arms and operators_without belong to the clinic world (world='clinic')")
     if world == "clinic":
         from .rigs import RIGS
         from .torso import ARM_POSITIONS
 
         if rig is not None and rig not in RIGS:
             raise ValueError(f"rig must be one of {RIGS}, got {rig!r}")
+        from .operator import HABITS
+
+        if set(operators_without) - set(HABITS):
+            raise ValueError(f"operators_without: unknown habits {sorted(set(operators_without) - set(HABITS))}; "
+                             f"known: {', '.join(HABITS)}")
         if arms is not None and arms not in ARM_POSITIONS:
             raise ValueError(f"arms must be one of {ARM_POSITIONS}, got {arms!r}")
     out = Path(out_dir)
@@ -399,7 +408,8 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
                   ct_noise_hu=float(ct_noise_hu), threshold_hu=float(threshold_hu), step_mm=float(step_mm),
                   models=models, ct_protocol=ct_protocol, bone_density=bone_density,
                   world=world, operators=int(operators), rig=rig, arms=arms,
-                  **({"visible_mm": float(visible_mm)} if visible_mm != VISIBLE_MM else {}))
+                  **({"visible_mm": float(visible_mm)} if visible_mm != VISIBLE_MM else {}),
+                  **({"operators_without": sorted(operators_without)} if operators_without else {}))
     streams = np.random.SeedSequence(int(seed)).spawn(8)
     rng_post, rng_place, rng_ct, rng_cam, rng_img, rng_pick, rng_mark, rng_clinical = (
         np.random.default_rng(s) for s in streams)
@@ -541,7 +551,8 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
     if world == "clinic":
         t = time.perf_counter()
         draws = clinic.operator_points(shot, cams, spacing, levels=lv_names, W=W, verts=verts, n=operators,
-                                       rng=clinic_rngs["operators"], visible_mm=visible_mm)
+                                       rng=clinic_rngs["operators"], visible_mm=visible_mm,
+                                       without=tuple(operators_without))
         points = draws[0].points
         extra_points = [dr.points for dr in draws[1:]]
         operator_params = [dr.operator.to_json() for dr in draws]
