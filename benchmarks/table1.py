@@ -293,11 +293,12 @@ def main(argv=None) -> int:
     for p in a.ct_protocol or []:
         if p not in CT_PROTOCOLS:
             ap.error(f"--ct-protocol {p!r}: choose from {', '.join(CT_PROTOCOLS)}")
-    from spinereport.sim.operator import HABITS
+    from spinereport.sim.operator import check_habits
 
-    without = tuple(sorted(x.strip() for x in a.operators_without.split(",") if x.strip()))
-    if set(without) - set(HABITS):
-        ap.error(f"--operators-without takes {', '.join(HABITS)}, got {a.operators_without!r}")
+    try:
+        without = check_habits(x.strip() for x in a.operators_without.split(",") if x.strip())
+    except ValueError as e:
+        ap.error(f"--operators-without: {e}")
     if without and a.world != "clinic":
         ap.error("--operators-without belongs to the clinic world")
     seeds = list(range(a.first_seed, a.first_seed + a.patients))

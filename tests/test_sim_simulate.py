@@ -256,7 +256,7 @@ def test_clean_world_draws_leave_points_json_alone(tmp_path, cases):
     (dict(world="clinic", arms="up"), "arms must be"),
     (dict(rig="corner"), "clinic world"),
     (dict(world="clinic", operators=0), "operators"),
-    (dict(world="clinic", operators_without=("bias", "shaky")), "unknown habits"),
+    (dict(world="clinic", operators_without=("bias", "shaky")), "unknown operator habits"),
     (dict(operators_without=("slips",)), "clinic world"),
 ])
 def test_clinic_arguments_are_checked(tmp_path, kwargs, match):

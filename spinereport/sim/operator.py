@@ -40,8 +40,8 @@ from ..models import mesh_edges
 from ..silhouette import outer_segments
 
 __all__ = ["VISIBLE_MM", "outline_points", "pick_contour", "pick_centre", "detect_markers", "Operator", "draw_operator",
-           "HABITS", "without_habits", "VisibleOutline", "visible_outline", "on_radiograph", "pick_visible",
-           "pick_centre_operator"]
+           "HABITS", "check_habits", "without_habits", "VisibleOutline", "visible_outline", "on_radiograph",
+           "pick_visible", "pick_centre_operator"]
 
 
 #: The clinic world's operators see a vertebra's edge where its own shadow (the rays'
@@ -181,16 +181,22 @@ HABITS = {"bias": {"bias_mm": 0.0}, "slips": {"slip_rate": 0.0}, "corners": {"co
           "centres": {"centre_mm": (0.0, 0.0)}}
 
 
+def check_habits(names) -> tuple:
+    """``names`` as a sorted tuple of :data:`HABITS` keys; ValueError for any other."""
+    names = tuple(sorted(set(names)))
+    unknown = [n for n in names if n not in HABITS]
+    if unknown:
+        raise ValueError(f"unknown operator habits {unknown}; known: {', '.join(HABITS)}")
+    return names
+
+
 def without_habits(operator: Operator, names=()) -> Operator:
     """``operator`` without the habits ``names`` (keys of :data:`HABITS`): no bias, no
     slips, evenly spread points, body centres on the true centroid's projection."""
     from dataclasses import replace
 
-    unknown = set(names) - set(HABITS)
-    if unknown:
-        raise ValueError(f"unknown operator habits {sorted(unknown)}; known: {', '.join(HABITS)}")
     fields = {}
-    for n in names:
+    for n in check_habits(names):
         fields.update(HABITS[n])
     return replace(operator, **fields)
 

@@ -384,16 +384,13 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
     if world == "clean" and (rig is not None or arms is not None or operators_without):
         raise ValueError("rig, arms and operators_without belong to the clinic world (world='clinic')")
     if world == "clinic":
+        from .operator import check_habits
         from .rigs import RIGS
         from .torso import ARM_POSITIONS
 
+        operators_without = check_habits(operators_without)
         if rig is not None and rig not in RIGS:
             raise ValueError(f"rig must be one of {RIGS}, got {rig!r}")
-        from .operator import HABITS
-
-        if set(operators_without) - set(HABITS):
-            raise ValueError(f"operators_without: unknown habits {sorted(set(operators_without) - set(HABITS))}; "
-                             f"known: {', '.join(HABITS)}")
         if arms is not None and arms not in ARM_POSITIONS:
             raise ValueError(f"arms must be one of {ARM_POSITIONS}, got {arms!r}")
     out = Path(out_dir)
@@ -409,7 +406,7 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
                   models=models, ct_protocol=ct_protocol, bone_density=bone_density,
                   world=world, operators=int(operators), rig=rig, arms=arms,
                   **({"visible_mm": float(visible_mm)} if visible_mm != VISIBLE_MM else {}),
-                  **({"operators_without": sorted(operators_without)} if operators_without else {}))
+                  **({"operators_without": list(operators_without)} if operators_without else {}))
     streams = np.random.SeedSequence(int(seed)).spawn(8)
     rng_post, rng_place, rng_ct, rng_cam, rng_img, rng_pick, rng_mark, rng_clinical = (
         np.random.default_rng(s) for s in streams)
