@@ -78,11 +78,11 @@ def _clinic_case(work: Path, system: str, spine: str, seed: int, levels: str, op
                  ct_protocol=None) -> Path:
     """A clinic-world case; with ``ct_protocol``, its models made by ``spinereport
     models`` from its clinical CT of that protocol (else the simulator's default)."""
-    from spinereport.sim.simulate import simulate_case
+    from spinereport.sim.simulate import simulate_case, simulation_record
 
     base = work / (f"clinic-{system}-{spine}-{seed}" + (f"-px{pixel_mm:g}" if pixel_mm else "")
                    + (f"-ct-{ct_protocol}" if ct_protocol else ""))
-    if not (base / "case.toml").is_file() or not (
+    if simulation_record(base) is None or not (
             operators < 2 or (base / "operators" / f"points-{operators:02d}.json").is_file()):
         t = time.perf_counter()
         extra = dict(models="ct", ct_protocol=ct_protocol) if ct_protocol else {}

@@ -47,7 +47,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from spinereport.sim.simulate import simulate_case  # noqa: E402
+from spinereport.sim.simulate import simulate_case, simulation_record  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from _draws import references_arg as _draws_references  # noqa: E402
@@ -164,7 +164,7 @@ def run_benchmark(work: Path, *, world: str, seeds, draws: int, levels: str, pix
     for modality in systems:
         for seed in seeds:
             case_dir = work / f"{world}-{modality}-{seed}"
-            if not (case_dir / "case.toml").is_file():
+            if simulation_record(case_dir) is None:
                 t = time.perf_counter()
                 kw = dict(world=world, operators=draws)
                 if ct_protocol is not None:
@@ -264,7 +264,8 @@ def main(argv=None) -> int:
                     help="clinic world: the operators drawn without these habits (comma-separated: "
                          "bias, slips, corners, centres), to measure what each costs")
     ap.add_argument("--work", type=Path, default=None,
-                    help="where the simulated cases are kept and reused (default out/table1-<world>)")
+                    help="where the simulated cases are kept and reused (a case written by another SIM_VERSION is "
+                         "simulated again; default out/table1-<world>)")
     ap.add_argument("--json", type=Path, default=None, help="also write the statistics here")
     ap.add_argument("--ct-protocol", nargs="+", default=None, metavar="P",
                     help="models from spinereport models on a clinical CT of each protocol "

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from spinereport.case import read_case
-from spinereport.sim.simulate import ensure_demo_cases, marker_panels, simulate_case
+from spinereport.sim.simulate import SIM_VERSION, ensure_demo_cases, marker_panels, simulate_case, simulation_record
 
 #: The contract's independent checker (a copy of the one that ships with the contract).
 CHECK = Path(__file__).resolve().parent / "tools" / "check_case.py"
@@ -263,3 +263,23 @@ def test_clinic_arguments_are_checked(tmp_path, kwargs, match):
     with pytest.raises(ValueError, match=match):
         simulate_case(tmp_path / "x", modality="conventional", seed=1, **SMALL, **kwargs)
     assert not (tmp_path / "x").exists()
+
+
+def test_a_case_of_another_simulator_version_is_not_reused(tmp_path, cases):
+    """The benchmarks keep their simulated cases; one written by another SIM_VERSION (or
+    half written) is simulated again."""
+    src = cases["eos"]
+    assert simulation_record(src)["sim_version"] == SIM_VERSION
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "case.toml").write_text((src / "case.toml").read_text())
+    sim = json.loads((src / "simulation.json").read_text())
+    (old / "simulation.json").write_text(json.dumps({**sim, "sim_version": SIM_VERSION - 1}))
+    assert simulation_record(old) is None
+    (old / "simulation.json").write_text(json.dumps(sim))
+    assert simulation_record(old)["recipe"] == sim["recipe"]
+    (old / "simulation.json").write_text("{half written")
+    assert simulation_record(old) is None
+    (old / "case.toml").unlink()
+    (old / "simulation.json").write_text(json.dumps(sim))
+    assert simulation_record(old) is None

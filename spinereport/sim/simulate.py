@@ -68,7 +68,7 @@ from .operator import VISIBLE_MM
 from .spine import STANDING, SUPINE, Posture, parse_levels, spine_poses
 
 __all__ = ["EOS_DEFAULTS", "CONVENTIONAL_DEFAULTS", "simulate_case", "add_arguments", "run",
-           "ensure_demo_cases", "marker_panels", "conventional_cameras", "torso_solids"]
+           "ensure_demo_cases", "simulation_record", "marker_panels", "conventional_cameras", "torso_solids"]
 
 #: EOS geometry of the paper: SDD, source-isocentre, 5.6 px/mm, 340 × 970 mm.
 EOS_DEFAULTS = dict(source_to_detector_mm=1300.0, source_to_isocenter_mm=987.0,
@@ -862,17 +862,28 @@ def ensure_demo_cases(cases_dir, *, recipe_file=None, verbose: bool = False, job
     return out
 
 
-def _up_to_date(path: Path, entry: dict) -> bool:
+def simulation_record(path) -> dict | None:
+    """``simulation.json`` of the case at ``path`` when it is a whole case written by this
+    :data:`SIM_VERSION`, else None: a demo or benchmark case written by another version
+    of the simulator is simulated again."""
+    path = Path(path)
     sj = path / "simulation.json"
     if not (path / "case.toml").is_file() or not sj.is_file():
-        return False
+        return None
     try:
         sim = json.loads(sj.read_text())
-        rec = sim["recipe"]
-    except (ValueError, KeyError):
+    except ValueError:
+        return None
+    if not isinstance(sim, dict) or sim.get("sim_version") != SIM_VERSION or "recipe" not in sim:
+        return None
+    return sim
+
+
+def _up_to_date(path: Path, entry: dict) -> bool:
+    sim = simulation_record(path)
+    if sim is None:
         return False
-    if sim.get("sim_version") != SIM_VERSION:
-        return False
+    rec = sim["recipe"]
     want = dict(entry)
     if "levels" in want:
         want["levels"] = parse_levels(want["levels"])
