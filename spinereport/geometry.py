@@ -311,9 +311,16 @@ def dlt(world, pixels, *, ids=None, min_points: int = 6, planarity_tol: float = 
     # Sign so that w > 0 for the markers (they are in front of the source).
     if np.median(np.c_[X, np.ones(n)] @ P[2]) < 0:
         P = -P
+    sv3 = np.linalg.svd(P[:, :3], compute_uv=False)
+    if not np.isfinite(P).all() or sv3[-1] <= 1e-9 * sv3[0]:
+        raise ValueError("the markers do not determine a pinhole camera (its 3×3 part is singular: "
+                         "markers and pixels matched wrongly, or the markers nearly on one line or plane)")
     P = P / np.linalg.norm(P[2, :3])
     cam = PinholeView(P)
-    res = np.linalg.norm(cam.project(X) - x, axis=1)
+    # A marker on or behind the source plane has no image: its residual is infinite.
+    front = cam.depth(X) > 0
+    res = np.full(n, np.inf)
+    res[front] = np.linalg.norm(cam.project(X[front]) - x[front], axis=1)
     return DLTResult(cam, tuple(ids) if ids is not None else tuple(str(i) for i in range(n)), res)
 
 

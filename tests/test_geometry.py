@@ -79,6 +79,14 @@ def test_dlt_coplanar_markers():
         dlt(X, np.random.default_rng(0).uniform(0, 100, (len(X), 2)))
 
 
+def test_dlt_refuses_a_singular_camera():
+    # markers matched to blobs along one detector row: the exact solution is an affine
+    # map that sends all space to that row, which no X-ray source does
+    X = np.array(list(panel_markers().values()))
+    with pytest.raises(ValueError, match="singular"):
+        dlt(X, np.c_[300.0 + 0.5 * X[:, 0], np.full(len(X), 250.0)])
+
+
 def _cams(kind):
     if kind == "eos":
         return [eos("frontal"), eos("lateral")]
