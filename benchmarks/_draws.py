@@ -50,6 +50,19 @@ PATIENTS = (
     Patient("normal-conv-b", "conventional", 3204),
 )
 
+#: Patients the SDs' calibration never saw (``--patients held-out``): new seeds and curves,
+#: to check the image stages' variance factors, fitted on :data:`PATIENTS`, out of sample.
+HELD_OUT = (
+    Patient("normal-eos-c", "eos", 3105),
+    Patient("scoliosis-eos-c", "eos", 3106, 30.0, 14.0),
+    Patient("scoliosis-eos-d", "eos", 3107, 35.0, 18.0),
+    Patient("normal-eos-d", "eos", 3108),
+    Patient("normal-conv-c", "conventional", 3205),
+    Patient("scoliosis-conv-c", "conventional", 3206, 28.0, 13.0),
+    Patient("scoliosis-conv-d", "conventional", 3207, 38.0, 19.0),
+    Patient("normal-conv-d", "conventional", 3208),
+)
+
 
 RECOMPUTE_REFUSED = ("these draws were stored without their intensity matches' curvatures: refit them "
                      "(without --recompute)")
@@ -72,7 +85,8 @@ def add_arguments(ap):
     ap.add_argument("--work", type=Path, default=ROOT / "out" / "clinical-bench",
                     help="where the simulated patients and their draws are kept (reused)")
     ap.add_argument("--patients", default="all",
-                    help="comma-separated names (or prefixes) of PATIENTS, or 'all'")
+                    help="comma-separated names (or prefixes) of PATIENTS or HELD_OUT, 'all' (PATIENTS) or "
+                    "'held-out' (HELD_OUT)")
     ap.add_argument("--levels", default="T1-L5")
     ap.add_argument("--pixel-mm", type=float, default=None, help="detector pixel (default the systems')")
     ap.add_argument("--no-image-contours", action="store_true", help="the picked points alone")
@@ -111,10 +125,12 @@ def describe(a) -> str:
 def chosen(spec: str):
     if spec == "all":
         return list(PATIENTS)
+    if spec == "held-out":
+        return list(HELD_OUT)
     want = [s.strip() for s in spec.split(",") if s.strip()]
-    out = [p for p in PATIENTS if any(p.name.startswith(w) for w in want)]
+    out = [p for p in PATIENTS + HELD_OUT if any(p.name.startswith(w) for w in want)]
     if not out:
-        raise SystemExit(f"no patient matches {spec!r}; known: {', '.join(p.name for p in PATIENTS)}")
+        raise SystemExit(f"no patient matches {spec!r}; known: {', '.join(p.name for p in PATIENTS + HELD_OUT)}")
     return out
 
 
