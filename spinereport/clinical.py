@@ -90,11 +90,11 @@ from .alignment import relative_pose, relative_pose_cov
 from .levels import REGIONS, level_index, region_members, sort_levels
 from .uncertainty import linear_cov, perturbed, sd_of
 
-__all__ = ["Angle", "LevelAngles", "Curve", "Intervertebral", "PlaneOfMaximumCurvature", "SpineParameters",
+__all__ = ["Angle", "LevelAngles", "OtherEnds", "Curve", "Intervertebral", "PlaneOfMaximumCurvature", "SpineParameters",
            "LevelChange", "ClinicalResult", "quarter_turn", "patient_rotations", "level_angles", "cobb_curve",
            "plane_of_maximum_curvature", "spine_parameters", "scalar_parameters", "posture_change",
            "parameter_errors", "wrap", "anatomical_frames", "clinical_result", "ANATOMICAL_SOURCES",
-           "MIN_SECONDARY_DEG", "HEADLINE"]
+           "MIN_SECONDARY_DEG", "MIN_OTHER_ENDS_SHARE", "HEADLINE"]
 
 NAN = float("nan")
 #: Secondary curves are listed from this Cobb angle up (degrees).
@@ -141,9 +141,29 @@ class LevelAngles:
 
 
 @dataclass(frozen=True)
+class OtherEnds:
+    """End vertebrae and apex that the pose draws choose instead of the estimate's, in
+    ``share`` of the draws; ``apical_deg`` the apical axial rotation (degrees) at the
+    estimated poses with those ends (main curve only, else NaN)."""
+
+    upper: str
+    lower: str
+    apex: str
+    share: float
+    apical_deg: float = NAN
+
+    def to_json(self) -> dict:
+        return {"upper": self.upper, "lower": self.lower, "apex": self.apex, "share": _num(self.share),
+                "apical_axial_rotation_deg": _num(self.apical_deg)}
+
+
+@dataclass(frozen=True)
 class Curve:
     """A coronal curve: its Cobb angle (``deg``, ``sd``), end vertebrae, apex and convex
-    side (``"right"``/``"left"``; empty strings where undefined)."""
+    side (``"right"``/``"left"``; empty strings where undefined). ``ends_share``: the
+    share of the pose draws that choose the same ends and apex (NaN without covariances);
+    ``other_ends``: the others they choose in at least :data:`MIN_OTHER_ENDS_SHARE` of
+    them, most frequent first."""
 
     deg: float = NAN
     sd: float = NAN
@@ -151,10 +171,13 @@ class Curve:
     lower: str = ""
     apex: str = ""
     side: str = ""
+    ends_share: float = NAN
+    other_ends: tuple = ()
 
     def to_json(self) -> dict:
         return {"deg": _num(self.deg), "sd": _num(self.sd), "upper": self.upper, "lower": self.lower,
-                "apex": self.apex, "side": self.side}
+                "apex": self.apex, "side": self.side, "ends_share": _num(self.ends_share),
+                "other_ends": [o.to_json() for o in self.other_ends]}
 
 
 @dataclass(frozen=True)
@@ -444,6 +467,9 @@ def plane_of_maximum_curvature(Ru, Rl) -> tuple[float, float]:
 #: curvature); the stream is seeded, so a case always gives the same SDs.
 CURVE_DRAWS = 400
 
+#: Other end vertebrae are listed (at most two) from this share of the draws up.
+MIN_OTHER_ENDS_SHARE = 0.05
+
 #: The bias of a maximum over noisy pairs (a Cobb angle) per unit of the draws' mean
 #: excess over the estimate. On a straight spine the estimate is the range of tilts
 #: with errors of SD σ and the draws' the range of errors of SD σ√2, so the draws exceed
@@ -553,13 +579,35 @@ def spine_parameters(poses: dict, anatomical: dict | None = None, *, covariances
         spread["apical"] = spread_of("apical")
         spread["pmc_alpha"] = spread_of("pmc_alpha", 180.0)
 
+    def apical_with(u, lo, ap):
+        ax = ang[:, 2]
+        return float(0.5 * (wrap(ax[ap] - ax[u]) + wrap(ax[ap] - ax[lo]))) if ap >= 0 else NAN
+
+    def ends_in_draws(key_u, key_l, key_apex, mine, with_apical):
+        """The share of the draws choosing the ends ``mine`` and the others they choose."""
+        if not sampled:
+            return NAN, ()
+        picks = np.stack([draws[key_u], draws[key_l], draws[key_apex]], axis=1).astype(int)
+        picks = picks[picks[:, 0] >= 0]
+        found, count = np.unique(picks, axis=0, return_counts=True)
+        share = count / CURVE_DRAWS
+        same = (found == np.asarray(mine)).all(axis=1)
+        others = [OtherEnds(names[u], names[lo], names[ap] if ap >= 0 else "", float(sh),
+                            apical_with(u, lo, ap) if with_apical else NAN)
+                  for (u, lo, ap), sh, me in sorted(zip(found.tolist(), share, same), key=lambda t: -t[1])
+                  if not me and sh >= MIN_OTHER_ENDS_SHARE][:2]
+        return float(share[same].sum()), tuple(others)
+
     def curve(prefix, key_u, key_l, key_apex, key_side):
         val = float(est[prefix][0])
         if val < 0:
             return Curve()
         ap = int(est[key_apex][0])
-        return Curve(val, spread.get(prefix, NAN), names[int(est[key_u][0])], names[int(est[key_l][0])],
-                     names[ap] if ap >= 0 else "", {1: "right", -1: "left"}.get(int(est[key_side][0]), ""))
+        mine = (int(est[key_u][0]), int(est[key_l][0]), ap)
+        share, others = ends_in_draws(key_u, key_l, key_apex, mine, with_apical=prefix == "cobb")
+        return Curve(val, spread.get(prefix, NAN), names[mine[0]], names[mine[1]],
+                     names[ap] if ap >= 0 else "", {1: "right", -1: "left"}.get(int(est[key_side][0]), ""),
+                     share, others)
 
     if n < 2:
         cobb, curves = Curve(), []

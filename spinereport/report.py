@@ -463,9 +463,16 @@ def _clinical_rows(c) -> list:
 
     from .clinical import Angle
 
+    def other_ends_note(cv, apical):
+        parts = [f"{o.upper}–{o.lower}" + (f" (apex {o.apex})" if o.apex else "") + f" in {100 * o.share:.0f} %"
+                 + (f", apical rotation {o.apical_deg:.1f}°" if apical and np.isfinite(o.apical_deg) else "")
+                 for o in cv.other_ends]
+        return ("; the draws also take " + "; ".join(parts)) if parts else ""
+
     main = curve_note(st.cobb)
     if su is not None and su.cobb.upper:
         main += f" (supine {su.cobb.upper}–{su.cobb.lower})"
+    main += other_ends_note(st.cobb, apical=False)
     rows = [row("Cobb, main curve", "cobb", lambda p: Angle(p.cobb.deg, p.cobb.sd), main)]
     for i, cv in enumerate(st.curves):
         where = "above" if cv.lower == st.cobb.upper else "below"
@@ -476,7 +483,8 @@ def _clinical_rows(c) -> list:
         row("Kyphosis T1–T12", "kyphosis_T1_T12", lambda p: p.kyphosis_T1_T12),
         row("Lordosis L1–L5", "lordosis_L1_L5", lambda p: p.lordosis_L1_L5, "no S1 in the models"),
         row("Apical axial rotation", "apical_axial_rotation", lambda p: p.apical_axial_rotation,
-            f"{st.cobb.apex} against {st.cobb.upper}, {st.cobb.lower}" if st.cobb.apex else ""),
+            (f"{st.cobb.apex} against {st.cobb.upper}, {st.cobb.lower}" + other_ends_note(st.cobb, apical=True))
+            if st.cobb.apex else ""),
         row("Plane of max. curvature", "plane_of_maximum_curvature.orientation",
             lambda p: p.plane_of_maximum_curvature.orientation,
             "orientation: 0° sagittal, 90° frontal" + (

@@ -271,6 +271,36 @@ def test_sd_of_a_rarely_switched_end_vertebra_stays_the_click_noises():
     assert 1.96 * often.sd > 3.0                            # 14 − (0 + 6) / 2 − 14 = −3 with L1
 
 
+def test_the_draws_name_the_other_end_vertebrae_and_their_apical_rotation():
+    """A lower end 0.05° from its neighbour: about half the draws take L1, which the
+    curve lists with the apical rotation it gives; a clear lower end lists none."""
+    names = ["T9", "T10", "T11", "T12", "L1"]
+    cov = {lv: np.diag([0.2, 0.2, 0.2, 0.1, 0.1, 0.1]) ** 2 for lv in names}
+
+    def cobb(lower_tilt, cov=cov):
+        p = spine(names, coronal=[10.0, 4.0, -2.0, -9.0, lower_tilt], axial=[0.0, 8.0, 14.0, 0.0, 6.0],
+                  x=[0.0, 5.0, 8.0, 3.0, 0.0])
+        return spine_parameters(p, covariances=cov).cobb
+
+    tie = cobb(-8.95)
+    assert (tie.upper, tie.lower, tie.apex) == ("T9", "T12", "T11")
+    assert 0.3 < tie.ends_share < 0.7
+    (o,) = [o for o in tie.other_ends if o.lower == "L1"]
+    assert (o.upper, o.apex) == ("T9", "T11")
+    assert tie.ends_share + sum(x.share for x in tie.other_ends) <= 1.0 + 1e-12
+    assert 0.3 < o.share < 0.7
+    assert o.apical_deg == pytest.approx(14.0 - 0.5 * (0.0 + 6.0), abs=0.05)
+    js = tie.to_json()
+    assert js["ends_share"] == pytest.approx(tie.ends_share)
+    assert js["other_ends"][0].keys() == {"upper", "lower", "apex", "share", "apical_axial_rotation_deg"}
+
+    clear = cobb(-3.0)
+    assert clear.ends_share > 0.99 and clear.other_ends == ()
+    none = cobb(-8.95, cov=None)
+    assert np.isnan(none.ends_share) and none.other_ends == ()
+    assert none.to_json()["ends_share"] is None
+
+
 def test_anatomical_frames_sources():
     from types import SimpleNamespace
 
