@@ -32,7 +32,9 @@ Definitions (degrees; ``wrap`` puts a difference into (−180°, 180°])
   the line through the end vertebrae's centres; ``side``: ``right`` when the apex lies
   on the +X side of that line, else ``left``. **Secondary curves**: the largest Cobb
   among the levels from the top down to ``upper`` (inclusive), and from ``lower``
-  (inclusive) down to the bottom, each listed when at least 10°.
+  (inclusive) down to the bottom, each listed when at least 10°. With covariances, each
+  curve also gives the share of the pose draws (below) that choose its ends and apex,
+  and the other ends they choose in at least :data:`MIN_OTHER_ENDS_SHARE` of them.
 * ``kyphosis_T4_T12 = wrap(sagittal(T4) − sagittal(T12))``, ``kyphosis_T1_T12``
   likewise; ``lordosis_L1_L5 = wrap(sagittal(L5) − sagittal(L1))``.
 * ``apical_axial_rotation = (wrap(axial(apex) − axial(upper)) + wrap(axial(apex) −
