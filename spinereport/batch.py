@@ -365,13 +365,16 @@ HEADLINE = ("cobb", "kyphosis_T4_T12", "lordosis_L1_L5", "apical_axial_rotation"
 
 def _headline(clinical: dict) -> dict:
     """The row's headline parameters from ``results.json`` ``clinical``: ``{"deg", "sd"}``
-    each, and the Cobb angle's end vertebrae and apex."""
+    each, and the Cobb angle's end vertebrae, apex and the share of the pose draws that
+    choose them (``ends_share``, None where not estimated)."""
     out = {}
     for k in HEADLINE:
         v = clinical.get(k) or {}
         out[k] = {"deg": v.get("deg"), "sd": v.get("sd")}
     cobb = clinical.get("cobb") or {}
     out["cobb"].update({key: cobb.get(key, "") for key in ("upper", "lower", "apex", "side")})
+    share = cobb.get("ends_share")
+    out["cobb"]["ends_share"] = share if isinstance(share, (int, float)) else None
     return out
 
 

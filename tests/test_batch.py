@@ -241,4 +241,9 @@ def test_rows_carry_the_headline_clinical_parameters(tmp_path):
     html = (out / "index.html").read_text()
     assert 'class="sortable"' in html and "Apical rotation (°)" in html
     assert f'data-sort="{cp["cobb"]["deg"]}"' in html
+    assert 0.0 <= cp["cobb"]["ends_share"] <= 1.0 and rows["q"]["clinical"]["cobb"]["ends_share"] is None
     assert s.exit_code == 0
+    # ends that the pose draws often trade for others are flagged in the index
+    next(r for r in s.rows if r["name"] == "p")["clinical"]["cobb"]["ends_share"] = 0.57
+    batch.write_index(s, out)
+    assert "these ends in 57 % of draws" in (out / "index.html").read_text()
