@@ -892,7 +892,7 @@ def _recover_missed(img, X, ident: _Identification, blobs: Blob, *, max_rms_px, 
             and margin <= pred[k, 0] < w - margin and margin <= pred[k, 1] < h - margin]
     if not todo:
         return ident
-    anchors = np.vstack([blobs.xy, pred])
+    anchors = np.vstack([blobs.xy, pred[np.isfinite(pred).all(axis=1)]])
     tree = cKDTree(anchors)
     gate = max(1.0, 3.0 * ident.rms)
     add_idx, add_xy = [], []
@@ -1085,4 +1085,6 @@ def _find_in(img, X, ids, blobs: Blob, *, view, spacing, hints, sdd, t2d, max_rm
 def _apart(a, b, judge: _Judge) -> float:
     """Median distance (px) between two identifications' predictions of the markers."""
     pa, pb = _predict(a.result.camera, judge.X), _predict(b.result.camera, judge.X)
-    return float(np.nanmedian(np.linalg.norm(pa - pb, axis=1)))
+    d = np.linalg.norm(pa - pb, axis=1)
+    d = d[np.isfinite(d)]
+    return float(np.median(d)) if len(d) else float("inf")
