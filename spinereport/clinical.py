@@ -352,6 +352,11 @@ def _pairs_best(D, allowed):
     return M[np.arange(S), k], k // n, k % n
 
 
+def _apical(apex, upper, lower):
+    """The apical axial rotation from the axial rotations (deg) of the apex and the ends."""
+    return 0.5 * (wrap(apex - upper) + wrap(apex - lower))
+
+
 def _curve_set(ang, cen, R):
     """The coronal curves of ``S`` spines at once (the module docstring's definitions).
 
@@ -385,7 +390,7 @@ def _curve_set(ang, cen, R):
     apex, side = apex_of(u, lo)
     ax = ang[..., 2]
     am = np.maximum(apex, 0)
-    apical = 0.5 * (wrap(ax[rows, am] - ax[rows, u]) + wrap(ax[rows, am] - ax[rows, lo]))
+    apical = _apical(ax[rows, am], ax[rows, u], ax[rows, lo])
     apical = np.where(apex >= 0, apical, np.nan)
     alpha, pmc = _pmc(R[rows, u], R[rows, lo])
     out = {"cobb": cobb, "u": u, "l": lo, "apex": apex, "side": side, "apical": apical,
@@ -583,7 +588,7 @@ def spine_parameters(poses: dict, anatomical: dict | None = None, *, covariances
 
     def apical_with(u, lo, ap):
         ax = ang[:, 2]
-        return float(0.5 * (wrap(ax[ap] - ax[u]) + wrap(ax[ap] - ax[lo]))) if ap >= 0 else NAN
+        return float(_apical(ax[ap], ax[u], ax[lo])) if ap >= 0 else NAN
 
     def ends_in_draws(key_u, key_l, key_apex, mine, with_apical):
         """The share of the draws choosing the ends ``mine`` and the others they choose."""
