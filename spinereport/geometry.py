@@ -28,6 +28,7 @@ from scipy.optimize import least_squares
 
 __all__ = [
     "Camera",
+    "project_in_front",
     "EOSView",
     "PinholeView",
     "posed_rational",
@@ -254,6 +255,16 @@ def _similarity_normaliser(x: np.ndarray) -> np.ndarray:
     return T
 
 
+def project_in_front(camera, points) -> np.ndarray:
+    """``(n, 2)`` pixels of world points (mm) through ``camera``, NaN for a point on or
+    behind its source plane (``depth <= 0``), which has no image."""
+    p = _points3(points)
+    out = np.full((len(p), 2), np.nan)
+    front = camera.depth(p) > 0
+    out[front] = camera.project(p[front])
+    return out
+
+
 def dlt(world, pixels, *, ids=None, min_points: int = 6, planarity_tol: float = 1e-3) -> DLTResult:
     """Direct linear transform with Hartley normalisation.
 
@@ -318,9 +329,8 @@ def dlt(world, pixels, *, ids=None, min_points: int = 6, planarity_tol: float = 
     P = P / np.linalg.norm(P[2, :3])
     cam = PinholeView(P)
     # A marker on or behind the source plane has no image: its residual is infinite.
-    front = cam.depth(X) > 0
-    res = np.full(n, np.inf)
-    res[front] = np.linalg.norm(cam.project(X[front]) - x[front], axis=1)
+    res = np.linalg.norm(project_in_front(cam, X) - x, axis=1)
+    res[~np.isfinite(res)] = np.inf
     return DLTResult(cam, tuple(ids) if ids is not None else tuple(str(i) for i in range(n)), res)
 
 

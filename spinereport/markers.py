@@ -64,7 +64,7 @@ import numpy as np
 from scipy.optimize import least_squares, linear_sum_assignment
 from scipy.spatial import cKDTree
 
-from .geometry import DLTResult, dlt
+from .geometry import DLTResult, dlt, project_in_front
 
 __all__ = ["MarkerError", "Blob", "detect_blobs", "find_markers"]
 
@@ -413,23 +413,13 @@ def _dlt_or_none(X, x):
         return None
 
 
-def _predict(camera, X) -> np.ndarray:
-    """``(n, 2)`` pixels of the markers ``X`` (world mm) through a candidate camera, NaN
-    for a marker on or behind its source plane: such a hypothesis does not see it."""
-    X = np.asarray(X, dtype=np.float64)
-    out = np.full((len(X), 2), np.nan)
-    front = camera.depth(X) > 0
-    out[front] = camera.project(X[front])
-    return out
-
-
 def _refine_dlt(X, blobs, marker_idx, blob_idx, *, gate_px, max_rms_px, inside):
     """Alternate DLT and gated assignment; drop outliers. Returns an _Identification."""
     res = _dlt_or_none(X[marker_idx], blobs[blob_idx])
     for _ in range(8):
         if res is None:
             return _Identification(marker_idx, blobs[blob_idx], None)
-        pred = _predict(res.camera, X)
+        pred = project_in_front(res.camera, X)
         cand = np.nonzero(inside(pred))[0]
         mi, bj = _assign(pred[cand], blobs, max(gate_px, 4.0 * res.rms_px))
         mi = cand[mi]
@@ -621,7 +611,7 @@ class _Judge:
         return (p[:, 0] > -0.5) & (p[:, 0] < self.w - 0.5) & (p[:, 1] > -0.5) & (p[:, 1] < self.h - 0.5)
 
     def n_visible(self, camera) -> int:
-        return int(self.inside(_predict(camera, self.X)).sum())
+        return int(self.inside(project_in_front(camera, self.X)).sum())
 
     def judge(self, ident) -> "_Identification":
         """Set ``ok``, ``oriented``, ``plausible`` and ``summary`` of ``ident`` (in place)."""
@@ -804,7 +794,7 @@ def _hops(ident, X, blobs, judge: _Judge, shifts, *, tol_mm: float = 0.5):
         res = _dlt_or_none(X[mi], np.array(xy))
         if res is None:
             continue
-        pred = _predict(res.camera, X)
+        pred = project_in_front(res.camera, X)
         vis = np.nonzero(judge.inside(pred))[0]
         a, b = _assign(pred[vis], blobs, max(2.0, 0.8 / s, 4.0 * res.rms_px))
         if len(a) < judge.min_markers:
@@ -820,7 +810,7 @@ def _same_labelling(a, b, judge: _Judge, gate_px: float) -> bool:
     """Whether two identifications label the balls alike: each camera puts most of the
     other's matched markers on the blobs the other matched them to."""
     def agrees(p, q):
-        pred = _predict(q.result.camera, judge.X[p.marker_idx])
+        pred = project_in_front(q.result.camera, judge.X[p.marker_idx])
         return np.mean(np.linalg.norm(pred - p.xy, axis=1) < gate_px) >= 0.8
 
     return bool(agrees(a, b) or agrees(b, a))
@@ -885,7 +875,7 @@ def _recover_missed(img, X, ident: _Identification, blobs: Blob, *, max_rms_px, 
     """
     h, w = img.shape
     r_in, r_out = _windows(blobs.sigma_px)
-    pred = _predict(ident.result.camera, X)
+    pred = project_in_front(ident.result.camera, X)
     have = set(int(k) for k in ident.marker_idx)
     margin = r_out + 2
     todo = [k for k in range(len(X)) if k not in have
@@ -1084,7 +1074,7 @@ def _find_in(img, X, ids, blobs: Blob, *, view, spacing, hints, sdd, t2d, max_rm
 
 def _apart(a, b, judge: _Judge) -> float:
     """Median distance (px) between two identifications' predictions of the markers."""
-    pa, pb = _predict(a.result.camera, judge.X), _predict(b.result.camera, judge.X)
+    pa, pb = project_in_front(a.result.camera, judge.X), project_in_front(b.result.camera, judge.X)
     d = np.linalg.norm(pa - pb, axis=1)
     d = d[np.isfinite(d)]
     return float(np.median(d)) if len(d) else float("inf")
