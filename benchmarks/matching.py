@@ -15,7 +15,12 @@ operator's body centres alone. The methods:
 * ``edges`` — the edge-contour stage (``--image-method edges``);
 * ``auto`` — the product's default: the edges, then the match where they did not refine;
 * ``intensity`` — the intensity match alone;
-* ``intensity-ct`` — the intensity match with the case's CT in ``[ct]`` (clean world).
+* ``intensity-ct`` — the intensity match with the case's CT in ``[ct]``;
+* ``auto-ct`` — ``auto`` with the case's CT in ``[ct]`` (the match's DRRs from the CT).
+
+In the clinic world the ``-ct`` methods need ``--ct-protocol``: the case's clinical CT,
+the one its models were made from, is written beside it (``ct/``) and read through a
+copy of its ``case.toml`` with ``[ct]`` (``<case>-with-ct``).
 
 The per-level errors of the relative poses (rx, ry, rz in degrees; tx, ty, tz in mm) are
 pooled over patients and draws per region, and printed as RMSE, mean and SD, with the
@@ -29,7 +34,7 @@ strength ``S``).
 usage: benchmarks/matching.py [--world clinic|clean] [--systems eos,conventional]
        [--spines normal,scoliotic] [--patients 1] [--first-seed 2000] [--draws 5]
        [--levels T1-L5] [--pixel-mm MM] [--modes clicks,centres]
-       [--methods paper,edges,auto,intensity,intensity-ct] [--clutter 0] [--ct-protocol P] [--work DIR]
+       [--methods paper,edges,auto,intensity,intensity-ct,auto-ct] [--clutter 0] [--ct-protocol P] [--work DIR]
        [--json OUT] [--quick]
 """
 from __future__ import annotations
@@ -85,11 +90,25 @@ def _clinic_case(work: Path, system: str, spine: str, seed: int, levels: str, op
     if simulation_record(base) is None or not (
             operators < 2 or (base / "operators" / f"points-{operators:02d}.json").is_file()):
         t = time.perf_counter()
-        extra = dict(models="ct", ct_protocol=ct_protocol) if ct_protocol else {}
+        extra = dict(models="ct", ct_protocol=ct_protocol, write_ct=True) if ct_protocol else {}
         simulate_case(base, modality=system, levels=levels, seed=seed, world="clinic", operators=operators,
                       pixel_mm=pixel_mm, overwrite=True, **SPINES[spine], **extra)
         log(f"simulated {base.name} in {time.perf_counter() - t:.0f} s")
     return base
+
+
+def _clinic_case_with_ct(base: Path) -> Path:
+    """``base`` seen with its CT in ``[ct]``: a directory of links to its files and a
+    ``case.toml`` of its own."""
+    d = base.parent / f"{base.name}-with-ct"
+    if not (d / "case.toml").is_file():
+        d.mkdir(exist_ok=True)
+        for f in base.iterdir():
+            if f.name != "case.toml" and not (d / f.name).exists():
+                (d / f.name).symlink_to(f.resolve())
+        _set_toml(d, (base / "case.toml").read_text())
+        _with_ct(d, True)
+    return d
 
 
 def _centres_only(raw: dict) -> dict:
@@ -163,12 +182,20 @@ def _draws(args, system, spine, seed, mode, log):
                             ct_protocol=args.ct_protocol)
         case = read_case(base)
         acq = build_cameras(case)
+        with_ct = (read_case(_clinic_case_with_ct(base)) if args.ct_protocol
+                   and any(m.endswith("-ct") for m in args.methods) else None)
         for draw in range(1, args.draws + 1):
             raw = _draw_points(base, draw)
             if mode == "centres":
                 raw = _centres_only(raw if raw is not None else json.loads((base / "points.json").read_text()))
             c = _with_points(case, raw)
-            yield f"{base.name}-{mode}-{draw}", (lambda o, c=c: fit_case(c, acq, options=o))
+            cc = None if with_ct is None else _with_points(with_ct, raw)
+
+            def run(o, c=c, cc=cc):
+                if isinstance(o, tuple):          # a -ct method: the case with [ct]
+                    return fit_case(cc, acq, options=o[1])
+                return fit_case(c, acq, options=o)
+            yield f"{base.name}-{mode}-{draw}", run
         return
     base = _case(work, system, spine, seed, args.levels, args.clutter, log)
     for draw in range(args.draws):
@@ -184,6 +211,16 @@ def _draws(args, system, spine, seed, mode, log):
 _CT = object()          # the options of method intensity-ct: the intensity match with [ct]
 
 
+def _method_options(args, method: str):
+    """What a draw's ``run`` takes for ``method``: in the clean world ``_CT`` for
+    intensity-ct; in the clinic world ``("ct", options)`` for a -ct method."""
+    if args.world == "clean":
+        return _CT if method == "intensity-ct" else _options(method)
+    if method.endswith("-ct"):
+        return ("ct", _options(method.removesuffix("-ct")))
+    return _options(method)
+
+
 def run_benchmark(args, log=print) -> dict:
     args.work.mkdir(parents=True, exist_ok=True)
     rows = {}
@@ -195,11 +232,12 @@ def run_benchmark(args, log=print) -> dict:
                         for method in args.methods:
                             if mode == "centres" and method in ("paper", "edges"):
                                 continue
-                            if method == "intensity-ct" and args.world == "clinic":
+                            if method.endswith("-ct") and (method == "auto-ct" if args.world == "clean"
+                                                           else not args.ct_protocol):
                                 continue
                             t = time.perf_counter()
                             with _StageClock() as clock:
-                                res = fit(_CT if method == "intensity-ct" else _options(method))
+                                res = fit(_method_options(args, method))
                             dt = time.perf_counter() - t
                             row = {}
                             for key in ((system, spine, mode, method), ("all", spine, mode, method)):

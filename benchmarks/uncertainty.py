@@ -18,8 +18,8 @@ spines.
 ``--calibrate`` also prints, per component, the variance factor that would put 95 % of
 the refined poses' errors within ±1.96 SD of their covariance before their image stage's
 factor (``uncertainty.IMAGE_VARIANCE_FACTOR``), per image stage and system, over both
-halves of the patients and per half (``-a``, ``-b``): one half's factor checked on the
-other half is a held-out test of the calibration.
+the patients and per group of them (the names' last letter, ``-a``, ``-b``, ...): one
+group's factor checked on another is a held-out test of the calibration.
 """
 from __future__ import annotations
 
@@ -94,7 +94,8 @@ def _print_calibration(recs):
     """The image stages' variance factors (``uncertainty.IMAGE_VARIANCE_FACTOR``) that the
     draws call for: per component, (95th percentile of |error| / SD before the factor,
     over 1.96)², over the level poses each stage refined, per system and half."""
-    halves = {"both halves": ("-a", "-b"), "-a": ("-a",), "-b": ("-b",)}
+    suffixes = sorted({p.name.rsplit("-", 1)[-1] for p, _, _ in recs})
+    halves = {"all": tuple(f"-{x}" for x in suffixes), **{f"-{x}": (f"-{x}",) for x in suffixes}}
     print("\nImage stages' variance factors for 95 % within ±1.96 SD (the level poses each refined)")
     print(f"{'stage':<11}{'system':<14}{'patients':<13}{'n':>6}" + "".join(f"{c:>8}" for c in COMP))
     for method in ("edges", "intensity"):
