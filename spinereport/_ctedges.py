@@ -49,6 +49,10 @@ __all__ = ["CORTEX_MM", "EdgeFit", "sample_profiles", "fit_edges", "estimate_blu
 #: shell's mean (0.38 mm, Silva et al., Bone 1994;15:409-414); a shell of 0.2-0.8 mm moves
 #: the edge found by at most 0.2 mm.
 CORTEX_MM = 0.4
+#: Weight of a prior on the soft tissue's value (:func:`fit_edges`' ``outside``), as a
+#: share of a profile's own weights: a tie-breaker, too weak to move an edge that the
+#: samples place (100 HU away from the prior cost what a 10 HU residual does).
+OUTSIDE_PRIOR_WEIGHT = 0.01
 _SIGMA_GRID = (0.3, 0.45, 0.6, 0.8, 1.0, 1.3, 1.7, 2.2)
 
 
@@ -112,7 +116,7 @@ def _responses(e, t, sig, box):
 
 
 def fit_edges(profiles, t, sigma, limit, *, layer=None, box=None, valid=None, centre=None,
-              n_grid: int = 21) -> EdgeFit:
+              outside=None, outside_weight: float = OUTSIDE_PRIOR_WEIGHT, n_grid: int = 21) -> EdgeFit:
     """The blurred-edge model (module docstring) fitted to each profile.
 
     Parameters
@@ -134,6 +138,12 @@ def fit_edges(profiles, t, sigma, limit, *, layer=None, box=None, valid=None, ce
         Samples to use (default all).
     centre : (n,) array, optional
         Centre of each search window, mm (default 0).
+    outside : (n,) array, optional
+        A prior on the soft tissue's value ``s`` (HU), where it is known from elsewhere
+        (NaN or absent: none). It enters as one more observation of ``s`` whose weight is
+        ``outside_weight`` times the profile's own weights' sum, so it decides only where
+        the samples leave ``s`` and the edge's position trading off against each other (a
+        few thick slices across the edge fit exactly at many offsets).
 
     Returns
     -------
@@ -155,6 +165,9 @@ def fit_edges(profiles, t, sigma, limit, *, layer=None, box=None, valid=None, ce
     p = np.where(ok_s, p, 0.0)
     known = np.zeros(n, bool) if layer is None else np.isfinite(np.asarray(layer, float))
     A_known = np.where(known, np.nan_to_num(np.asarray(layer, float) if layer is not None else 0.0), 0.0)
+    s_prior = np.full(n, np.nan) if outside is None else np.broadcast_to(np.asarray(outside, float), (n,))
+    has_prior = np.isfinite(s_prior)
+    s_prior = np.where(has_prior, s_prior, 0.0)
     for g, ug in enumerate(u):
         e = (mid + ug * lim)[:, None]
         w = np.exp(-0.5 * ((tt - e) / (2.5 * sig + 0.5 * bx + 1.0)) ** 2) * ok_s
@@ -167,20 +180,25 @@ def fit_edges(profiles, t, sigma, limit, *, layer=None, box=None, valid=None, ce
         g00, g01, g02 = w.sum(1), wX1.sum(1), wX2.sum(1)
         g11, g12, g22 = (wX1 * X1).sum(1), (wX1 * kX2).sum(1), (wX2 * kX2).sum(1)
         b0, b1, b2 = (w * q).sum(1), (wX1 * q).sum(1), (wX2 * q).sum(1)
+        lam = np.where(has_prior, outside_weight * g00, 0.0)     # the prior on s: one more observation
+        n00 = g00
+        g00, b0 = g00 + lam, b0 + lam * s_prior
         G = np.stack([np.stack([g00, g01, g02], -1), np.stack([g01, g11, g12], -1),
                       np.stack([g02, g12, g22], -1)], -2) + 1e-6 * np.eye(3)
         b = np.stack([b0, b1, b2], -1)
         beta = np.linalg.solve(G, b[..., None])[..., 0]
         beta[:, 2] = np.where(known, A_known, beta[:, 2])
-        spp = (w * q * q).sum(1)
+        spp = (w * q * q).sum(1) + lam * s_prior ** 2
         ssr = np.maximum(spp - (np.where(known[:, None], beta * [1, 1, 0], beta) * b).sum(1), 0.0)
         b0p = (w * p).sum(1)
-        wsum = np.maximum(g00, 1e-12)                 # no sample left: the candidate fails below
+        wsum = np.maximum(n00, 1e-12)                 # no sample left: the candidate fails below
         sst = np.maximum((w * p * p).sum(1) - b0p * b0p / wsum, 1e-9)
-        ok = (beta[:, 2] >= 0.0) & (g00 > 1e-6)
+        ok = (beta[:, 2] >= 0.0) & (n00 > 1e-6)
         cost[g] = np.where(ok, ssr / wsum, np.inf)
         pars[g] = beta
-        r2[g] = 1.0 - ssr / sst
+        # r2 of the samples alone (the prior's own residual left out)
+        own = np.maximum(ssr - lam * (beta[:, 0] - s_prior) ** 2, 0.0)
+        r2[g] = 1.0 - own / sst
     best = np.argmin(cost, axis=0)
     cols = np.arange(n)
     found = np.isfinite(cost[best, cols])
@@ -343,6 +361,7 @@ def edge_offsets(hu, affine, points, normals, *, max_shift_voxels: float = 1.0, 
     oblique = (nz[sel] > 0.3) & ~along
     if across.sum() >= 30 and W > 1.5 * max(spacing[0], spacing[1]):
         A_ref = float(np.median(fit.layer[across]))
+        S_ref = float(np.median(fit.outside[across]))
     else:
         along &= False
         oblique &= False
@@ -367,7 +386,7 @@ def edge_offsets(hu, affine, points, normals, *, max_shift_voxels: float = 1.0, 
         nzs = nz[idx]
         sig_k = np.sqrt(sxy ** 2 * (1 - nzs ** 2) + (0.1 * W * nzs) ** 2)
         refit = fit_edges(pk, tk, sig_k, half[along], layer=np.full(len(idx), A_ref), box=W * nzs, valid=ok_k,
-                          centre=mid[along])
+                          centre=mid[along], outside=np.full(len(idx), S_ref))
         t_end[along] = np.where(ok_k, tk, -np.inf).max(1)
         sig[along] = np.sqrt(sig_k ** 2 + (W * nzs) ** 2 / 12.0)
         for name in ("offset", "r2", "inside", "outside", "layer"):
@@ -379,8 +398,11 @@ def edge_offsets(hu, affine, points, normals, *, max_shift_voxels: float = 1.0, 
     o = np.nan_to_num(fit.offset, nan=1e9)
     w *= (o > lo + 0.05) & (o < hi - 0.05)
     # the soft tissue outside must be seen: enough samples beyond the edge before another
-    # structure's label begins (a joint)
-    w *= t_end - np.nan_to_num(fit.offset, nan=np.inf) >= np.maximum(1.0, 1.5 * sig)
+    # structure's label begins (a joint). Along the slices, where the soft tissue's value is
+    # known from across them, a last slice three quarters outside the edge shows it.
+    seen = np.maximum(1.0, 1.5 * sig)
+    seen[along] = 0.25 * W * nz[sel][along]
+    w *= t_end - np.nan_to_num(fit.offset, nan=np.inf) >= seen
     offset = np.full(n, np.nan)
     weight = np.zeros(n)
     offset[sel] = fit.offset

@@ -154,6 +154,25 @@ def test_a_label_a_slice_too_far_into_a_joint_comes_back_to_the_edge():
     assert np.median(off1[cap][w1[cap] > 0]) > -2.1
 
 
+def test_the_soft_tissue_prior_places_an_endplate_seen_by_three_slices():
+    """A profile down the slices at a superior endplate of a simulated chest CT (2.5 mm
+    slices; T7 of seed 1, its label holding the disc): the slice planes before the next
+    vertebra's label give bone, bone and disc, and the true surface lies 4.0 mm inside
+    the label's. With the cortical layer held at the value fitted across the slices, the
+    three samples are fitted best by a soft tissue colder than fat and an edge 1.7 mm
+    inside; with the soft tissue's value from across the slices as well, the edge is
+    found within 0.5 mm."""
+    t = np.array([[-6.273, -3.675, -1.076]])
+    p = np.array([[203.1, 210.5, 32.5]])
+    kw = dict(layer=np.array([421.0]), box=np.array([2.405]), centre=np.array([-2.313]))
+    free = ce.fit_edges(p, t, np.array([0.291]), np.array([2.513]), **kw)
+    assert free.outside[0] < -150.0 and free.offset[0] > -2.0
+    held = ce.fit_edges(p, t, np.array([0.291]), np.array([2.513]), outside=np.array([37.0]), **kw)
+    assert abs(held.outside[0] - 37.0) < 30.0
+    assert abs(held.offset[0] + 4.03) < 0.5
+    assert held.r2[0] > 0.9
+
+
 def test_edge_model_finds_a_thin_cortex_edge_where_half_maximum_does_not():
     """Profiles across a blurred thin cortex over low-density bone: the fitted edge is
     within 0.1 mm, the half-maximum crossing lies outside by more than 0.3 mm."""
