@@ -30,7 +30,9 @@ Three ways to make one vertebra's closed surface (:data:`SURFACE_MODES`):
     from two voxels inside. Where the CT shows no edge (cancellous bone as dark as soft
     tissue, a joint gap hidden in the neighbour's label) the label's boundary stays. The moved
     surface is built as the zero level of the label's signed distance less the offsets,
-    so it is always a closed manifold.
+    so it is always a closed manifold. This is done ``edge_passes`` times (two), each
+    from the surface the last one left: a label more than a voxel off (where it holds a
+    disc) comes back over two passes, and one already on the edge moves little.
 
 Every surface is smoothed by Taubin's λ|μ filter (it does not shrink; G. Taubin, "A
 signal processing approach to fair surface design", SIGGRAPH 1995,
@@ -73,6 +75,10 @@ class SurfaceOptions:
     max_shift_voxels : float
         ``auto``: how far (in voxels along the normal) the CT may move the label boundary;
         a segmentation network's boundary is off by up to about a voxel.
+    edge_passes : int
+        ``auto``: how many times the surface is moved to the edges found along its normals,
+        each pass searching from where the last one left it (a label more than
+        ``max_shift_voxels`` off, as where it holds a disc, comes back over two).
     smoothing_iterations : int
         Taubin λ|μ steps (pairs) on the final surface.
     target_faces : int
@@ -83,6 +89,7 @@ class SurfaceOptions:
     threshold_hu: float = BONE_THRESHOLD_HU
     step_mm: float = 0.5
     max_shift_voxels: float = 1.0
+    edge_passes: int = 2
     smoothing_iterations: int = 10
     target_faces: int = 40000
 
@@ -91,6 +98,8 @@ class SurfaceOptions:
             raise ValueError(f"mode must be one of {SURFACE_MODES}, got {self.mode!r}")
         if not self.step_mm > 0:
             raise ValueError(f"step_mm must be positive, got {self.step_mm}")
+        if not (isinstance(self.edge_passes, int) and self.edge_passes >= 1):
+            raise ValueError(f"edge_passes must be a positive integer, got {self.edge_passes!r}")
         if not self.max_shift_voxels >= 0:
             raise ValueError(f"max_shift_voxels must be >= 0, got {self.max_shift_voxels}")
         if self.smoothing_iterations < 0 or self.target_faces < 0:
@@ -381,15 +390,18 @@ def label_surface(hu, affine, mask, *, others=None, options: SurfaceOptions = Su
         oth = None
     refined, med = float("nan"), float("nan")
     if options.mode == "auto":
-        V0, F0 = _marching_cubes(np.maximum(field, -oth) if oth is not None else field, lo, step)
-        V0, F0, _ = keep_largest_piece(V0, F0)
-        V0 = taubin_smooth(V0, F0, iterations=5)
-        N0 = _vertex_normals(V0, F0)
-        shift, weight, _ = edge_offsets(hu, A, V0, N0, max_shift_voxels=options.max_shift_voxels,
-                                        others=others)
-        fitted = np.isfinite(shift)
-        D, refined, med = _smooth_offsets(V0, V0[fitted], shift[fitted], weight[fitted])
-        field = _shifted_field(field, lo, step, V0, N0, D, band=float(np.abs(D).max()) + 3.0 * step)
+        for k in range(options.edge_passes):
+            V0, F0 = _marching_cubes(np.maximum(field, -oth) if oth is not None else field, lo, step)
+            V0, F0, _ = keep_largest_piece(V0, F0)
+            V0 = taubin_smooth(V0, F0, iterations=5)
+            N0 = _vertex_normals(V0, F0)
+            shift, weight, _ = edge_offsets(hu, A, V0, N0, max_shift_voxels=options.max_shift_voxels,
+                                            others=others)
+            fitted = np.isfinite(shift)
+            D, r_k, m_k = _smooth_offsets(V0, V0[fitted], shift[fitted], weight[fitted])
+            if k == 0:
+                refined, med = r_k, m_k
+            field = _shifted_field(field, lo, step, V0, N0, D, band=float(np.abs(D).max()) + 3.0 * step)
     if oth is not None:
         field = np.maximum(field, -oth)
     V, F, dropped = _final_mesh(field, lo, step, options)

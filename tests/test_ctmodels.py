@@ -184,7 +184,8 @@ def test_merged_vertebrae_fail(ct):
 
 
 def test_another_bone_in_the_label_fails(ct):
-    """T12's label holding a long bone joined to it (a rib shaft, 150 mm): the level fails."""
+    """T12's label holding a long bone joined to it (a rib shaft, 150 mm, as dense in the
+    CT as a rib): the level fails."""
     _, c, _, S = ct
     pad = ((80, 0), (0, 0), (0, 0))                   # room for the rib: 120 mm more on the right
     hu = np.pad(c.hu, pad, constant_values=40.0)
@@ -201,7 +202,9 @@ def test_another_bone_in_the_label_fails(ct):
         return np.linalg.norm(P - (a + u[..., None] * (b - a)), axis=-1) < r
 
     lab = labels.copy()
-    lab[capsule([-12.0, -10.0, 6.0], [-170.0, -10.0, 6.0], 4.0) & (lab == 0)] = t12
+    rib = capsule([-12.0, -10.0, 6.0], [-170.0, -10.0, 6.0], 4.0) & (lab == 0)
+    lab[rib] = t12
+    hu[rib] = 400.0
     r = ctmodels.build_level(hu, A, lab == t12, "T12", others=(lab > 0) & (lab != t12))
     assert r.status == "failed" and "reaches" in r.reason and "another bone" in r.reason, r.reason
     assert r.vertices is None
