@@ -5,7 +5,8 @@ import trimesh
 from scipy.special import ndtr
 
 from spinereport import _ctedges as ce
-from spinereport.ctsurface import SurfaceOptions, clean_label, keep_largest_piece, label_surface, taubin_smooth
+from spinereport.ctsurface import (SurfaceOptions, _vertex_normals, clean_label, keep_largest_piece, label_surface,
+                                   taubin_smooth)
 
 
 def _centred_grid(spacing, half_width):
@@ -152,6 +153,30 @@ def test_a_label_a_slice_too_far_into_a_joint_comes_back_to_the_edge():
     off1, w1, _ = ce.edge_offsets(hu, A, V, N, others=others, joint_reach_voxels=1.0)
     assert (w1[cap] > 0).mean() < 0.7
     assert np.median(off1[cap][w1[cap] > 0]) > -2.1
+
+
+def test_a_label_holding_the_disc_comes_back_over_two_passes():
+    """A ball on 2.5 mm slices whose label reaches 3 mm beyond it at the caps (it holds the
+    disc) and touches the next vertebrae's labels there: one pass of the edges leaves the
+    caps' rim out, where the edge lies beyond its reach; the second, from where the first
+    left the surface, brings the caps within half a millimetre of the bone on average."""
+    centre = np.array([0.3, -0.2, 0.4])
+    hu, A, z = _slice_ct((0.7, 0.7, 2.5), centre=centre, rng=np.random.default_rng(6))
+    P = np.stack(np.meshgrid(*[A[k, 3] + A[k, k] * np.arange(hu.shape[k]) for k in range(3)], indexing="ij"), -1)
+    r = np.linalg.norm(P - centre, axis=-1)
+    others = np.zeros(hu.shape, bool)
+    others[:, :, np.abs(z - centre[2]) > 15.2] = True
+    label = ((r < 12.0) | ((r < 15.0) & (np.abs(P[..., 2] - centre[2]) > 9.0))) & ~others
+    caps = {}
+    for passes in (1, 2):
+        surf = label_surface(hu, A, label, others=others, options=SurfaceOptions(edge_passes=passes))
+        rr = np.linalg.norm(surf.vertices - centre, axis=1)
+        caps[passes] = np.median(rr[np.abs(_vertex_normals(surf.vertices, surf.faces)[:, 2]) > 0.7])
+    assert caps[1] > 13.4
+    assert caps[2] < 12.9
+    assert SurfaceOptions().edge_passes == 2
+    with pytest.raises(ValueError, match="edge_passes"):
+        SurfaceOptions(edge_passes=0)
 
 
 def test_the_soft_tissue_prior_places_an_endplate_seen_by_three_slices():
