@@ -158,8 +158,8 @@ def test_a_label_a_slice_too_far_into_a_joint_comes_back_to_the_edge():
 def test_a_label_holding_the_disc_comes_back_over_two_passes():
     """A ball on 2.5 mm slices whose label reaches 3 mm beyond it at the caps (it holds the
     disc) and touches the next vertebrae's labels there: one pass of the edges leaves the
-    caps' rim out, where the edge lies beyond its reach; the second, from where the first
-    left the surface, brings the caps within half a millimetre of the bone on average."""
+    caps' rim out, where the edge lies beyond its reach (the caps' median radius 1.8 mm
+    out); the second, from where the first left the surface, brings it to 0.7 mm."""
     centre = np.array([0.3, -0.2, 0.4])
     hu, A, z = _slice_ct((0.7, 0.7, 2.5), centre=centre, rng=np.random.default_rng(6))
     P = np.stack(np.meshgrid(*[A[k, 3] + A[k, k] * np.arange(hu.shape[k]) for k in range(3)], indexing="ij"), -1)
