@@ -17,7 +17,7 @@ spines.
 
 ``--calibrate`` also prints, per component, the variance factor that would put 95 % of
 the refined poses' errors within ±1.96 SD of their covariance before their image stage's
-factor (``uncertainty.IMAGE_VARIANCE_FACTOR``), per image stage and system, over both
+factor (``uncertainty.IMAGE_VARIANCE_FACTOR``), per image stage and system, over all
 the patients and per group of them (the names' last letter, ``-a``, ``-b``, ...): one
 group's factor checked on another is a held-out test of the calibration.
 """
@@ -93,14 +93,14 @@ def main(argv=None) -> int:
 def _print_calibration(recs):
     """The image stages' variance factors (``uncertainty.IMAGE_VARIANCE_FACTOR``) that the
     draws call for: per component, (95th percentile of |error| / SD before the factor,
-    over 1.96)², over the level poses each stage refined, per system and half."""
+    over 1.96)², over the level poses each stage refined, per system and group of patients."""
     suffixes = sorted({p.name.rsplit("-", 1)[-1] for p, _, _ in recs})
-    halves = {"all": tuple(f"-{x}" for x in suffixes), **{f"-{x}": (f"-{x}",) for x in suffixes}}
+    groups = {"all": tuple(f"-{x}" for x in suffixes), **{f"-{x}": (f"-{x}",) for x in suffixes}}
     print("\nImage stages' variance factors for 95 % within ±1.96 SD (the level poses each refined)")
     print(f"{'stage':<11}{'system':<14}{'patients':<13}{'n':>6}" + "".join(f"{c:>8}" for c in COMP))
     for method in ("edges", "intensity"):
         for system in ("eos", "conventional"):
-            for name, ends in halves.items():
+            for name, ends in groups.items():
                 z = [np.asarray(r["err"]) * np.sqrt(np.asarray(r["scale"])) / np.asarray(r["sd"])
                      for p, _, rec in recs if p.modality == system and p.name.endswith(ends)
                      for r in rec["levels"].values() if r.get("method") == method and r.get("scale") is not None]
