@@ -399,7 +399,7 @@ def label_surface(hu, affine, mask, *, others=None, options: SurfaceOptions = Su
                                             others=others)
             fitted = np.isfinite(shift)
             D, r_k, m_k = _smooth_offsets(V0, V0[fitted], shift[fitted], weight[fitted])
-            if k == 0:
+            if k == 0:                       # what the CT showed of the label's own surface
                 refined, med = r_k, m_k
             field = _shifted_field(field, lo, step, V0, N0, D, band=float(np.abs(D).max()) + 3.0 * step)
     if oth is not None:
