@@ -11,7 +11,10 @@ Z (cranial)
     within 40° of ±Z, and each one's normal is that of the plane fitted to the centres of
     its central faces (within 0.9 of the body's radius of its axis and 2 mm of the plane:
     the rims and the pedicles' roots fall outside; a plane through the points keeps the
-    tilt of an endplate that thick slices leave terraced), iterated from the CT's +Z;
+    tilt of an endplate that thick slices leave terraced), iterated from the CT's +Z; or
+    the mean of two endplate planes given (``endplates``: fitted to the CT by
+    :mod:`spinereport.ctendplates`, which holds their tilt better than a surface on thick
+    slices does);
 X (right)
     the normal of the mid-sagittal symmetry plane, made perpendicular to Z: the plane that
     best maps the vertebra onto its mirror image (the trimmed mean point-to-surface
@@ -68,6 +71,11 @@ class AnatomicalAxes:
     y_body_deg : float
         Angle between Y and the direction from the vertebra's centroid to the body's,
         both perpendicular to Z.
+    endplates : tuple
+        The endplates' planes that Z comes from, ``((point, normal) cranial, (point,
+        normal) caudal)``, model mm, normals out of the bone (empty when not found).
+    body_radius_mm : float
+        The body's radius about its axis, mm.
     reason : str
         Why the axes were not found ("" when they were).
     """
@@ -78,6 +86,8 @@ class AnatomicalAxes:
     x_symmetry_mm: float = NAN
     x_tilt_deg: float = NAN
     y_body_deg: float = NAN
+    endplates: tuple = ()
+    body_radius_mm: float = NAN
     reason: str = ""
 
     def __bool__(self) -> bool:
@@ -119,7 +129,7 @@ def _endplate_plane(P, Fn, w, guess, centre, radius, *, band_mm=2.0, rounds=3):
     n = _unit((Fn * w[:, None]).sum(0))
     if n @ guess < 0:
         n = -n
-    c = P[0]
+    c = (P * w[:, None]).sum(0) / w.sum()
     for _ in range(rounds):
         h = (P - c) @ n
         R = (P - centre) - np.outer((P - centre) @ n, n)
@@ -131,7 +141,7 @@ def _endplate_plane(P, Fn, w, guess, centre, radius, *, band_mm=2.0, rounds=3):
         Q = Pk - c
         m = np.linalg.eigh((Q * wk[:, None]).T @ Q)[1][:, 0]
         n = m if m @ n >= 0 else -m
-    return n
+    return n, c
 
 
 def _endplate_normal(Vc, Fn, Fa, z0, centre, radius, *, cone_deg=40.0, iterations=6):
@@ -147,14 +157,19 @@ def _endplate_normal(Vc, Fn, Fa, z0, centre, radius, *, cone_deg=40.0, iteration
         up, down = d > c, d < -c
         if up.sum() < 10 or down.sum() < 10:
             return None
-        ns = _endplate_plane(Vc[up], Fn[up], Fa[up], z, centre, radius)
-        ni = _endplate_plane(Vc[down], Fn[down], Fa[down], -z, centre, radius)
+        ns, ps = _endplate_plane(Vc[up], Fn[up], Fa[up], z, centre, radius)
+        ni, pi = _endplate_plane(Vc[down], Fn[down], Fa[down], -z, centre, radius)
         z = _unit(ns - ni)
+    return z, _angle_deg(ns, -ni), _spread_deg(Fn, Fa, up, down, ns, ni), ((ps, ns), (pi, ni))
+
+
+def _spread_deg(Fn, Fa, up, down, ns, ni) -> float:
+    """Area-weighted RMS angle (deg) of the endplate faces' normals about their planes'."""
     spread = []
     for sel, n in ((up, ns), (down, ni)):
         ang = np.arccos(np.clip(Fn[sel] @ n, -1.0, 1.0))
         spread.append(np.sqrt((Fa[sel] * ang ** 2).sum() / Fa[sel].sum()))
-    return z, _angle_deg(ns, -ni), float(np.degrees(np.sqrt(np.mean(np.square(spread)))))
+    return float(np.degrees(np.sqrt(np.mean(np.square(spread)))))
 
 
 def _symmetry_plane(P, tree, normals, z, x0, centre):
@@ -186,7 +201,7 @@ def _symmetry_plane(P, tree, normals, z, x0, centre):
 
 
 def anatomical_axes(vertices, faces, *, body=None, voxel_mm: float = 1.0, n_points: int = 3000,
-                    seed: int = 0) -> AnatomicalAxes:
+                    seed: int = 0, endplates=None) -> AnatomicalAxes:
     """A vertebra's anatomical frame from its own shape (see the module docstring).
 
     Parameters
@@ -203,6 +218,10 @@ def anatomical_axes(vertices, faces, *, body=None, voxel_mm: float = 1.0, n_poin
         Surface points mirrored in the symmetry search.
     seed : int
         Seed of the surface sampling (the result is deterministic).
+    endplates : ((point, normal), (point, normal)), optional
+        The cranial and caudal endplates' planes where they are known better than the
+        surface shows them (fitted to the CT: :func:`spinereport.ctendplates.ct_endplates`),
+        normals out of the bone; Z is then the mean of these normals.
 
     Returns
     -------
@@ -240,8 +259,17 @@ def anatomical_axes(vertices, faces, *, body=None, voxel_mm: float = 1.0, n_poin
     ez = _endplate_normal(Fc[in_body], Fn[in_body], area[in_body], np.array([0.0, 0.0, 1.0]),
                           body.centre, radius)
     if ez is None:
-        return AnatomicalAxes(nan4, reason="endplates not found (too few body faces facing up or down)")
-    z, wedge, spread = ez
+        return AnatomicalAxes(nan4, reason="endplates not found (too few body faces facing up or down)",
+                              body_radius_mm=radius)
+    z, wedge, spread, planes = ez
+    if endplates is not None:
+        (ps, ns), (pi, ni) = ((np.asarray(p, float), _unit(n)) for p, n in endplates)
+        z = _unit(ns - ni)
+        d = Fn[in_body] @ z
+        cone = np.cos(np.radians(40.0))
+        wedge = _angle_deg(ns, -ni)
+        spread = _spread_deg(Fn[in_body], area[in_body], d > cone, d < -cone, ns, ni)
+        planes = ((ps, ns), (pi, ni))
     if z[2] < 0:
         z = -z
     # whole solid's centroid (volume-weighted), for the anterior direction
@@ -281,7 +309,7 @@ def anatomical_axes(vertices, faces, *, body=None, voxel_mm: float = 1.0, n_poin
     Fr = np.eye(4)
     Fr[:3, :3] = R
     Fr[:3, 3] = body.centre
-    return AnatomicalAxes(Fr, wedge, spread, resid, float(abs(tilt)), _angle_deg(y, ant))
+    return AnatomicalAxes(Fr, wedge, spread, resid, float(abs(tilt)), _angle_deg(y, ant), planes, radius)
 
 
 def model_anatomical_frame(model) -> np.ndarray | None:

@@ -10,7 +10,9 @@ For each labelled level (or those of ``--levels``):
    the CT shows it; ``label``: the label's boundary; ``threshold``: the paper's bone
    threshold, 226 HU);
 3. its frames: the RAS-aligned frame of :func:`spinereport.models.body_frame` (origin at
-   the body centroid) and the anatomical one of :func:`spinereport.axes.anatomical_axes`;
+   the body centroid) and the anatomical one of :func:`spinereport.axes.anatomical_axes`
+   (with ``auto``, its Z from the endplates fitted to the CT:
+   :func:`spinereport.ctendplates.axes_from_ct`);
 4. checks: the model's volume against the label's, the label touching the CT's border
    (cut by the field of view: a warning), two vertebral bodies or a bone beyond any
    vertebra's reach (an error for the level).
@@ -56,6 +58,7 @@ from scipy import ndimage
 
 from .axes import anatomical_axes
 from .ctchecks import border_sides, box_border_sides, separate_piece_problem, shape_problem
+from .ctendplates import axes_from_ct
 from .ctsurface import BONE_THRESHOLD_HU, SURFACE_MODES, SurfaceOptions, clean_label, label_surface, \
     surface_from_volume
 from .levels import LEVELS, parse_levels, sort_levels
@@ -173,7 +176,7 @@ class LabelChecks:
     def to_json(self) -> dict:
         d = {k: v for k, v in asdict(self).items()}
         d["body_centre_mm"] = [_num(x) for x in self.body_centre_mm]
-        d["axes_quality"] = {k: _num(v) for k, v in self.axes_quality.items()}
+        d["axes_quality"] = {k: v if isinstance(v, str) else _num(v) for k, v in self.axes_quality.items()}
         for k in ("label_volume_mm3", "dropped_volume_mm3", "model_volume_mm3", "volume_ratio",
                   "refined_fraction", "median_shift_mm"):
             d[k] = _num(d[k])
@@ -489,7 +492,12 @@ def build_level(hu, affine, mask, level: str, *, others=None, options: ModelsOpt
     body = body_part(surf.vertices, surf.faces)
     ch.body_centre_mm = body.centre.copy()
     axes = anatomical_axes(surf.vertices, surf.faces, body=body)
-    ch.axes_quality = axes.quality()
+    z_source = "surface"
+    if axes and options.surface == "auto":
+        # the endplates' tilt is the CT's to tell: a surface on thick slices is terraced there
+        axes, z_source = axes_from_ct(hu, A, kept, others, surf.vertices, surf.faces, body, axes,
+                                      blur_mm=surf.blur_mm[0] if np.isfinite(surf.blur_mm[0]) else 0.5 * spacing[0])
+    ch.axes_quality = {**axes.quality(), "z_source": z_source}
     if not axes:
         out.warnings.append(f"no anatomical axes: {axes.reason}")
     problem = shape_problem(surf.vertices, body, axes.frame if axes else np.eye(4))

@@ -127,6 +127,9 @@ class VertebraSurface:
     median_shift_mm : float
         ``auto``: median absolute move of the label boundary where it was refined, mm
         (NaN in the other modes).
+    blur_mm : (float, float)
+        ``auto``: the CT's blur (Gaussian SD) across and along the slices that the edges
+        were fitted with, mm (NaN in the other modes).
     """
 
     vertices: np.ndarray
@@ -135,6 +138,7 @@ class VertebraSurface:
     pieces_dropped: int = 0
     refined_fraction: float = float("nan")
     median_shift_mm: float = float("nan")
+    blur_mm: tuple = (float("nan"), float("nan"))
 
 
 # ------------------------------------------------------------------ label cleaning
@@ -388,15 +392,15 @@ def label_surface(hu, affine, mask, *, others=None, options: SurfaceOptions = Su
         oth = _resample(np.where(others & ~mask, -far, far).astype(np.float32), A, lo, step, shape, cval=far)
     else:
         oth = None
-    refined, med = float("nan"), float("nan")
+    refined, med, blur = float("nan"), float("nan"), (float("nan"), float("nan"))
     if options.mode == "auto":
         for k in range(options.edge_passes):
             V0, F0 = _marching_cubes(np.maximum(field, -oth) if oth is not None else field, lo, step)
             V0, F0, _ = keep_largest_piece(V0, F0)
             V0 = taubin_smooth(V0, F0, iterations=5)
             N0 = _vertex_normals(V0, F0)
-            shift, weight, _ = edge_offsets(hu, A, V0, N0, max_shift_voxels=options.max_shift_voxels,
-                                            others=others)
+            shift, weight, blur = edge_offsets(hu, A, V0, N0, max_shift_voxels=options.max_shift_voxels,
+                                               others=others)
             fitted = np.isfinite(shift)
             D, r_k, m_k = _smooth_offsets(V0, V0[fitted], shift[fitted], weight[fitted])
             if k == 0:                       # what the CT showed of the label's own surface
@@ -405,7 +409,7 @@ def label_surface(hu, affine, mask, *, others=None, options: SurfaceOptions = Su
     if oth is not None:
         field = np.maximum(field, -oth)
     V, F, dropped = _final_mesh(field, lo, step, options)
-    return VertebraSurface(V, F, options.mode, dropped, refined, med)
+    return VertebraSurface(V, F, options.mode, dropped, refined, med, blur)
 
 
 def _final_mesh(field, origin, step, options):

@@ -1,0 +1,111 @@
+"""Endplate planes fitted to a thick-slice CT (ctendplates)."""
+import numpy as np
+import pytest
+from scipy import ndimage
+from scipy.special import ndtr
+
+from spinereport.ctendplates import ct_endplates, fit_endplate
+
+
+def _rot_x(deg):
+    a = np.radians(deg)
+    return np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+
+
+def _body_ct(tilt_deg, *, spacing=(0.7, 0.7, 2.5), radius=15.0, half_height=10.0, shell=0.4, endplate=0.7,
+             cancellous=180.0, soft=40.0, cortical=1200.0, noise=15.0, seed=0, centre_z=0.0, arch=False):
+    """A vertebral body (a cylinder tilted ``tilt_deg`` about X, centred ``centre_z`` mm up) on a thick-slice grid: each
+    voxel samples its slice's profile (the slice's box and a Gaussian of 0.25 mm along z)
+    every 1/16 mm, blurred in-plane by half a pixel, with noise. The endplates' cortex is
+    thicker than the wall's, as in a vertebra. ``arch``: a block behind the body, as the
+    posterior elements are (a front and a back for the anatomical axes)."""
+    spacing = np.asarray(spacing, float)
+    n = np.ceil(2 * np.array([radius + 10, radius + (22 if arch else 10), half_height + 14]) / spacing).astype(int)
+    origin = -spacing * (n - 1) / 2
+    A = np.eye(4)
+    A[:3, :3] = np.diag(spacing)
+    A[:3, 3] = origin
+    R = _rot_x(tilt_deg)
+    W, sz = spacing[2], 0.25
+    u = np.arange(-W / 2 - 3 * sz, W / 2 + 3 * sz + 1e-9, 1.0 / 16)
+    w = ndtr((u + W / 2) / sz) - ndtr((u - W / 2) / sz)
+    w /= w.sum()
+    hu = np.zeros(n)
+    grid = np.stack(np.meshgrid(*[origin[k] + spacing[k] * np.arange(n[k]) for k in range(3)],
+                                indexing="ij"), -1)
+    for uk, wk in zip(u, w):
+        P = (grid + np.array([0.0, 0.0, uk - centre_z])) @ R   # body coordinates (P R = R^T P)
+        dr = radius - np.hypot(P[..., 0], P[..., 1])
+        dz = half_height - np.abs(P[..., 2])
+        inside = (dr > 0) & (dz > 0)
+        cortex = inside & np.where(dz < dr, dz < endplate, dr < shell)
+        if arch:                                        # solid cortical-free block, 6 x 16 x 12 mm
+            block = (np.abs(P[..., 0]) < 3) & (P[..., 1] < -radius + 1) & (P[..., 1] > -radius - 15) \
+                & (np.abs(P[..., 2]) < 6)
+            inside |= block
+        hu += wk * (np.where(inside, cancellous - soft, 0.0) + np.where(cortex, cortical - cancellous, 0.0))
+    label = ndimage.binary_dilation(hu > 0.5 * (cancellous - soft))
+    hu = soft + ndimage.gaussian_filter(hu, (0.5, 0.5, 0.0))
+    hu += np.random.default_rng(seed).normal(0.0, noise, hu.shape)
+    return hu.astype(np.float32), A, label, R, half_height
+
+
+def _turned(n, deg, axis):
+    a = np.radians(deg)
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    return n * np.cos(a) + np.cross(axis, n) * np.sin(a) + axis * (axis @ n) * (1 - np.cos(a))
+
+
+def _angle(a, b):
+    return float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1, 1))))
+
+
+@pytest.mark.parametrize("tilt", [0.5, 4.0, 9.0])
+def test_both_endplates_come_back_from_planes_turned_and_shifted(tilt):
+    """Starting 3° and 4° off the true planes and a millimetre away along them, the fit
+    finds each endplate's normal within 0.5° on 2.5 mm slices, with its own cortex (0.7 mm,
+    the wall's 0.4 mm)."""
+    hu, A, label, R, h = _body_ct(tilt)
+    z = R[:, 2]
+    starts = []
+    for sign, deg, axis in ((1, 3.0, (1, 0, 0)), (-1, 4.0, (0.6, 0.8, 0))):
+        n_true = sign * z
+        starts.append((sign * h * z + 1.0 * n_true, _turned(n_true, deg, axis)))
+    cranial, caudal = ct_endplates(hu, A, label, None, starts, np.zeros(3), 15.0, blur_mm=0.35)
+    assert cranial and caudal, (cranial.reason, caudal.reason)
+    assert _angle(cranial.normal, z) < 0.5
+    assert _angle(caudal.normal, -z) < 0.5
+    assert abs((cranial.point - h * z) @ z) < 0.5 and abs((caudal.point + h * z) @ z) < 0.5
+    assert cranial.inside_hu == pytest.approx(180.0, abs=25.0)
+    assert cranial.outside_hu == pytest.approx(40.0, abs=15.0)
+
+
+def test_a_plane_without_bone_is_not_fitted():
+    rng = np.random.default_rng(1)
+    P = rng.uniform(-10, 10, (2000, 3))
+    fit = fit_endplate(P, rng.normal(40.0, 10.0, 2000), np.zeros(3), np.array([0.0, 0.0, 1.0]),
+                       slice_axis=np.array([0.0, 0.0, 1.0]), slice_mm=2.5, blur_mm=0.35, soft_hu=40.0)
+    assert not fit and "HU above the soft tissue" in fit.reason
+    assert not np.isfinite(fit.normal).any()
+
+
+def test_too_few_voxels_about_an_endplate_is_said():
+    hu, A, label, R, h = _body_ct(2.0)
+    far = ((np.array([0.0, 0.0, 80.0]), R[:, 2]), (-h * R[:, 2], -R[:, 2]))
+    cranial, caudal = ct_endplates(hu, A, label, None, far, np.zeros(3), 15.0, blur_mm=0.35)
+    assert not cranial and "too few voxels" in cranial.reason
+    assert caudal
+
+
+def test_a_thick_sliced_vertebra_gets_its_z_from_the_ct():
+    """``spinereport models``' level builder on 2.5 mm slices: Z comes from the endplates
+    fitted to the CT (``z_source``), within half a degree of the body's axis."""
+    from spinereport.axes import axis_angles_deg
+    from spinereport.ctmodels import build_level
+
+    hu, A, label, R, _ = _body_ct(3.0, arch=True)
+    out = build_level(hu, A, label, "T6")
+    assert out.status == "ok", out.reason
+    assert out.checks.axes_quality["z_source"] == "ct"
+    assert _angle(out.anatomical[:3, 2], R[:, 2]) < 0.5
+    assert axis_angles_deg(out.anatomical[:3, :3], R).max() < 1.0
