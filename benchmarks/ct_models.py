@@ -155,10 +155,11 @@ def sim(work: Path, *, protocols, densities, levels, seed, modes) -> None:
     print(f"simulated clinical CTs, levels {levels}, seed {seed}: model surface to the true surface "
           f"(median over the model's vertices), body centre error, largest axis error")
     print("(up, down: signed median distance, + outside, of the model's vertices whose normal looks up or "
-          "down the slice axis, |n_z| > 0.7; far: share of those more than 0.8 mm outside)")
+          "down the slice axis, |n_z| > 0.7; far: share of those more than 0.8 mm outside; sag, cor: the "
+          "anatomical frame's sagittal and coronal tilt in the CT, built - true, deg)")
     print(f"{'protocol':12s}{'bone':14s}{'surface':9s}{'level':6s}{'|surf| med':>11s}{'p90':>6s}{'centre':>8s}"
-          f"{'axes':>7s}{'vol/true':>9s}{'s':>6s}{'up':>7s}{'far':>5s}{'down':>7s}{'far':>5s}")
-    pooled = {}
+          f"{'axes':>7s}{'vol/true':>9s}{'s':>6s}{'up':>7s}{'far':>5s}{'down':>7s}{'far':>5s}{'sag':>7s}{'cor':>7s}")
+    pooled, tilts = {}, {}
     for protocol in protocols:
         for density in densities:
             case = simulate(work, protocol=protocol, density=density, levels=levels, seed=seed)
@@ -184,17 +185,31 @@ def sim(work: Path, *, protocols, densities, levels, seed, modes) -> None:
                     ae = float(axis_angles_deg(b.anatomical[:3, :3],
                                                np.asarray(frames["anatomical"][lv])[:3, :3]).max()) \
                         if np.isfinite(b.anatomical).all() else float("nan")
+                    sag, cor = np.subtract(_tilts(b.anatomical), _tilts(np.asarray(frames["anatomical"][lv])))
+                    tilts.setdefault((mode, protocol, density), []).append((sag, cor))
                     import trimesh
 
                     vr = b.checks.model_volume_mm3 / trimesh.Trimesh(Vt, Ft).volume
                     print(f"{protocol:12s}{density:14s}{mode:9s}{lv:6s}{np.median(d):11.3f}"
                           f"{np.percentile(d, 90):6.2f}{ce:8.2f}{ae:7.2f}{vr:9.3f}{dt:6.1f}"
-                          f"{faces_z[0]:+7.2f}{faces_z[1]:5.0%}{faces_z[2]:+7.2f}{faces_z[3]:5.0%}")
+                          f"{faces_z[0]:+7.2f}{faces_z[1]:5.0%}{faces_z[2]:+7.2f}{faces_z[3]:5.0%}"
+                          f"{sag:+7.2f}{cor:+7.2f}")
                     pooled.setdefault(mode, []).append((np.median(d), ce, ae))
     for mode, rows in pooled.items():
         R = np.array(rows)
         print(f"{mode}: worst level over every protocol and bone: surface median {R[:, 0].max():.3f} mm, "
               f"body centre {R[:, 1].max():.2f} mm, axes {np.nanmax(R[:, 2]):.2f} deg ({len(R)} levels)")
+        spans = np.array([np.ptp(np.array(t), axis=0) for k, t in tilts.items() if k[0] == mode])
+        print(f"{mode}: the frames' tilt errors between two levels of a CT, at most: sagittal "
+              f"{np.nanmax(spans[:, 0]):.2f} deg, coronal {np.nanmax(spans[:, 1]):.2f} deg (what a kyphosis or a "
+              "Cobb angle measured on these frames would carry with exact poses)")
+
+
+def _tilts(frame):
+    """Sagittal and coronal tilt (deg) of an anatomical frame in the CT's RAS axes, as the
+    clinical parameters define them (``clinical.py``): atan2(-Y_z, Y_y) and atan2(X_z, X_x)."""
+    R = np.asarray(frame, float)[:3, :3]
+    return (float(np.degrees(np.arctan2(-R[2, 1], R[1, 1]))), float(np.degrees(np.arctan2(R[2, 0], R[0, 0]))))
 
 
 # ------------------------------------------------------------------ fits
