@@ -495,8 +495,11 @@ def build_level(hu, affine, mask, level: str, *, others=None, options: ModelsOpt
     z_source = "surface"
     if axes and options.surface == "auto":
         # the endplates' tilt is the CT's to tell: a surface on thick slices is terraced there
-        axes, z_source = axes_from_ct(hu, A, kept, others, surf.vertices, surf.faces, body, axes,
-                                      blur_mm=surf.blur_mm[0] if np.isfinite(surf.blur_mm[0]) else 0.5 * spacing[0])
+        try:
+            axes, z_source = axes_from_ct(hu, A, kept, others, surf.vertices, surf.faces, body, axes,
+                                          blur_mm=surf.blur_mm[0] if np.isfinite(surf.blur_mm[0]) else 0.5 * spacing[0])
+        except (ValueError, np.linalg.LinAlgError) as exc:       # the surface's axes stand
+            z_source = f"surface: the endplates' fit to the CT failed ({exc})"
     ch.axes_quality = {**axes.quality(), "z_source": z_source}
     if not axes:
         out.warnings.append(f"no anatomical axes: {axes.reason}")

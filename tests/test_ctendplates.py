@@ -109,3 +109,19 @@ def test_a_thick_sliced_vertebra_gets_its_z_from_the_ct():
     assert out.checks.axes_quality["z_source"] == "ct"
     assert _angle(out.anatomical[:3, 2], R[:, 2]) < 0.5
     assert axis_angles_deg(out.anatomical[:3, :3], R).max() < 1.0
+
+
+def test_a_failed_endplate_fit_leaves_the_surface_axes(monkeypatch):
+    """The endplates' fit is a refinement: if it raises, the level is still built, with
+    the surface's axes and the reason in its checks."""
+    from spinereport import ctmodels
+
+    def broken(*args, **kwargs):
+        raise np.linalg.LinAlgError("SVD did not converge")
+
+    monkeypatch.setattr(ctmodels, "axes_from_ct", broken)
+    hu, A, label, R, _ = _body_ct(3.0, arch=True)
+    out = ctmodels.build_level(hu, A, label, "T6")
+    assert out.status == "ok", out.reason
+    assert out.checks.axes_quality["z_source"] == "surface: the endplates' fit to the CT failed (SVD did not converge)"
+    assert np.isfinite(out.anatomical).all()
