@@ -28,7 +28,7 @@ from scipy.optimize import minimize
 
 from ._ctedges import CORTEX_MM, _responses
 
-__all__ = ["EndplateFit", "fit_endplate", "ct_endplates"]
+__all__ = ["EndplateFit", "fit_endplate", "ct_endplates", "axes_from_ct", "fit_quality"]
 
 NAN = float("nan")
 #: Share of the body's radius about its axis that an endplate's fit holds (the rims and
@@ -280,24 +280,36 @@ def axes_from_ct(hu, affine, mask, others, vertices, faces, body, axes, *, blur_
 
     Returns
     -------
-    (AnatomicalAxes, str)
-        The axes, and where Z came from: ``"ct"``, or ``"surface"`` with the reason: the
-        slices are not thick (the surface's own endplates are then as good), or an
-        endplate could not be fitted.
+    (AnatomicalAxes, str, tuple of EndplateFit)
+        The axes; where Z came from: ``"ct"``, or ``"surface"`` with the reason (the
+        slices are not thick, where the surface's own endplates are as good, or an
+        endplate could not be fitted); and the endplates' fits (empty when none was tried).
     """
     from .axes import anatomical_axes
 
     spacing = np.sqrt((np.asarray(affine, float)[:3, :3] ** 2).sum(axis=0))
     if spacing[2] <= THICK_SLICE_PIXELS * max(spacing[0], spacing[1]):
         return axes, (f"surface: the slices ({spacing[2]:.2f} mm) are not thicker than {THICK_SLICE_PIXELS} "
-                      "pixels, and the surface holds the endplates' tilt")
+                      "pixels, and the surface holds the endplates' tilt"), ()
     if not axes or len(axes.endplates) != 2:
-        return axes, "surface: no endplates on the surface to start from"
-    cranial, caudal = ct_endplates(hu, affine, mask, others, axes.endplates, axes.frame[:3, 3],
-                                   axes.body_radius_mm, blur_mm=blur_mm)
-    for name, fit in (("cranial", cranial), ("caudal", caudal)):
+        return axes, "surface: no endplates on the surface to start from", ()
+    fits = ct_endplates(hu, affine, mask, others, axes.endplates, axes.frame[:3, 3], axes.body_radius_mm,
+                        blur_mm=blur_mm)
+    for name, fit in zip(("cranial", "caudal"), fits):
         if not fit:
-            return axes, f"surface: the {name} endplate was not fitted to the CT ({fit.reason})"
+            return axes, f"surface: the {name} endplate was not fitted to the CT ({fit.reason})", fits
+    cranial, caudal = fits
     refit = anatomical_axes(vertices, faces, body=body,
                             endplates=((cranial.point, cranial.normal), (caudal.point, caudal.normal)))
-    return (refit, "ct") if refit else (axes, f"surface: {refit.reason}")
+    return (refit, "ct", fits) if refit else (axes, f"surface: {refit.reason}", fits)
+
+
+def fit_quality(fits) -> dict:
+    """The endplates' fits in numbers (for models.json; NaN where not fitted): the
+    smaller bone contrast ``c - s`` (HU), the larger RMS residual (HU) and the larger turn
+    from the surface's planes (deg) of the two."""
+    ok = [f for f in fits if f]
+    if len(ok) != 2:
+        return {"z_ct_contrast_hu": NAN, "z_ct_rms_hu": NAN, "z_ct_turn_deg": NAN}
+    return {"z_ct_contrast_hu": min(f.inside_hu - f.outside_hu for f in ok),
+            "z_ct_rms_hu": max(f.rms_hu for f in ok), "z_ct_turn_deg": max(f.turn_deg for f in ok)}

@@ -58,7 +58,7 @@ from scipy import ndimage
 
 from .axes import anatomical_axes
 from .ctchecks import border_sides, box_border_sides, separate_piece_problem, shape_problem
-from .ctendplates import axes_from_ct
+from .ctendplates import axes_from_ct, fit_quality
 from .ctsurface import BONE_THRESHOLD_HU, SURFACE_MODES, SurfaceOptions, clean_label, label_surface, \
     surface_from_volume
 from .levels import LEVELS, parse_levels, sort_levels
@@ -492,15 +492,16 @@ def build_level(hu, affine, mask, level: str, *, others=None, options: ModelsOpt
     body = body_part(surf.vertices, surf.faces)
     ch.body_centre_mm = body.centre.copy()
     axes = anatomical_axes(surf.vertices, surf.faces, body=body)
-    z_source = "surface"
+    z_source, fits = "surface", ()
     if axes and options.surface == "auto":
         # the endplates' tilt is the CT's to tell: a surface on thick slices is terraced there
         try:
-            axes, z_source = axes_from_ct(hu, A, kept, others, surf.vertices, surf.faces, body, axes,
-                                          blur_mm=surf.blur_mm[0] if np.isfinite(surf.blur_mm[0]) else 0.5 * spacing[0])
+            axes, z_source, fits = axes_from_ct(
+                hu, A, kept, others, surf.vertices, surf.faces, body, axes,
+                blur_mm=surf.blur_mm[0] if np.isfinite(surf.blur_mm[0]) else 0.5 * spacing[0])
         except (ValueError, np.linalg.LinAlgError) as exc:       # the surface's axes stand
             z_source = f"surface: the endplates' fit to the CT failed ({exc})"
-    ch.axes_quality = {**axes.quality(), "z_source": z_source}
+    ch.axes_quality = {**axes.quality(), "z_source": z_source, **fit_quality(fits)}
     if not axes:
         out.warnings.append(f"no anatomical axes: {axes.reason}")
     problem = shape_problem(surf.vertices, body, axes.frame if axes else np.eye(4))

@@ -106,7 +106,10 @@ def test_a_thick_sliced_vertebra_gets_its_z_from_the_ct():
     hu, A, label, R, _ = _body_ct(3.0, arch=True)
     out = build_level(hu, A, label, "T6")
     assert out.status == "ok", out.reason
-    assert out.checks.axes_quality["z_source"] == "ct"
+    q = out.checks.axes_quality
+    assert q["z_source"] == "ct"
+    assert q["z_ct_contrast_hu"] == pytest.approx(140.0, abs=25.0) and 10.0 < q["z_ct_rms_hu"] < 30.0
+    assert 0.0 < q["z_ct_turn_deg"] < 12.0
     assert _angle(out.anatomical[:3, 2], R[:, 2]) < 0.5
     assert axis_angles_deg(out.anatomical[:3, :3], R).max() < 1.0
 

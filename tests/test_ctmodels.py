@@ -99,7 +99,9 @@ def test_models_json_holds_the_checks(built):
         assert ch["model_pieces"] == 1 and ch["touches_border"] == []
         assert 0.8 < ch["volume_ratio"] < 1.05
         assert set(ch["axes_quality"]) == {"z_wedge_deg", "z_spread_deg", "x_symmetry_mm", "x_tilt_deg",
-                                           "y_body_deg", "z_source"}
+                                           "y_body_deg", "z_source", "z_ct_contrast_hu", "z_ct_rms_hu",
+                                           "z_ct_turn_deg"}
+        assert ch["axes_quality"]["z_ct_rms_hu"] is None           # not fitted on 1.5 mm voxels
         assert ch["axes_quality"]["z_source"].startswith("surface: the slices (1.50 mm) are not thicker")
         assert ch["label_pieces"] == 1 + ch["dropped_pieces"]
 
