@@ -8,6 +8,11 @@
     where the CT shows it (median over the surface; the edge fitted along each normal as
     ``auto`` fits it, and the half-maximum crossing for reference), and where its body
     centre lies (inside the body part, and how far in front of the label's centroid).
+``real-thick [PATH]``
+    The same CT resampled to thick slices (``--slices``, mm, from ``--phases`` mm): each
+    level's anatomical Z, from its surface alone and as ``spinereport models`` gives it,
+    against the Z built from the CT as it is (no truth on a real CT: the thinner CT is
+    the reference).
 ``sim``
     Simulated clinical CTs over protocols × bone densities (``spinereport simulate
     --models true --write-ct``, then ``spinereport models`` on the CT written): per
@@ -22,6 +27,7 @@
 
 usage:
   benchmarks/ct_models.py real [PATH]
+  benchmarks/ct_models.py real-thick [PATH] [--slices 2.5 3.0] [--phases 0 1]
   benchmarks/ct_models.py sim  [--protocols P ...] [--densities D ...] [--levels T12-L2] [--seed 1]
                                [--modes auto ...] [--work out/ct_models]
   benchmarks/ct_models.py fits [--protocols P ...] [--densities D ...] [--levels T11-L5] [--seeds 3]
@@ -37,6 +43,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy import ndimage
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
@@ -297,11 +304,64 @@ def fits(work: Path, *, protocols, densities, levels, seeds, modality, true_fram
           "with its own frames; 'true': the true surfaces and frames)")
 
 
+def real_thick(path: Path, *, slices, phases) -> None:
+    """The real CT resampled to thick slices (each slice the mean of the CT, linearly
+    interpolated, over its thickness), its label with it; each level's anatomical Z
+    against the one built from the CT as it is."""
+    from spinereport.axes import anatomical_axes
+    from spinereport.models import body_part
+
+    hu, A = ctmodels.read_ct(path / "ct.nii.gz")
+    seg = ctmodels.read_segmentation(path, hu.shape, A)
+    dz = float(np.linalg.norm(A[:3, 2]))
+    print(f"real CT {path} ({dz:g} mm slices) resampled to thick slices: each level's Z against the one built "
+          "from the CT as it is (deg)")
+    print(f"{'level':6s}{'slices':>7s}{'phase':>6s}{'surface Z':>10s}{'used Z':>8s}  Z from")
+    for lv, mask in seg.vertebrae.items():
+        ref = ctmodels.build_level(hu, A, mask, lv, others=seg.others & ~mask)
+        if ref.status != "ok":
+            print(f"{lv:6s} the reference failed: {ref.reason}")
+            continue
+        z_ref = ref.anatomical[:3, 2]
+        f = dz / 3.0                                    # a fine grid along z, 3 steps per slice
+        zf = np.arange(0.0, hu.shape[2] - 1 + 1e-9, f / dz)
+        grid = np.meshgrid(np.arange(hu.shape[0]), np.arange(hu.shape[1]), zf, indexing="ij")
+        fine = ndimage.map_coordinates(hu, grid, order=1)
+        cover = ndimage.map_coordinates(mask.astype(np.float32), grid, order=1)
+        others = ndimage.map_coordinates((seg.others & ~mask).astype(np.float32), grid, order=1)
+        for W in slices:
+            for ph in phases:
+                k, s0 = int(round(W / f)), int(round(ph / f))
+                n = (fine.shape[2] - s0) // k
+
+                def thick(x):
+                    return x[:, :, s0:s0 + n * k].reshape(x.shape[0], x.shape[1], n, k).mean(3)
+
+                At = A.copy()
+                At[:3, 2] = A[:3, 2] * (k * f / dz)
+                At[:3, 3] = A[:3, 3] + A[:3, 2] * ((s0 + (k - 1) / 2) * f / dz)
+                b = ctmodels.build_level(thick(fine).astype(np.float32), At, thick(cover) > 0.5, lv,
+                                         others=thick(others) > 0.5)
+                if b.status != "ok":
+                    print(f"{lv:6s}{W:7.1f}{ph:6.1f} failed: {b.reason}")
+                    continue
+                surf = anatomical_axes(b.vertices, b.faces, body=body_part(b.vertices, b.faces))
+                angle = [float(np.degrees(np.arccos(np.clip(abs(z @ z_ref), -1.0, 1.0))))
+                         for z in (surf.frame[:3, 2], b.anatomical[:3, 2])]
+                print(f"{lv:6s}{W:7.1f}{ph:6.1f}{angle[0]:10.2f}{angle[1]:8.2f}  {b.checks.axes_quality['z_source']}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = ap.add_subparsers(dest="what", required=True)
     r = sub.add_parser("real", help="the real CT")
     r.add_argument("path", nargs="?", type=Path, default=ROOT / "tests" / "data" / "real-ct-t12")
+    t = sub.add_parser("real-thick", help="the real CT resampled to thick slices: the anatomical Z against the "
+                                          "CT's own")
+    t.add_argument("path", nargs="?", type=Path, default=ROOT / "tests" / "data" / "real-ct-t12")
+    t.add_argument("--slices", nargs="+", type=float, default=[2.5, 3.0], help="slice thicknesses, mm")
+    t.add_argument("--phases", nargs="+", type=float, default=[0.0, 1.0],
+                   help="where the first slice starts, mm from the CT's first")
     for name, lv in (("sim", "T12-L2"), ("fits", "T11-L5")):
         s = sub.add_parser(name)
         s.add_argument("--protocols", nargs="+", default=list(CT_PROTOCOLS), choices=list(CT_PROTOCOLS))
@@ -319,6 +379,9 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.what == "real":
         real(a.path)
+        return 0
+    if a.what == "real-thick":
+        real_thick(a.path, slices=a.slices, phases=a.phases)
         return 0
     a.work.mkdir(parents=True, exist_ok=True)
     if a.what == "sim":

@@ -45,8 +45,10 @@ LAYER_DEPTHS_MM = (0.1, 0.4, 0.7)
 #: Weight of the prior on the soft tissue's value, as a share of the voxels' (a
 #: tie-breaker, as in :mod:`spinereport._ctedges`).
 SOFT_PRIOR_WEIGHT = 0.01
-#: Smallest bone contrast (c - s, HU) and number of voxels on each side of a fit.
+#: Smallest bone contrast (c - s, HU) and number of voxels on each side of a fit; a best
+#: fit within the margin of the contrast's floor is pressed against it, and refused.
 MIN_CONTRAST_HU, MIN_VOXELS = 30.0, 100
+CONTRAST_FLOOR_MARGIN_HU = 1.0
 #: Slices thicker than this many pixels are thick: there an endplate lies across one slice
 #: or two (as in :mod:`spinereport._ctedges`), and only there is it fitted to the CT.
 THICK_SLICE_PIXELS = 1.5
@@ -192,6 +194,11 @@ def fit_endplate(P, values, point, normal, *, slice_axis, slice_mm: float, blur_
                        "voxels on each side")
     c, beta, t = solve(best.x)
     p, n = plane(best.x)
+    if beta[1] < MIN_CONTRAST_HU + CONTRAST_FLOOR_MARGIN_HU:
+        # the best plausible plane lies on the floor: the best fit of all has less contrast,
+        # so the CT does not show this endplate's edge as a step
+        return _failed(f"the best plane's bone contrast ({beta[1]:.0f} HU) is at the {MIN_CONTRAST_HU:.0f} HU "
+                       "floor: the CT shows no clear edge there")
     turn = float(np.degrees(np.arccos(np.clip(n @ n0, -1.0, 1.0))))
     inside, outside = int((t < 0).sum()), int((t >= 0).sum())
     fit = EndplateFit(p, n, float(np.sqrt(c)), (inside, outside), float(beta[0] + beta[1]), float(beta[0]),

@@ -128,3 +128,13 @@ def test_a_failed_endplate_fit_leaves_the_surface_axes(monkeypatch):
     assert out.status == "ok", out.reason
     assert out.checks.axes_quality["z_source"] == "surface: the endplates' fit to the CT failed (SVD did not converge)"
     assert np.isfinite(out.anatomical).all()
+
+
+def test_an_endplate_whose_bone_barely_stands_out_is_refused():
+    """Cancellous bone 20 HU above the disc (osteoporotic bone against a real disc): the
+    best plane allowed is pressed against the contrast's floor, and no plane is given."""
+    hu, A, label, R, h = _body_ct(4.0, cancellous=60.0, cortical=400.0)
+    z = R[:, 2]
+    starts = ((h * z, z), (-h * z, -z))
+    for fit in ct_endplates(hu, A, label, None, starts, np.zeros(3), 15.0, blur_mm=0.35):
+        assert not fit and "is at the 30 HU floor" in fit.reason, fit.reason
