@@ -27,6 +27,7 @@ from scipy import ndimage
 from scipy.optimize import minimize
 
 from ._ctedges import CORTEX_MM, _responses
+from .axes import anatomical_axes
 
 __all__ = ["EndplateFit", "fit_endplate", "ct_endplates", "axes_from_ct", "fit_quality"]
 
@@ -292,8 +293,6 @@ def axes_from_ct(hu, affine, mask, others, vertices, faces, body, axes, *, blur_
         slices are not thick, where the surface's own endplates are as good, or an
         endplate could not be fitted); and the endplates' fits (empty when none was tried).
     """
-    from .axes import anatomical_axes
-
     spacing = np.sqrt((np.asarray(affine, float)[:3, :3] ** 2).sum(axis=0))
     if spacing[2] <= THICK_SLICE_PIXELS * max(spacing[0], spacing[1]):
         return axes, (f"surface: the slices ({spacing[2]:.2f} mm) are not thicker than {THICK_SLICE_PIXELS} "
