@@ -52,6 +52,7 @@ if str(ROOT) not in sys.path:
 from spinereport import _ctedges as edges  # noqa: E402
 from spinereport import ctmodels  # noqa: E402
 from spinereport.axes import axis_angles_deg  # noqa: E402
+from spinereport.clinical import level_angles  # noqa: E402
 from spinereport.ctsurface import SURFACE_MODES, _vertex_normals  # noqa: E402
 from spinereport.models import body_part, load_mesh  # noqa: E402
 from spinereport.sim.volume import BONE_DENSITIES, CT_PROTOCOLS  # noqa: E402
@@ -214,9 +215,9 @@ def sim(work: Path, *, protocols, densities, levels, seed, modes) -> None:
 
 def _tilts(frame):
     """Sagittal and coronal tilt (deg) of an anatomical frame in the CT's RAS axes, as the
-    clinical parameters define them (``clinical.py``): atan2(-Y_z, Y_y) and atan2(X_z, X_x)."""
-    R = np.asarray(frame, float)[:3, :3]
-    return (float(np.degrees(np.arctan2(-R[2, 1], R[1, 1]))), float(np.degrees(np.arctan2(R[2, 0], R[0, 0]))))
+    clinical parameters define them (:func:`spinereport.clinical.level_angles`)."""
+    coronal, sagittal, _ = level_angles(np.asarray(frame, float)[:3, :3])
+    return float(sagittal), float(coronal)
 
 
 # ------------------------------------------------------------------ fits

@@ -43,7 +43,8 @@ import numpy as np
 from scipy import ndimage
 from scipy.special import ndtr
 
-__all__ = ["CORTEX_MM", "EdgeFit", "sample_profiles", "fit_edges", "estimate_blur", "edge_offsets"]
+__all__ = ["CORTEX_MM", "THICK_SLICE_PIXELS", "EdgeFit", "sample_profiles", "fit_edges", "estimate_blur",
+           "edge_offsets", "thick_slices"]
 
 #: Assumed cortical thickness (mm) that places the layer inside the edge: the vertebral
 #: shell's mean (0.38 mm, Silva et al., Bone 1994;15:409-414); a shell of 0.2-0.8 mm moves
@@ -53,6 +54,9 @@ CORTEX_MM = 0.4
 #: share of a profile's own weights: a tie-breaker, too weak to move an edge that the
 #: samples place (100 HU away from the prior cost what a 10 HU residual does).
 OUTSIDE_PRIOR_WEIGHT = 0.01
+#: Slices thicker than this many pixels are thick: an edge and its cortex fit in one
+#: slice, and the profiles along the slices are modelled slice by slice.
+THICK_SLICE_PIXELS = 1.5
 _SIGMA_GRID = (0.3, 0.45, 0.6, 0.8, 1.0, 1.3, 1.7, 2.2)
 
 
@@ -359,7 +363,7 @@ def edge_offsets(hu, affine, points, normals, *, max_shift_voxels: float = 1.0, 
     across = (nz[sel] < 0.3) & (np.nan_to_num(fit.r2) > 0.9)
     along = nz[sel] > 0.85
     oblique = (nz[sel] > 0.3) & ~along
-    if across.sum() >= 30 and W > 1.5 * max(spacing[0], spacing[1]):
+    if across.sum() >= 30 and thick_slices(spacing):
         A_ref = float(np.median(fit.layer[across]))
         S_ref = float(np.median(fit.outside[across]))
     else:
@@ -408,6 +412,12 @@ def edge_offsets(hu, affine, points, normals, *, max_shift_voxels: float = 1.0, 
     offset[sel] = fit.offset
     weight[sel] = w
     return offset, weight, (float(sxy), float(sz))
+
+
+def thick_slices(spacing) -> bool:
+    """Whether a CT of voxel size ``spacing`` (x, y, z; mm) has thick slices
+    (:data:`THICK_SLICE_PIXELS`)."""
+    return float(spacing[2]) > THICK_SLICE_PIXELS * max(float(spacing[0]), float(spacing[1]))
 
 
 def _clear_of(others, affine, points, normals, t):

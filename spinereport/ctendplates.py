@@ -26,7 +26,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.optimize import minimize
 
-from ._ctedges import CORTEX_MM, _responses
+from ._ctedges import CORTEX_MM, THICK_SLICE_PIXELS, _responses, thick_slices
 from .axes import anatomical_axes
 
 __all__ = ["EndplateFit", "fit_endplate", "ct_endplates", "axes_from_ct", "fit_quality"]
@@ -50,9 +50,6 @@ SOFT_PRIOR_WEIGHT = 0.01
 #: fit within the margin of the contrast's floor is pressed against it, and refused.
 MIN_CONTRAST_HU, MIN_VOXELS = 30.0, 100
 CONTRAST_FLOOR_MARGIN_HU = 1.0
-#: Slices thicker than this many pixels are thick: there an endplate lies across one slice
-#: or two (as in :mod:`spinereport._ctedges`), and only there is it fitted to the CT.
-THICK_SLICE_PIXELS = 1.5
 #: Largest angle (deg) between the fitted plane and the surface's one: beyond it the fit
 #: found something else.
 MAX_TURN_DEG = 12.0
@@ -294,7 +291,7 @@ def axes_from_ct(hu, affine, mask, others, vertices, faces, body, axes, *, blur_
         endplate could not be fitted); and the endplates' fits (empty when none was tried).
     """
     spacing = np.sqrt((np.asarray(affine, float)[:3, :3] ** 2).sum(axis=0))
-    if spacing[2] <= THICK_SLICE_PIXELS * max(spacing[0], spacing[1]):
+    if not thick_slices(spacing):          # only there is a surface terraced at its endplates
         return axes, (f"surface: the slices ({spacing[2]:.2f} mm) are not thicker than {THICK_SLICE_PIXELS} "
                       "pixels, and the surface holds the endplates' tilt"), ()
     if not axes or len(axes.endplates) != 2:
