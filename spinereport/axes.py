@@ -315,9 +315,15 @@ def anatomical_axes(vertices, faces, *, body=None, voxel_mm: float = 1.0, n_poin
 def model_anatomical_frame(model) -> np.ndarray | None:
     """A model's anatomical frame (local-anatomical → model, RAS mm, 4×4) from its shape,
     or None where :func:`anatomical_axes` cannot find it (a surface with no front and
-    back, or no endplates)."""
+    back, or no endplates).
+
+    The axes are found on the surface in model space (the local vertices through
+    ``model.frame_ct``): their search starts from the CT's axes (cranial +Z, right +X),
+    which a local frame turned from them (an LPS or tilted ``frames.json``) does not keep."""
+    F = np.asarray(model.frame_ct, dtype=np.float64)
+    V = np.asarray(model.vertices, dtype=np.float64) @ F[:3, :3].T + F[:3, 3]
     try:
-        axes = anatomical_axes(model.vertices, model.faces)
+        axes = anatomical_axes(V, model.faces)
     except ValueError:
         return None
     return axes.frame if axes else None
