@@ -240,16 +240,14 @@ def ct_endplates(hu, affine, mask, others, endplates, centre, radius_mm: float, 
     spacing = np.sqrt((A[:3, :3] ** 2).sum(axis=0))
     a3 = A[:3, 2] / spacing[2]
     W = float(spacing[2])
-    near = ndimage.binary_dilation(np.asarray(mask, bool), iterations=3)
+    own = np.asarray(mask, bool)
+    near = ndimage.binary_dilation(own, iterations=3)
     if others is not None:
-        o = np.asarray(others, bool) & ~np.asarray(mask, bool)
-        near &= ~o
+        near &= ~(np.asarray(others, bool) & ~own)
     idx = np.argwhere(near)
     P = idx @ A[:3, :3].T + A[:3, 3]
     vals = hu[tuple(idx.T)].astype(float)
-    ring = ndimage.binary_dilation(np.asarray(mask, bool), iterations=3) & ~np.asarray(mask, bool)
-    if others is not None:
-        ring &= ~np.asarray(others, bool)
+    ring = near & ~own                           # the soft tissue about the label
     soft = float(np.median(hu[ring])) if ring.any() else 40.0
     c = np.asarray(centre, float)
     fits = []
