@@ -29,7 +29,7 @@ from scipy.optimize import minimize
 from ._ctedges import CORTEX_MM, THICK_SLICE_PIXELS, _responses, thick_slices
 from .axes import anatomical_axes
 
-__all__ = ["EndplateFit", "fit_endplate", "ct_endplates", "axes_from_ct", "fit_quality"]
+__all__ = ["EndplateFit", "fit_endplate", "ct_endplates", "axes_from_ct", "fit_quality", "retilt_endplates"]
 
 NAN = float("nan")
 #: Share of the body's radius about its axis that an endplate's fit holds (the rims and
@@ -314,3 +314,65 @@ def fit_quality(fits) -> dict:
         return {"z_ct_contrast_hu": NAN, "z_ct_rms_hu": NAN, "z_ct_turn_deg": NAN}
     return {"z_ct_contrast_hu": min(f.inside_hu - f.outside_hu for f in ok),
             "z_ct_rms_hu": max(f.rms_hu for f in ok), "z_ct_turn_deg": max(f.turn_deg for f in ok)}
+
+
+#: Depth (mm, into the bone from the endplate's plane) down to which the body's surface
+#: takes an endplate's whole tilt correction, and over which the correction then fades out.
+RETILT_FULL_MM, RETILT_FADE_MM = 1.0, 4.0
+#: Distance (mm) outside the body part (grown as :func:`spinereport.axes.anatomical_axes`
+#: grows it) over which the correction fades out: the arch keeps its place.
+RETILT_BODY_FADE_MM = 3.0
+
+
+def retilt_endplates(vertices, body, surface_planes, fits):
+    """The surface with each fitted endplate turned to the tilt its CT fit found.
+
+    On thick slices a surface's endplate is terraced and tilted by a few degrees, and an
+    outline fit sees its rims. Each endplate fitted to the CT (:func:`ct_endplates`)
+    keeps its surface plane's offset at the body's axis but takes the fitted plane's
+    tilt: the body's vertices move along the surface plane's normal by the height between
+    the two planes, in full at the endplate and fading out into the body and away from it.
+
+    Parameters
+    ----------
+    vertices : (n, 3) array
+        The surface, model mm.
+    body : BodyPart
+        Its body part (:func:`spinereport.models.body_part`).
+    surface_planes : ((point, normal), (point, normal))
+        The surface's cranial and caudal endplate planes, normals out of the bone.
+    fits : (EndplateFit, EndplateFit)
+        Their fits to the CT; an endplate whose fit failed is left as it is.
+
+    Returns
+    -------
+    (n, 3) float64
+        The moved vertices.
+    """
+    V = np.asarray(vertices, float)
+    out = V.copy()
+    Tinv = np.linalg.inv(body.index_to_model)
+    idx = np.rint(V @ Tinv[:3, :3].T + Tinv[:3, 3]).astype(int)
+    idx = np.clip(idx, 0, np.array(body.part.shape) - 1)
+    voxel_mm = float(np.linalg.norm(body.index_to_model[:3, 0]))
+    # the body part grown as the axes' endplate faces are found (the opening rounds its rims)
+    grow = max(1, int(np.ceil(0.5 * body.opening_radius_mm / voxel_mm)))
+    region = ndimage.binary_dilation(body.part, iterations=grow) & ndimage.binary_dilation(body.solid)
+    outside = ndimage.distance_transform_edt(~region) * voxel_mm
+    w_body = np.clip(1.0 - (outside[tuple(idx.T)] - voxel_mm) / RETILT_BODY_FADE_MM, 0.0, 1.0)
+    c = np.asarray(body.centre, float)
+    for (ps, ns), fit in zip(surface_planes, fits):
+        if not fit:
+            continue
+        ns = np.asarray(ns, float) / np.linalg.norm(ns)
+        nc = fit.normal
+        q0 = c + ns * ((np.asarray(ps, float) - c) @ ns)      # the surface plane at the axis
+        # height along ns of the CT-tilted plane through q0 above the surface plane
+        R = V - q0
+        inplane = R - np.outer(R @ ns, ns)
+        dh = -(inplane @ nc) / (ns @ nc)
+        depth = -(R @ ns)                                      # into the bone from the plane
+        w = w_body * np.clip(1.0 - (depth - RETILT_FULL_MM) / RETILT_FADE_MM, 0.0, 1.0)
+        w[depth < -RETILT_FADE_MM] = 0.0                       # the neighbour's side of the disc
+        out += np.outer(w * dh, ns)
+    return out

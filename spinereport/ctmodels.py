@@ -58,7 +58,7 @@ from scipy import ndimage
 
 from .axes import anatomical_axes
 from .ctchecks import border_sides, box_border_sides, separate_piece_problem, shape_problem
-from .ctendplates import axes_from_ct, fit_quality
+from .ctendplates import axes_from_ct, fit_quality, retilt_endplates
 from .ctsurface import BONE_THRESHOLD_HU, SURFACE_MODES, SurfaceOptions, clean_label, label_surface, \
     surface_from_volume
 from .levels import LEVELS, parse_levels, sort_levels
@@ -105,12 +105,16 @@ class ModelsOptions:
         At most this many triangles per model (0: as meshed).
     levels : tuple of str, optional
         Only these levels (default: every labelled one).
+    retilt_endplates : bool
+        With ``surface="auto"`` on thick slices, turn the surface's endplates to the tilt
+        of their planes fitted to the CT (:func:`spinereport.ctendplates.retilt_endplates`).
     """
 
     surface: str = "auto"
     threshold_hu: float = BONE_THRESHOLD_HU
     target_faces: int = 40000
     levels: tuple | None = None
+    retilt_endplates: bool = True
 
     def __post_init__(self):
         if self.surface not in SURFACE_MODES:
@@ -483,31 +487,35 @@ def build_level(hu, affine, mask, level: str, *, others=None, options: ModelsOpt
     ch.surface_pieces_dropped = surf.pieces_dropped
     if surf.pieces_dropped:
         out.warnings.append(f"the surface came in {1 + surf.pieces_dropped} pieces; only the largest is kept")
-    ch.model_volume_mm3 = float(trimesh.Trimesh(surf.vertices, surf.faces, process=False).volume)
-    ch.volume_ratio = ch.model_volume_mm3 / ch.label_volume_mm3
     ch.refined_fraction, ch.median_shift_mm = surf.refined_fraction, surf.median_shift_mm
-    lo, hi = VOLUME_RATIO_WARN
-    if not lo <= ch.volume_ratio <= hi:
-        out.warnings.append(f"the model encloses {100 * ch.volume_ratio:.0f} % of the label's volume")
     body = body_part(surf.vertices, surf.faces)
     ch.body_centre_mm = body.centre.copy()
     axes = anatomical_axes(surf.vertices, surf.faces, body=body)
     z_source, fits = "surface", ()
+    vertices = surf.vertices
     if axes and options.surface == "auto":
         # the endplates' tilt is the CT's to tell: a surface on thick slices is terraced there
+        surface_planes = axes.endplates
         try:
             axes, z_source, fits = axes_from_ct(
                 hu, A, kept, others, surf.vertices, surf.faces, body, axes,
                 blur_mm=surf.blur_mm[0] if np.isfinite(surf.blur_mm[0]) else 0.5 * spacing[0])
         except (ValueError, np.linalg.LinAlgError) as exc:       # the surface's axes stand
             z_source = f"surface: the endplates' fit to the CT failed ({exc})"
+        if z_source == "ct" and options.retilt_endplates:      # and the outline takes that tilt
+            vertices = retilt_endplates(surf.vertices, body, surface_planes, fits)
     ch.axes_quality = {**axes.quality(), "z_source": z_source, **fit_quality(fits)}
+    ch.model_volume_mm3 = float(trimesh.Trimesh(vertices, surf.faces, process=False).volume)
+    ch.volume_ratio = ch.model_volume_mm3 / ch.label_volume_mm3
+    lo, hi = VOLUME_RATIO_WARN
+    if not lo <= ch.volume_ratio <= hi:
+        out.warnings.append(f"the model encloses {100 * ch.volume_ratio:.0f} % of the label's volume")
     if not axes:
         out.warnings.append(f"no anatomical axes: {axes.reason}")
-    problem = shape_problem(surf.vertices, body, axes.frame if axes else np.eye(4))
+    problem = shape_problem(vertices, body, axes.frame if axes else np.eye(4))
     if problem:
         return done(problem)
-    out.vertices, out.faces = surf.vertices, surf.faces
+    out.vertices, out.faces = vertices, surf.faces
     out.frame = np.eye(4)
     out.frame[:3, 3] = body.centre
     if axes:

@@ -138,3 +138,74 @@ def test_an_endplate_whose_bone_barely_stands_out_is_refused():
     starts = ((h * z, z), (-h * z, -z))
     for fit in ct_endplates(hu, A, label, None, starts, np.zeros(3), 15.0, blur_mm=0.35):
         assert not fit and "is at the 30 HU floor" in fit.reason, fit.reason
+
+
+def _tilted_top_cylinder(tilt_deg):
+    """A body (cylinder, radius 15 mm, 20 mm tall, about Z) whose top endplate, rim
+    included, is sheared to a plane tilted ``tilt_deg`` about X, and a separate block
+    10 mm behind it at the endplate's height (an arch's stand-in)."""
+    import trimesh
+
+    cyl = trimesh.creation.cylinder(radius=15.0, height=20.0, sections=64).subdivide_to_size(1.5)
+    V = cyl.vertices.copy()
+    t = np.tan(np.radians(tilt_deg))
+    top = V[:, 2] > 10.0 - 1e-6
+    V[top, 2] += t * V[top, 1]
+    block = trimesh.creation.box(extents=(6.0, 15.0, 6.0))
+    block.apply_translation((0.0, -32.5, 8.0))
+    B = block.subdivide_to_size(1.5)
+    verts = np.vstack([V, B.vertices])
+    faces = np.vstack([cyl.faces, B.faces + len(V)])
+    return verts, faces, top, t
+
+
+def test_a_tilted_endplate_is_turned_to_its_fitted_plane():
+    """The surface's top endplate is tilted 3° (1.6 mm from front to back), its CT fit is
+    flat: after the retilt the top lies flat, within 0.01 mm inside 12 mm of the axis and
+    0.1 mm at the rim (where the correction starts to fade out of the body), while the
+    bottom, the wall's middle and the block behind the body stay where they were; an
+    endplate whose fit failed is not moved."""
+    from spinereport.ctendplates import EndplateFit, _failed, retilt_endplates
+    from spinereport.models import body_part
+
+    V, F, top, t = _tilted_top_cylinder(3.0)
+    body = body_part(V, F)
+    n_top = np.array([0.0, -t, 1.0]) / np.hypot(1.0, t)
+    planes = ((np.array([0.0, 0.0, 10.0]), n_top), (np.array([0.0, 0.0, -10.0]), np.array([0.0, 0.0, -1.0])))
+    fits = (EndplateFit(np.array([0.0, 0.0, 10.0]), np.array([0.0, 0.0, 1.0])),
+            EndplateFit(np.array([0.0, 0.0, -10.0]), np.array([0.0, 0.0, -1.0])))
+    W = retilt_endplates(V, body, planes, fits)
+    n_cyl = top.size
+    assert np.ptp(V[:n_cyl][top, 2]) > 1.5                         # the tilt was there
+    z = W[:n_cyl][top, 2]
+    central = np.hypot(*V[:n_cyl][top, :2].T) < 12.0
+    assert np.ptp(z[central]) < 0.01
+    assert np.abs(z - np.median(z)).max() < 0.1
+    bottom = V[:n_cyl, 2] < -10.0 + 1e-6
+    assert np.abs(W[:n_cyl][bottom] - V[:n_cyl][bottom]).max() < 1e-9
+    middle = np.abs(V[:n_cyl, 2]) < 3.0
+    assert np.abs(W[:n_cyl][middle] - V[:n_cyl][middle]).max() < 1e-9
+    assert np.abs(W[n_cyl:] - V[n_cyl:]).max() < 1e-9
+    kept = retilt_endplates(V, body, planes, (_failed("no edge"), fits[1]))
+    assert np.abs(kept - V).max() < 1e-9
+
+
+def test_a_thick_sliced_model_has_its_endplates_along_the_ct_planes():
+    """``spinereport models`` on 2.5 mm slices: the model's own endplates (found on its
+    surface alone) give the Z that the CT's planes gave and the true one, within 0.5°
+    (the surface's before they are turned: 6° off on this short body), and the model
+    stays one closed solid."""
+    import trimesh
+
+    from spinereport.axes import anatomical_axes
+    from spinereport.ctmodels import build_level
+    from spinereport.models import body_part
+
+    hu, A, label, R, _ = _body_ct(3.0, arch=True)
+    out = build_level(hu, A, label, "T6")
+    assert out.status == "ok" and out.checks.axes_quality["z_source"] == "ct"
+    mesh = trimesh.Trimesh(out.vertices, out.faces, process=False)
+    assert mesh.is_watertight and mesh.volume > 0
+    own = anatomical_axes(out.vertices, out.faces, body=body_part(out.vertices, out.faces))
+    assert _angle(own.frame[:3, 2], out.anatomical[:3, 2]) < 0.5
+    assert _angle(own.frame[:3, 2], R[:, 2]) < 0.5
