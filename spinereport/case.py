@@ -90,6 +90,9 @@ class Case:
     same_ct : bool
         Whether every model is in one CT space (``[models] same_ct``, default true), so
         that the models' frames are the supine spine.
+    models_ct_spacing_mm : (float, float, float) or None
+        Voxel size (x, y, z; mm) of the CT the models were made from, where the models
+        directory holds the ``models.json`` of ``spinereport models``; None otherwise.
     warnings : list of str
     """
 
@@ -115,6 +118,7 @@ class Case:
     frames_given: set = field(default_factory=set)
     anatomical: dict = field(default_factory=dict)
     same_ct: bool = True
+    models_ct_spacing_mm: tuple | None = None
     warnings: list = field(default_factory=list)
 
     @property
@@ -393,7 +397,7 @@ def read_case(root, *, compute_frame=body_frame) -> Case:
     for lv in anatomical_raw:
         if lv not in LEVELS:
             _fail(f"{frames_name}: anatomical", f"{lv!r} is not a level name (C1..C7, T1..T12, L1..L5)")
-    built = _read_models_json(models_dir)
+    built, case.models_ct_spacing_mm = _read_models_json(models_dir)
 
     present = set()
     for lv in list(points) + list(frames):
@@ -513,20 +517,27 @@ def _read_ct(cfg, case: Case, space: str):
                              f"their DRRs are made from their models")
     case.ct = {lv: levels[lv] for lv in on}
     case.ct_files = {k: str(c[k]) for k in paths}
-def _read_models_json(models_dir: Path) -> dict:
+def _read_models_json(models_dir: Path) -> tuple[dict, tuple | None]:
     """Per-level status, reason and warnings from the ``models.json`` that ``spinereport
-    models`` writes beside the models; {} when there is none. A models.json that is not
-    one is ignored (it is not part of the case format)."""
+    models`` writes beside the models, and the voxel size (mm) of the CT they were made
+    from; ({}, None) when there is none. A models.json that is not one is ignored (it is
+    not part of the case format), and so is a voxel size that is not three positive
+    numbers."""
     path = models_dir / "models.json"
     if not path.is_file():
-        return {}
+        return {}, None
     try:
         doc = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError):
-        return {}
+        return {}, None
     if not isinstance(doc, dict) or doc.get("format") != "spinereport-models/1" or not isinstance(
             doc.get("levels"), dict):
-        return {}
+        return {}, None
+    grid = doc.get("ct_grid")
+    spacing = grid.get("spacing_mm") if isinstance(grid, dict) else None
+    if not (isinstance(spacing, list) and len(spacing) == 3 and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0 for x in spacing)):
+        spacing = None
     out = {}
     for lv, e in doc["levels"].items():
         if lv not in LEVELS or not isinstance(e, dict):
@@ -534,7 +545,7 @@ def _read_models_json(models_dir: Path) -> dict:
         warnings = [str(w) for w in e.get("warnings", []) if isinstance(w, str)] \
             if isinstance(e.get("warnings"), list) else []
         out[lv] = {"status": e.get("status"), "reason": str(e.get("reason", "")), "warnings": warnings}
-    return out
+    return out, (tuple(float(x) for x in spacing) if spacing else None)
 
 
 def _read_eos(cfg, case: Case):

@@ -67,7 +67,7 @@ from .models import LPS_TO_RAS, body_part
 __all__ = ["TOTALSEGMENTATOR_V2", "TOTALSEGMENTATOR_V2_INV", "BONE_THRESHOLD_HU", "OTHER_BONE_MASKS", "OTHER_VALUE",
            "MODELS_FORMAT", "ModelsOptions", "LabelChecks", "LevelModel", "Segmentation",
            "surface_from_volume", "read_ct", "read_labels", "read_segmentation", "build_level",
-           "build_models", "add_arguments", "run"]
+           "build_models", "models_document", "add_arguments", "run"]
 
 #: TotalSegmentator v2 ("total" task) label value -> level.
 TOTALSEGMENTATOR_V2: dict[int, str] = {
@@ -601,15 +601,23 @@ def build_models(ct_path, labels_path, out_dir, *, options: ModelsOptions = Mode
     frames = {lv: b.frame.tolist() for lv, b in ok.items()}
     frames["anatomical"] = {lv: b.anatomical.tolist() for lv, b in ok.items() if np.isfinite(b.anatomical).all()}
     _write_text_atomic(out / "frames.json", json.dumps(frames, indent=1))
-    from . import __version__
-
-    doc = {"format": MODELS_FORMAT, "software": {"name": "spinereport", "version": __version__},
-           "ct": str(ct_path), "labels": str(labels_path),
-           "ct_grid": {"shape": list(hu.shape), "spacing_mm": np.sqrt((A[:3, :3] ** 2).sum(0)).tolist()},
-           "options": {**asdict(options), "levels": list(options.levels) if options.levels else None},
-           "levels": {lv: b.to_json() for lv, b in built.items()}}
+    doc = models_document(built, ct=str(ct_path), labels=str(labels_path), shape=hu.shape, affine=A,
+                          options=options)
     _write_text_atomic(out / "models.json", json.dumps(doc, indent=1, allow_nan=False))
     return built
+
+
+def models_document(built: dict, *, ct: str, labels: str, shape, affine, options: ModelsOptions) -> dict:
+    """The content of ``models.json``: where the models came from (the CT's and labels'
+    paths, the CT's grid), the options, and every level's :meth:`LevelModel.to_json`."""
+    from . import __version__
+
+    A = np.asarray(affine, float)
+    return {"format": MODELS_FORMAT, "software": {"name": "spinereport", "version": __version__},
+            "ct": ct, "labels": labels,
+            "ct_grid": {"shape": [int(n) for n in shape], "spacing_mm": np.sqrt((A[:3, :3] ** 2).sum(0)).tolist()},
+            "options": {**asdict(options), "levels": list(options.levels) if options.levels else None},
+            "levels": {lv: b.to_json() for lv, b in built.items()}}
 
 
 def _export_stl_atomic(mesh, path: Path):

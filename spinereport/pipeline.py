@@ -29,8 +29,8 @@ from .geometry import triangulate
 from .interrupt import reraise_if_stopping
 from .levels import level_index
 from .outputs import check_output_dir, publish, remove_stale_staging, staging_dir
-from .refine import (MatchOptions, StageContext, picked_views, polish_unrefined, refine_with_edges,
-                     refine_with_intensity)
+from .refine import (MatchOptions, StageContext, edges_unsuited, picked_views, polish_unrefined,
+                     refine_with_edges, refine_with_intensity)
 from .results import CaseResult, LevelResult, write_json_atomic
 from .uncertainty import level_uncertainties
 
@@ -191,7 +191,8 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
     # optimum. Levels that are then not refined are polished to it (polish_unrefined).
     quick = options.image_contours and options.image_quick_start
     method = options.image_method
-    edges = options.image_contours and (method == "auto" or "edges" in method)
+    unsuited = edges_unsuited(case) if method == "auto" else ""
+    edges = options.image_contours and ((method == "auto" and not unsuited) or "edges" in method)
     intensity = options.image_contours and (method == "auto" or "intensity" in method)
 
     def search_options(level):
@@ -249,6 +250,11 @@ def fit_case(case: Case, acq: Acquisition, *, options: RunOptions = RunOptions()
                            click_poses={lv: r.pose.copy() for lv, r in results.items() if r.status == "ok"})
         if edges:
             refine_with_edges(ctx, results)
+        elif unsuited:
+            say(unsuited)
+            for r in results.values():
+                if r.status == "ok":
+                    r.image_note = unsuited
         if intensity:
             for lv in case.centre_only:
                 del results[lv]

@@ -27,6 +27,7 @@ from typing import Callable
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ._ctedges import thick_slices
 from .calibration import Acquisition
 from .case import VIEWS, Case
 from .edges import contour_points, detect_view, spread_mm
@@ -38,7 +39,8 @@ from .interrupt import reraise_if_stopping
 from .levels import level_index
 from .results import ImageMatch, LevelResult
 
-__all__ = ["StageContext", "MatchOptions", "IntensityStage", "picked_views", "level_volume", "refine_with_edges",
+__all__ = ["StageContext", "MatchOptions", "IntensityStage", "picked_views", "level_volume", "edges_unsuited",
+           "refine_with_edges",
            "refine_with_intensity", "polish_unrefined", "HELD_SD_DEG"]
 
 #: SD (deg) of the prior that keeps a matched reference's held turns at the edges'
@@ -80,6 +82,22 @@ def _own_offsets(setting, modality: str) -> bool:
     if setting == "eos":
         return modality == "eos"
     raise ValueError(f"image_reference_own_offsets must be 'eos', 'always' or 'never', got {setting!r}")
+
+
+def edges_unsuited(case: Case) -> str:
+    """Why the edge stage is not to be tried on ``case`` under the ``auto`` image stage
+    ("" when it is). Models that ``spinereport models`` made from a CT of thick slices
+    have outlines off the bone by up to a millimetre or two where a slice cuts a
+    near-horizontal surface (the endplates' rims, the facets), and an outline match takes
+    them at face value; their edge shifts spread about the gate of the edge stage
+    (:attr:`spinereport.edges.EdgeOptions.max_spread_mm`), so the stage would be
+    chosen or declined by chance. The intensity match compares the whole projected
+    vertebra and holds on such models."""
+    sp = case.models_ct_spacing_mm
+    if sp is not None and thick_slices(sp):
+        return (f"image contours not tried: the models come from a CT of {sp[2]:.2g} mm slices "
+                "(models.json), whose outlines an edge match would follow; the intensity match refines instead")
+    return ""
 
 
 def refine_with_edges(ctx: StageContext, results: dict) -> None:

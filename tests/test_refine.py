@@ -262,3 +262,30 @@ def test_only_the_references_named_are_matched(auto_fit):
     res = fit_case(case, acq, options=RunOptions(report=False, image_match_references=("T12", "L4")))
     for lv, r in res.levels.items():        # L5, the one reference here, is not named; L4 is no reference
         assert r.image_method == "edges" and np.allclose(r.pose, base.levels[lv].pose), lv
+
+
+@pytest.mark.parametrize("spacing, thick", [([0.7, 0.7, 2.5], True), ([0.7, 0.7, 0.8], False)])
+def test_models_from_a_thick_sliced_ct_are_matched_not_edge_refined(lumbar_eos_dir, tmp_path, spacing, thick):
+    """Under ``auto``, the models.json of ``spinereport models`` saying the models come from
+    2.5 mm slices sends every level to the intensity match, with the reason in each
+    level's note; from 0.8 mm slices the edges refine as on any models."""
+    d = _copy(lumbar_eos_dir, tmp_path / "case")
+    _keep_levels(d, ["L3", "L4", "L5"])
+    (d / "models" / "models.json").write_text(json.dumps(
+        {"format": "spinereport-models/1", "ct_grid": {"shape": [200, 200, 80], "spacing_mm": spacing},
+         "levels": {}}))
+    case = read_case(d)
+    assert case.models_ct_spacing_mm == tuple(spacing)
+    res = run_case(d, options=RunOptions(report=False, image_match_references=False)).result
+    for lv, r in res.levels.items():
+        assert r.status == "ok" and r.image_refined, lv
+        assert r.image_method == ("intensity" if thick else "edges"), lv
+        assert ("not tried: the models come from a CT of 2.5 mm slices" in r.image_note) == thick, r.image_note
+
+
+def test_a_models_json_without_a_usable_ct_grid_is_ignored(lumbar_eos_dir, tmp_path):
+    d = _copy(lumbar_eos_dir, tmp_path / "case")
+    for grid in ({"spacing_mm": [0.7, 0.7]}, {"spacing_mm": [0.7, 0.7, -2.5]}, {"spacing_mm": "2.5"}, "x"):
+        (d / "models" / "models.json").write_text(json.dumps(
+            {"format": "spinereport-models/1", "ct_grid": grid, "levels": {}}))
+        assert read_case(d).models_ct_spacing_mm is None, grid

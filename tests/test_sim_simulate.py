@@ -172,12 +172,17 @@ def test_cli_bad_arguments_exit_2(tmp_path, capsys):
 
 def test_written_ct_gives_the_models_back(tmp_path):
     """The simulated clinical CT and labels, through ``spinereport models``, give the case's
-    levels, frames near the true body centroids and anatomical axes near the true ones."""
+    levels, frames near the true body centroids and anatomical axes near the true ones.
+    The case's own models, made from that CT, come with the ``models.json`` that
+    ``spinereport models`` writes, which the case reader takes the CT's voxel size from."""
     from spinereport.axes import axis_angles_deg
     from spinereport.ctmodels import build_models
 
-    case = simulate_case(tmp_path / "c", modality="eos", seed=2, levels="T12-L1", pixel_mm=2.0,
+    case = simulate_case(tmp_path / "c", modality="eos", seed=2, levels="T12-L1", pixel_mm=2.0, models="ct",
                          write_ct=True, ct_protocol="iso-1.5", bone_density="osteoporotic")
+    doc = json.loads((case / "models" / "models.json").read_text())
+    assert doc["ct"] == "ct/ct.nii.gz" and {e["status"] for e in doc["levels"].values()} == {"ok"}
+    assert read_case(case).models_ct_spacing_mm == pytest.approx((1.5, 1.5, 1.5))
     built = build_models(case / "ct" / "ct.nii.gz", case / "ct" / "labels.nii.gz", tmp_path / "m")
     assert list(built) == ["T12", "L1"]
     frames = json.loads((case / "frames.json").read_text())

@@ -16,7 +16,8 @@
    (``models="threshold"``, the default). With ``models="ct"`` they are made instead as a
    clinical case's are: from a clinical CT of protocol ``ct_protocol`` and bone
    ``bone_density`` (:func:`.volume.clinical_ct`, thoracic rib heads included) and its
-   network-like labels, by ``spinereport models``'s own :func:`spinereport.ctmodels.build_level`;
+   network-like labels, by ``spinereport models``'s own :func:`spinereport.ctmodels.build_level`,
+   with its ``models.json`` beside them;
    ``models="true"`` writes the true surfaces (for benchmarks that compare with them);
 4. the radiographs (:mod:`.drr`): line integrals through the noise-free bone
    sub-volumes placed at their standing poses, an analytic torso (soft tissue 40 HU,
@@ -80,7 +81,7 @@ CONVENTIONAL_DEFAULTS = dict(source_to_detector_mm=2000.0, table_axis_to_detecto
                              detector_centre_height_mm=1250.0, blur_mm=0.35, photons=2.0e4)
 
 #: Version of the simulator's output; demo cases written by another version are remade.
-SIM_VERSION = 7
+SIM_VERSION = 8
 
 #: The simulated worlds: today's kind one, and one as hard as the clinic (:mod:`.clinic`).
 WORLDS = ("clean", "clinic")
@@ -486,8 +487,9 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
     if models == "ct" or write_ct:
         clinical = _clinical_ct(true_ct, A, CT_PROTOCOLS[ct_protocol], BONE_DENSITIES[bone_density], rng_clinical)
         log(f"clinical CT ({ct_protocol}, {bone_density} bone)")
+    models_json = None
     if models == "ct":
-        model_meshes = _models_from_ct(clinical, lv_names)
+        model_meshes, models_json = _models_from_ct(clinical, lv_names)
     times["ct_and_models_s"] = time.perf_counter() - t
     log("CT and models")
 
@@ -579,6 +581,8 @@ def simulate_case(out_dir, *, modality: str, levels="C3-L5", seed: int = 0, mode
             _write_ct(tmp / "ct", clinical)
         for lv, (V, F) in model_meshes.items():
             trimesh.Trimesh(V, F, process=False).export(str(tmp / "models" / f"{lv}.stl"))
+        if models_json is not None:
+            (tmp / "models" / "models.json").write_text(json.dumps(models_json, indent=1, allow_nan=False))
         for view, im in images.items():
             if not cv2.imwrite(str(tmp / f"{view}.png"), im):
                 raise OSError(f"cannot write {view}.png")
@@ -649,20 +653,22 @@ def _clinical_ct(true_ct: dict, A: dict, protocol, density, rng):
                        label_values={lv: TOTALSEGMENTATOR_V2_INV[lv] for lv in true_ct}, ribs=ribs)
 
 
-def _models_from_ct(clinical, lv_names) -> dict:
+def _models_from_ct(clinical, lv_names) -> tuple[dict, dict]:
     """Every level's model from the clinical CT and its labels, as ``spinereport models``
-    makes it (default options)."""
-    from ..ctmodels import TOTALSEGMENTATOR_V2_INV, build_level
+    makes it (default options), and the ``models.json`` it writes beside them."""
+    from ..ctmodels import TOTALSEGMENTATOR_V2_INV, ModelsOptions, build_level, models_document
 
-    out = {}
+    out, built = {}, {}
     labelled = clinical.labels > 0
     for lv in lv_names:
         mask = clinical.labels == TOTALSEGMENTATOR_V2_INV[lv]
         res = build_level(clinical.hu, clinical.affine, mask, lv, others=labelled & ~mask)
         if res.status != "ok":
             raise RuntimeError(f"simulated {lv}: spinereport models failed: {res.reason}")
-        out[lv] = (res.vertices, res.faces)
-    return out
+        out[lv], built[lv] = (res.vertices, res.faces), res
+    doc = models_document(built, ct="ct/ct.nii.gz", labels="ct/labels.nii.gz", shape=clinical.hu.shape,
+                          affine=clinical.affine, options=ModelsOptions())
+    return out, doc
 
 
 def _write_ct(directory: Path, clinical):
