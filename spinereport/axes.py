@@ -243,11 +243,8 @@ def anatomical_axes(vertices, faces, *, body=None, voxel_mm: float = 1.0, n_poin
     tri, cross, area = tri[good], cross[good], area[good]
     Fn = cross / (2.0 * area[:, None])
     Fc = tri.mean(1)
-    # body faces: centroids within the body part grown by the opening's radius
-    from scipy import ndimage
-
-    grow = max(1, int(np.ceil(0.5 * body.opening_radius_mm / voxel_mm)))
-    region = ndimage.binary_dilation(body.part, iterations=grow) & ndimage.binary_dilation(body.solid)
+    # body faces: centroids within the body part grown back to its rims
+    region = body.grown()
     Tinv = np.linalg.inv(body.index_to_model)
     idx = np.rint(Fc @ Tinv[:3, :3].T + Tinv[:3, 3]).astype(int)
     inside = ((idx >= 0) & (idx < np.array(region.shape))).all(1)

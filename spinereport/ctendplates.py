@@ -319,8 +319,8 @@ def fit_quality(fits) -> dict:
 #: Depth (mm, into the bone from the endplate's plane) down to which the body's surface
 #: takes an endplate's whole tilt correction, and over which the correction then fades out.
 RETILT_FULL_MM, RETILT_FADE_MM = 1.0, 4.0
-#: Distance (mm) outside the body part (grown as :func:`spinereport.axes.anatomical_axes`
-#: grows it) over which the correction fades out: the arch keeps its place.
+#: Distance (mm) outside the grown body part (:meth:`spinereport.models.BodyPart.grown`)
+#: over which the correction fades out: the arch keeps its place.
 RETILT_BODY_FADE_MM = 3.0
 
 
@@ -355,10 +355,7 @@ def retilt_endplates(vertices, body, surface_planes, fits):
     idx = np.rint(V @ Tinv[:3, :3].T + Tinv[:3, 3]).astype(int)
     idx = np.clip(idx, 0, np.array(body.part.shape) - 1)
     voxel_mm = float(np.linalg.norm(body.index_to_model[:3, 0]))
-    # the body part grown as the axes' endplate faces are found (the opening rounds its rims)
-    grow = max(1, int(np.ceil(0.5 * body.opening_radius_mm / voxel_mm)))
-    region = ndimage.binary_dilation(body.part, iterations=grow) & ndimage.binary_dilation(body.solid)
-    outside = ndimage.distance_transform_edt(~region) * voxel_mm
+    outside = ndimage.distance_transform_edt(~body.grown()) * voxel_mm
     w_body = np.clip(1.0 - (outside[tuple(idx.T)] - voxel_mm) / RETILT_BODY_FADE_MM, 0.0, 1.0)
     c = np.asarray(body.centre, float)
     for (ps, ns), fit in zip(surface_planes, fits):

@@ -352,6 +352,15 @@ class BodyPart:
     opening_radius_mm: float
     pieces: tuple = ()
 
+    def grown(self) -> np.ndarray:
+        """The body part grown by half the opening's radius, within the solid grown by one
+        voxel: the body with the rims that the opening rounds off (same grid)."""
+        from scipy import ndimage
+
+        voxel_mm = float(np.linalg.norm(self.index_to_model[:3, 0]))
+        grow = max(1, int(np.ceil(0.5 * self.opening_radius_mm / voxel_mm)))
+        return ndimage.binary_dilation(self.part, iterations=grow) & ndimage.binary_dilation(self.solid)
+
 
 def body_part(vertices, faces, *, voxel_mm: float = 1.0) -> BodyPart:
     """The vertebral-body part of a closed surface (see the module docstring).
