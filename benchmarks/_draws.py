@@ -63,6 +63,19 @@ HELD_OUT = (
     Patient("normal-conv-d", "conventional", 3208),
 )
 
+#: A third set (``--patients validation``), simulated after the variance factors were
+#: fitted on :data:`PATIENTS` and :data:`HELD_OUT` together: their out-of-sample check.
+VALIDATION = (
+    Patient("normal-eos-e", "eos", 3109),
+    Patient("scoliosis-eos-e", "eos", 3110, 32.0, 16.0),
+    Patient("scoliosis-eos-f", "eos", 3111, 42.0, 21.0),
+    Patient("normal-eos-f", "eos", 3112),
+    Patient("normal-conv-e", "conventional", 3209),
+    Patient("scoliosis-conv-e", "conventional", 3210, 27.0, 13.0),
+    Patient("scoliosis-conv-f", "conventional", 3211, 36.0, 17.0),
+    Patient("normal-conv-f", "conventional", 3212),
+)
+
 
 RECOMPUTE_REFUSED = ("these draws were stored without their intensity matches' curvatures: refit them "
                      "(without --recompute)")
@@ -85,8 +98,8 @@ def add_arguments(ap):
     ap.add_argument("--work", type=Path, default=ROOT / "out" / "clinical-bench",
                     help="where the simulated patients and their draws are kept (reused)")
     ap.add_argument("--patients", default="all",
-                    help="comma-separated names (or prefixes) of PATIENTS or HELD_OUT, 'all' (PATIENTS) or "
-                    "'held-out' (HELD_OUT)")
+                    help="comma-separated sets ('all': PATIENTS, 'held-out': HELD_OUT, 'validation': "
+                    "VALIDATION) or names of patients and their prefixes")
     ap.add_argument("--levels", default="T1-L5")
     ap.add_argument("--pixel-mm", type=float, default=None, help="detector pixel (default the systems')")
     ap.add_argument("--no-image-contours", action="store_true", help="the picked points alone")
@@ -123,14 +136,18 @@ def describe(a) -> str:
 
 
 def chosen(spec: str):
-    if spec == "all":
-        return list(PATIENTS)
-    if spec == "held-out":
-        return list(HELD_OUT)
-    want = [s.strip() for s in spec.split(",") if s.strip()]
-    out = [p for p in PATIENTS + HELD_OUT if any(p.name.startswith(w) for w in want)]
+    """The patients of ``--patients``: comma-separated set names (``all`` for
+    :data:`PATIENTS`, ``held-out``, ``validation``) or names and their prefixes."""
+    sets = {"all": PATIENTS, "held-out": HELD_OUT, "validation": VALIDATION}
+    known = PATIENTS + HELD_OUT + VALIDATION
+    out = []
+    for w in (s.strip() for s in spec.split(",") if s.strip()):
+        found = sets.get(w) or [p for p in known if p.name.startswith(w)]
+        if not found:
+            raise SystemExit(f"no patient matches {w!r}; known: {', '.join(p.name for p in known)}")
+        out += [p for p in found if p not in out]
     if not out:
-        raise SystemExit(f"no patient matches {spec!r}; known: {', '.join(p.name for p in PATIENTS + HELD_OUT)}")
+        raise SystemExit(f"no patient matches {spec!r}")
     return out
 
 

@@ -90,6 +90,13 @@ def main(argv=None) -> int:
     return 0
 
 
+def _stage(rec, level) -> str:
+    """The :data:`spinereport.uncertainty.IMAGE_VARIANCE_FACTOR` stage of a level's fit:
+    ``reference`` for a match that held some of its edges' turns, else its image method."""
+    match = rec.get("fits", {}).get(level, {}).get("match") or {}
+    return "reference" if match.get("held_axes") else rec["levels"][level].get("method", "")
+
+
 def _print_calibration(recs):
     """The image stages' variance factors (``uncertainty.IMAGE_VARIANCE_FACTOR``) that the
     draws call for: per component, (95th percentile of |error| / SD before the factor,
@@ -98,12 +105,12 @@ def _print_calibration(recs):
     groups = {"all": tuple(f"-{x}" for x in suffixes), **{f"-{x}": (f"-{x}",) for x in suffixes}}
     print("\nImage stages' variance factors for 95 % within ±1.96 SD (the level poses each refined)")
     print(f"{'stage':<11}{'system':<14}{'patients':<13}{'n':>6}" + "".join(f"{c:>8}" for c in COMP))
-    for method in ("edges", "intensity"):
+    for method in ("edges", "intensity", "reference"):
         for system in ("eos", "conventional"):
             for name, ends in groups.items():
                 z = [np.asarray(r["err"]) * np.sqrt(np.asarray(r["scale"])) / np.asarray(r["sd"])
                      for p, _, rec in recs if p.modality == system and p.name.endswith(ends)
-                     for r in rec["levels"].values() if r.get("method") == method and r.get("scale") is not None]
+                     for lv, r in rec["levels"].items() if _stage(rec, lv) == method and r.get("scale") is not None]
                 if not z:
                     continue
                 f = (np.quantile(np.abs(np.array(z)), 0.95, axis=0) / 1.96) ** 2

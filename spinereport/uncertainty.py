@@ -452,14 +452,18 @@ def sd_of(cov) -> np.ndarray:
 
 #: Variance factors (rx, ry, rz, tx, ty, tz; at least 1) of the covariance of a level
 #: refined by an image stage, per (stage, modality): the image term's systematic error.
-#: Calibrated so that 95 % of the refined poses' errors lie within ±1.96 SD over
-#: simulated patients, per system (``benchmarks/uncertainty.py --calibrate`` prints them;
-#: ``benchmarks/README.md``).
+#: ``"reference"`` is a reference vertebra matched after its edges with some of their
+#: turns held (:func:`with_held_turns`), a fit of its own kind: its factors apply to
+#: every component, held or not. Calibrated so that 95 % of the refined poses' errors
+#: lie within ±1.96 SD over simulated patients, per system
+#: (``benchmarks/uncertainty.py --calibrate`` prints them; ``benchmarks/README.md``).
 IMAGE_VARIANCE_FACTOR = {
     ("edges", "eos"): (1.0, 1.2, 1.0, 1.0, 1.0, 1.0),
     ("edges", "conventional"): (1.35, 1.65, 1.3, 1.2, 1.5, 1.15),
     ("intensity", "eos"): (2.3, 1.6, 1.4, 1.35, 1.85, 3.4),
     ("intensity", "conventional"): (3.25, 1.7, 1.6, 1.5, 2.3, 8.0),
+    ("reference", "eos"): (1.0, 1.85, 1.0, 1.05, 1.0, 2.15),
+    ("reference", "conventional"): (1.0, 2.05, 2.25, 1.95, 2.5, 7.95),
 }
 
 
@@ -600,12 +604,11 @@ def level_uncertainties(case, acquisition, results: dict, *, options, caches: di
         r = results[lv]
         if not (r.image_refined and np.isfinite(u.cov).all()):
             continue
-        factors = IMAGE_VARIANCE_FACTOR[r.image_method, case.modality]
         if lv in held:
+            factors = IMAGE_VARIANCE_FACTOR["reference", case.modality]
             axes = ["xyz".index(a) for a in r.image_match.held_axes]
             edges = PoseUncertainty.unknown() if held[lv] is None else covariance_from(held[lv], effects.get(lv))
-            out[lv] = with_held_turns(u, edges, axes, factors=factors,
-                                      held_factors=IMAGE_VARIANCE_FACTOR["edges", case.modality])
+            out[lv] = with_held_turns(u, edges, axes, factors=factors, held_factors=factors)
         else:
-            out[lv] = u.scaled(np.maximum(factors, 1.0))
+            out[lv] = u.scaled(np.maximum(IMAGE_VARIANCE_FACTOR[r.image_method, case.modality], 1.0))
     return out

@@ -249,8 +249,15 @@ def test_a_matched_reference_keeps_the_edges_sagittal_tilt_and_its_uncertainty(a
     assert np.abs(turn_held[1:]).max() > 5 * HELD_SD_DEG          # the other turns are the match's
     assert held.image_match.held_axes == ("x",) and free.image_match.held_axes == ()
     assert held.to_json()["image_match"]["held_axes"] == ["x"]
-    # the held tilt's variance is the edges' fit's; the free components' are the match's
-    np.testing.assert_allclose(held.uncertainty.cov[0, 0], edges.uncertainty.cov[0, 0], rtol=1e-9)
+    # the held tilt's variance is the edges' fit's, scaled by the matched references' own
+    # factor instead of the edges'; the free components' are the match's
+    from spinereport.uncertainty import IMAGE_VARIANCE_FACTOR
+
+    ref_f = np.maximum(IMAGE_VARIANCE_FACTOR["reference", case.modality], 1.0)
+    edges_f = np.maximum(IMAGE_VARIANCE_FACTOR["edges", case.modality], 1.0)
+    np.testing.assert_allclose(held.uncertainty.cov[0, 0], edges.uncertainty.cov[0, 0] * ref_f[0] / edges_f[0],
+                               rtol=1e-9)
+    np.testing.assert_allclose(held.uncertainty.image_scale, ref_f)
     assert not np.isclose(free.uncertainty.cov[0, 0], edges.uncertainty.cov[0, 0], rtol=1e-3)
     assert np.all(np.linalg.eigvalsh(held.uncertainty.cov) > 0)
 
