@@ -24,7 +24,9 @@ copy of its ``case.toml`` with ``[ct]`` (``<case>-with-ct``).
 
 The per-level errors of the relative poses (rx, ry, rz in degrees; tx, ty, tz in mm) are
 pooled over patients and draws per region, and printed as RMSE, mean and SD, with the
-spread of the per-draw RMSE (min-max), the share of levels the image stage refined,
+spread of the per-draw RMSE (min-max), the coverage of ±1.96 reported SDs (``cover%``:
+the relative poses per region, and the levels' poses in the fit's parameters), the
+share of levels the image stage refined,
 the doubtful ones, and the image stage's CPU seconds per level (the stage functions
 of :mod:`spinereport.refine` timed with ``time.process_time``, over the levels of the
 case), then the same pooled over the systems. ``--clutter S`` (clean world) draws ribs, a
@@ -52,6 +54,7 @@ for p in (ROOT, ROOT / "benchmarks"):
     if str(p) not in sys.path:
         sys.path.insert(0, str(p))
 
+from _draws import pose_error  # noqa: E402
 from _redraw import redraw_case  # noqa: E402
 from table1 import _draw_points, _with_points  # noqa: E402
 
@@ -171,7 +174,8 @@ def _options(method: str):
 
 
 def _draws(args, system, spine, seed, mode, log):
-    """``(name, run)`` of each draw, ``run(options)`` fitting it (a CaseResult)."""
+    """``(name, run, truth)`` of each draw, ``run(options)`` fitting it (a CaseResult),
+    ``truth`` the case's true poses (level -> (4, 4))."""
     from spinereport.calibration import build_cameras
     from spinereport.case import read_case
     from spinereport.pipeline import fit_case, run_case
@@ -195,7 +199,7 @@ def _draws(args, system, spine, seed, mode, log):
                 if isinstance(o, tuple):          # a -ct method: the case with [ct]
                     return fit_case(cc, acq, options=o[1])
                 return fit_case(c, acq, options=o)
-            yield f"{base.name}-{mode}-{draw}", run
+            yield f"{base.name}-{mode}-{draw}", run, case.truth
         return
     base = _case(work, system, spine, seed, args.levels, args.clutter, log)
     for draw in range(args.draws):
@@ -205,7 +209,7 @@ def _draws(args, system, spine, seed, mode, log):
         def run(o, d=d):
             _with_ct(d, o is _CT)
             return run_case(d, options=_options("intensity") if o is _CT else o).result
-        yield d.name, run
+        yield d.name, run, read_case(d).truth
 
 
 _CT = object()          # the options of method intensity-ct: the intensity match with [ct]
@@ -228,7 +232,7 @@ def run_benchmark(args, log=print) -> dict:
         for spine in args.spines:
             for seed in range(args.first_seed, args.first_seed + args.patients):
                 for mode in args.modes:
-                    for name, fit in _draws(args, system, spine, seed, mode, log):
+                    for name, fit, truth in _draws(args, system, spine, seed, mode, log):
                         for method in args.methods:
                             if mode == "centres" and method in ("paper", "edges"):
                                 continue
@@ -243,16 +247,19 @@ def run_benchmark(args, log=print) -> dict:
                             for key in ((system, spine, mode, method), ("all", spine, mode, method)):
                                 row = rows.setdefault(key, {"errors": {r: [] for r in REGIONS}, "per_draw": [],
                                                             "levels": 0, "refined": 0, "doubtful": 0, "failed": 0,
-                                                            "match_cpu": [], "wall": [], "stage_cpu": []})
-                                _add(row, res, dt, clock.seconds)
+                                                            "match_cpu": [], "wall": [], "stage_cpu": [],
+                                                            "z": {r: [] for r in REGIONS}, "z_pose": []})
+                                _add(row, res, dt, clock.seconds, truth)
                             log(f"{name} {method}: {dt:.0f} s, image stage {clock.seconds:.0f} s CPU; "
                                 f"refined {sum(r.image_refined for r in res.levels.values())}/{len(res.levels)}")
     # the pooled rows last
     return {k: rows[k] for k in sorted(rows, key=lambda k: k[0] == "all")}
 
 
-def _add(row, res, dt, stage_cpu) -> None:
-    """One draw's result into a row of the table."""
+def _add(row, res, dt, stage_cpu, truth) -> None:
+    """One draw's result into a row of the table: the relative poses' errors, and the
+    errors over their reported SDs (``z``: relative poses per region; ``z_pose``: the
+    levels' poses, in the fit's parameters)."""
     draw_err = {r: [] for r in REGIONS}
     for region, st in res.regions.items():
         for lv in st.levels:
@@ -260,6 +267,12 @@ def _add(row, res, dt, stage_cpu) -> None:
             if e is not None and np.all(np.isfinite(e)):
                 row["errors"][region].append(np.asarray(e, float))
                 draw_err[region].append(np.asarray(e, float))
+                rp = res.relative.get(lv)
+                if rp is not None:
+                    row["z"][region].append((np.asarray(e, float) / rp.sd).tolist())
+    for lv, lr in res.levels.items():
+        if lr.status == "ok" and lv in truth:
+            row["z_pose"].append((pose_error(lr.pose, truth[lv]) / lr.pose_sd).tolist())
     row["per_draw"].append({r: _rmse(v) for r, v in draw_err.items() if v})
     for lv, lr in res.levels.items():
         row["levels"] += 1
@@ -275,6 +288,12 @@ def _add(row, res, dt, stage_cpu) -> None:
 def _rmse(E):
     E = np.asarray(E, float).reshape(-1, 6)
     return np.sqrt((E ** 2).mean(0)) if len(E) else np.full(6, np.nan)
+
+
+def _coverage(z) -> np.ndarray:
+    """Per component, the share (%) of errors within ±1.96 of their reported SDs."""
+    z = np.asarray(z, float).reshape(-1, 6)
+    return 100.0 * np.mean(np.abs(z) < 1.96, axis=0)
 
 
 def format_rows(rows) -> str:
@@ -297,6 +316,11 @@ def format_rows(rows) -> str:
                 out.append(f"{lead}{region if name == 'RMSE' else '':9s}{name:6s}" + "".join(
                     f"{v:7.2f}" for v in vals) + (f"{len(E):6d}" if name == "RMSE" else ""))
                 first = False
+            if row["z"][region]:
+                out.append(" " * 53 + "cover%" + "".join(f"{v:7.1f}" for v in _coverage(row["z"][region])))
+        if row["z_pose"]:
+            out.append(" " * 44 + f"{'poses':9s}cover%" + "".join(f"{v:7.1f}" for v in _coverage(row["z_pose"]))
+                       + f"{len(row['z_pose']):6d}")
         cpu = np.asarray(row["match_cpu"], float)
         out.append(" " * 44 + f"levels {row['levels']}, refined {row['refined']}, doubtful {row['doubtful']}, "
                    f"failed {row['failed']}; image stage CPU per level median {np.median(cpu) if len(cpu) else float('nan'):.2f} s "
@@ -336,7 +360,8 @@ def main(argv=None) -> int:
     if a.json:
         a.json.write_text(json.dumps({" ".join(k): {"errors": {r: np.asarray(v).tolist() for r, v in row["errors"].items()},
                                                     **{x: row[x] for x in ("levels", "refined", "doubtful", "failed")},
-                                                    "match_cpu": row["match_cpu"], "stage_cpu": row["stage_cpu"]}
+                                                    "match_cpu": row["match_cpu"], "stage_cpu": row["stage_cpu"],
+                                                    "z": row["z"], "z_pose": row["z_pose"]}
                                       for k, row in rows.items()}, indent=1))
     return 0
 
