@@ -248,7 +248,8 @@ def run_benchmark(args, log=print) -> dict:
                                 row = rows.setdefault(key, {"errors": {r: [] for r in REGIONS}, "per_draw": [],
                                                             "levels": 0, "refined": 0, "doubtful": 0, "failed": 0,
                                                             "match_cpu": [], "wall": [], "stage_cpu": [],
-                                                            "z": {r: [] for r in REGIONS}, "z_pose": []})
+                                                            "z": {r: [] for r in REGIONS}, "z_pose": [],
+                                                            "z_pose_levels": []})
                                 _add(row, res, dt, clock.seconds, truth)
                             log(f"{name} {method}: {dt:.0f} s, image stage {clock.seconds:.0f} s CPU; "
                                 f"refined {sum(r.image_refined for r in res.levels.values())}/{len(res.levels)}")
@@ -273,6 +274,7 @@ def _add(row, res, dt, stage_cpu, truth) -> None:
     for lv, lr in res.levels.items():
         if lr.status == "ok" and lv in truth:
             row["z_pose"].append((pose_error(lr.pose, truth[lv]) / lr.pose_sd).tolist())
+            row["z_pose_levels"].append(lv)
     row["per_draw"].append({r: _rmse(v) for r, v in draw_err.items() if v})
     for lv, lr in res.levels.items():
         row["levels"] += 1
@@ -361,7 +363,8 @@ def main(argv=None) -> int:
         a.json.write_text(json.dumps({" ".join(k): {"errors": {r: np.asarray(v).tolist() for r, v in row["errors"].items()},
                                                     **{x: row[x] for x in ("levels", "refined", "doubtful", "failed")},
                                                     "match_cpu": row["match_cpu"], "stage_cpu": row["stage_cpu"],
-                                                    "z": row["z"], "z_pose": row["z_pose"]}
+                                                    "z": row["z"], "z_pose": row["z_pose"],
+                                                    "z_pose_levels": row["z_pose_levels"]}
                                       for k, row in rows.items()}, indent=1))
     return 0
 
