@@ -37,7 +37,13 @@ usage: benchmarks/matching.py [--world clinic|clean] [--systems eos,conventional
        [--spines normal,scoliotic] [--patients 1] [--first-seed 2000] [--draws 5]
        [--levels T1-L5] [--pixel-mm MM] [--modes clicks,centres]
        [--methods paper,edges,auto,intensity,intensity-ct,auto-ct] [--clutter 0] [--ct-protocol P] [--work DIR]
-       [--json OUT] [--quick]
+       [--json OUT] [--quick] [--calibrate]
+
+``--calibrate`` also prints, per system, method and kind of fit (the references, the
+other levels with clicks, from centres alone), the variance factor per component that
+would put 95 % of the levels' pose errors within ±1.96 SD before the models' own factor
+(``uncertainty.THICK_CT_MODELS_FACTOR``, for models made from a CT of thick slices), and
+the coverage with the factors in use.
 """
 from __future__ import annotations
 
@@ -174,8 +180,8 @@ def _options(method: str):
 
 
 def _draws(args, system, spine, seed, mode, log):
-    """``(name, run, truth)`` of each draw, ``run(options)`` fitting it (a CaseResult),
-    ``truth`` the case's true poses (level -> (4, 4))."""
+    """``(name, run, case)`` of each draw, ``run(options)`` fitting it (a CaseResult),
+    ``case`` the draw's (its true poses, its models' origin)."""
     from spinereport.calibration import build_cameras
     from spinereport.case import read_case
     from spinereport.pipeline import fit_case, run_case
@@ -199,7 +205,7 @@ def _draws(args, system, spine, seed, mode, log):
                 if isinstance(o, tuple):          # a -ct method: the case with [ct]
                     return fit_case(cc, acq, options=o[1])
                 return fit_case(c, acq, options=o)
-            yield f"{base.name}-{mode}-{draw}", run, case.truth
+            yield f"{base.name}-{mode}-{draw}", run, c
         return
     base = _case(work, system, spine, seed, args.levels, args.clutter, log)
     for draw in range(args.draws):
@@ -209,7 +215,7 @@ def _draws(args, system, spine, seed, mode, log):
         def run(o, d=d):
             _with_ct(d, o is _CT)
             return run_case(d, options=_options("intensity") if o is _CT else o).result
-        yield d.name, run, read_case(d).truth
+        yield d.name, run, read_case(d)
 
 
 _CT = object()          # the options of method intensity-ct: the intensity match with [ct]
@@ -232,7 +238,7 @@ def run_benchmark(args, log=print) -> dict:
         for spine in args.spines:
             for seed in range(args.first_seed, args.first_seed + args.patients):
                 for mode in args.modes:
-                    for name, fit, truth in _draws(args, system, spine, seed, mode, log):
+                    for name, fit, case in _draws(args, system, spine, seed, mode, log):
                         for method in args.methods:
                             if mode == "centres" and method in ("paper", "edges"):
                                 continue
@@ -249,18 +255,24 @@ def run_benchmark(args, log=print) -> dict:
                                                             "levels": 0, "refined": 0, "doubtful": 0, "failed": 0,
                                                             "match_cpu": [], "wall": [], "stage_cpu": [],
                                                             "z": {r: [] for r in REGIONS}, "z_pose": [],
-                                                            "z_pose_levels": []})
-                                _add(row, res, dt, clock.seconds, truth)
+                                                            "z_stage": [], "z_pose_levels": [], "z_kinds": []})
+                                _add(row, res, dt, clock.seconds, case)
                             log(f"{name} {method}: {dt:.0f} s, image stage {clock.seconds:.0f} s CPU; "
                                 f"refined {sum(r.image_refined for r in res.levels.values())}/{len(res.levels)}")
     # the pooled rows last
     return {k: rows[k] for k in sorted(rows, key=lambda k: k[0] == "all")}
 
 
-def _add(row, res, dt, stage_cpu, truth) -> None:
+def _add(row, res, dt, stage_cpu, case) -> None:
     """One draw's result into a row of the table: the relative poses' errors, and the
     errors over their reported SDs (``z``: relative poses per region; ``z_pose``: the
-    levels' poses, in the fit's parameters)."""
+    levels' poses, in the fit's parameters; ``z_stage``: the same over the SDs without
+    the models' factor, :func:`spinereport.uncertainty.models_factor`, and ``z_kinds``
+    the kind of fit that factor is chosen by)."""
+    from spinereport.case import VIEWS
+    from spinereport.uncertainty import models_factor
+
+    truth, refs = case.truth, set(case.references.values())
     draw_err = {r: [] for r in REGIONS}
     for region, st in res.regions.items():
         for lv in st.levels:
@@ -273,8 +285,13 @@ def _add(row, res, dt, stage_cpu, truth) -> None:
                     row["z"][region].append((np.asarray(e, float) / rp.sd).tolist())
     for lv, lr in res.levels.items():
         if lr.status == "ok" and lv in truth:
-            row["z_pose"].append((pose_error(lr.pose, truth[lv]) / lr.pose_sd).tolist())
+            z = pose_error(lr.pose, truth[lv]) / lr.pose_sd
+            centres = min(len(case.points[lv][v].contour) for v in VIEWS) < 3
+            own = np.sqrt(models_factor(case, lv, centre_only=centres)) if lr.image_refined else 1.0
+            row["z_pose"].append(z.tolist())
+            row["z_stage"].append((z * own).tolist())
             row["z_pose_levels"].append(lv)
+            row["z_kinds"].append("reference" if lv in refs else "centres" if centres else "clicks")
     row["per_draw"].append({r: _rmse(v) for r, v in draw_err.items() if v})
     for lv, lr in res.levels.items():
         row["levels"] += 1
@@ -331,6 +348,29 @@ def format_rows(rows) -> str:
     return "\n".join(out)
 
 
+def format_calibration(rows) -> str:
+    """The models' variance factors (:data:`spinereport.uncertainty.THICK_CT_MODELS_FACTOR`)
+    that the draws call for: per system, method and kind of fit (the references, the
+    other levels with clicks, from centres alone), (95th percentile of |error| / SD
+    without the models' factor, over 1.96)², over the levels' poses, and the coverage
+    with the factors in use."""
+    pooled = {}
+    for (system, _spine, _mode, method), row in rows.items():
+        if system == "all":
+            continue
+        for kind, zs, zp in zip(row["z_kinds"], row["z_stage"], row["z_pose"]):
+            a, b = pooled.setdefault((system, method, kind), ([], []))
+            a.append(zs)
+            b.append(zp)
+    out = ["Models' variance factors for 95 % within ±1.96 SD (the levels' poses), and the coverage now",
+           f"{'system':13s}{'method':13s}{'kind':10s}{'n':>6s}" + "".join(f"{c:>7s}" for c in COMPONENTS)]
+    for (system, method, kind), (zs, zp) in sorted(pooled.items()):
+        f = (np.quantile(np.abs(np.asarray(zs, float)), 0.95, axis=0) / 1.96) ** 2
+        out.append(f"{system:13s}{method:13s}{kind:10s}{len(zs):6d}" + "".join(f"{v:7.2f}" for v in f))
+        out.append(" " * 36 + "cover%" + "".join(f"{v:7.1f}" for v in _coverage(zp)))
+    return "\n".join(out)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--world", choices=("clinic", "clean"), default="clinic",
@@ -351,6 +391,8 @@ def main(argv=None) -> int:
     ap.add_argument("--work", type=Path, default=None, help="where the cases are kept (default out/matching-<world>)")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--quick", action="store_true", help="EOS, normal spine, T8-L5, 2 draws (development)")
+    ap.add_argument("--calibrate", action="store_true",
+                    help="also print the models' variance factors that the draws call for")
     a = ap.parse_args(argv)
     a.work = a.work or ROOT / "out" / f"matching-{a.world}"
     for k in ("systems", "spines", "modes", "methods"):
@@ -359,12 +401,14 @@ def main(argv=None) -> int:
         a.systems, a.spines, a.levels, a.draws = ["eos"], ["normal"], "T8-L5", 2
     rows = run_benchmark(a, log=lambda m: print(m, file=sys.stderr, flush=True))
     print(format_rows(rows))
+    if a.calibrate:
+        print("\n" + format_calibration(rows))
     if a.json:
         a.json.write_text(json.dumps({" ".join(k): {"errors": {r: np.asarray(v).tolist() for r, v in row["errors"].items()},
                                                     **{x: row[x] for x in ("levels", "refined", "doubtful", "failed")},
                                                     "match_cpu": row["match_cpu"], "stage_cpu": row["stage_cpu"],
                                                     "z": row["z"], "z_pose": row["z_pose"],
-                                                    "z_pose_levels": row["z_pose_levels"]}
+                                                    **{x: row[x] for x in ("z_stage", "z_pose_levels", "z_kinds")}}
                                       for k, row in rows.items()}, indent=1))
     return 0
 

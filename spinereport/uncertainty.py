@@ -64,7 +64,8 @@ scaled by the match's own :data:`IMAGE_VARIANCE_FACTOR`. A reference whose match
 the edges' turns about some axes (:func:`with_held_turns`) takes the edges' covariance
 for those turns, and the match's for the rest given them.
 
-The models' own shape error enters only through those factors. Not in the covariance
+The models' own shape error enters only through those factors, and through
+:data:`THICK_CT_MODELS_FACTOR` for models made from a CT of thick slices. Not in the covariance
 at all: the calibration's error (conventional system), and the errors all levels share
 (the image contours' offsets per view).
 
@@ -87,8 +88,8 @@ from .fitting import PoseCost, pose_from_params
 from .silhouette import outline_signed_distances
 
 __all__ = ["PoseUncertainty", "Linearisation", "fit_covariance", "linearise", "covariance_from",
-           "level_uncertainties", "with_image_match", "with_held_turns", "residual_sd", "robust_sd", "sign_pairs",
-           "sign_correlation", "design_effect",
+           "level_uncertainties", "models_factor", "with_image_match", "with_held_turns", "residual_sd",
+           "robust_sd", "sign_pairs", "sign_correlation", "design_effect",
            "sign_design_effect", "propagate", "perturbed", "linear_cov", "sd_of",
            "GAUSS_DENSITY"]
 
@@ -467,6 +468,40 @@ IMAGE_VARIANCE_FACTOR = {
 }
 
 
+#: Variance factors (rx, ry, rz, tx, ty, tz), on top of the stage's, of a level refined
+#: by an image stage when the case's models were made by ``spinereport models`` from a CT
+#: of thick slices (``models.json``; :func:`spinereport._ctedges.thick_slices`), per
+#: (modality, kind): such a model's shape is off the bone by up to a slice's height where
+#: a slice cuts a near-horizontal surface, an error the same at every click draw that the
+#: factors above, fitted on the simulator's true surfaces, do not hold. Kinds: a region's
+#: ``reference`` vertebra (whose error every relative pose of its region carries), and
+#: the other levels fitted with their ``clicks`` or from their body ``centres`` alone.
+#: Calibrated like the stages' factors, on clinic-world cases whose models came from
+#: their 2.5 mm chest CT (``benchmarks/matching.py --ct-protocol chest-2.5 --calibrate``;
+#: ``benchmarks/README.md``).
+THICK_CT_MODELS_FACTOR = {
+    ("eos", "clicks"): (3.05, 1.95, 1.35, 1.4, 1.45, 4.05),
+    ("eos", "centres"): (6.7, 2.2, 1.6, 1.3, 3.45, 5.75),
+    ("eos", "reference"): (3.9, 1.55, 1.4, 1.55, 1.0, 2.45),
+    ("conventional", "clicks"): (2.5, 2.0, 1.75, 1.85, 1.95, 2.85),
+    ("conventional", "centres"): (4.9, 3.0, 2.55, 2.4, 10.25, 3.65),
+    ("conventional", "reference"): (7.4, 4.15, 2.2, 1.15, 1.0, 3.5),
+}
+
+
+def models_factor(case, level: str, *, centre_only: bool = False) -> np.ndarray:
+    """``(6,)`` the :data:`THICK_CT_MODELS_FACTOR` of ``level`` of ``case`` (ones unless
+    the case's models come from a CT of thick slices); ``centre_only``: the level was
+    fitted from its body centres alone."""
+    from ._ctedges import thick_slices
+
+    sp = getattr(case, "models_ct_spacing_mm", None)
+    if sp is None or not thick_slices(sp):
+        return np.ones(6)
+    kind = "reference" if level in set(case.references.values()) else "centres" if centre_only else "clicks"
+    return np.maximum(np.asarray(THICK_CT_MODELS_FACTOR[case.modality, kind], dtype=np.float64), 1.0)
+
+
 def with_image_match(u: PoseUncertainty, r) -> PoseUncertainty:
     """``u`` (the picked points' covariance at the level's pose, or unknown) joined with
     the information of the intensity match that gave the pose
@@ -539,7 +574,8 @@ def level_uncertainties(case, acquisition, results: dict, *, options, caches: di
     every refined level together (pairs within a level), so that its tail is not lost
     in one level's noise, and each level's design effect takes its own pairs. The
     covariance of a level an image stage refined is then scaled per component by that
-    stage's :data:`IMAGE_VARIANCE_FACTOR` for the case's system.
+    stage's :data:`IMAGE_VARIANCE_FACTOR` for the case's system, and by
+    :data:`THICK_CT_MODELS_FACTOR` where the case's models come from a thick-sliced CT.
 
     Parameters
     ----------
@@ -575,12 +611,13 @@ def level_uncertainties(case, acquisition, results: dict, *, options, caches: di
             pairs.setdefault(lv, {})[g] = sign_pairs(pts, signed)
         return lin
 
-    lins, held, pairs = {}, {}, {}
+    lins, held, pairs, centre_only = {}, {}, {}, set()
     for lv, r in results.items():
         if r.status != "ok" or r.pose is None:
             continue
         if min(len(case.points[lv][v].contour) for v in VIEWS) < 3:   # a centre-only level: its match alone
             lins[lv] = None
+            centre_only.add(lv)
             continue
         lins[lv] = linearised(lv, r.pose, r.image_contour_px if r.image_refined else {})
         m = r.image_match
@@ -599,16 +636,18 @@ def level_uncertainties(case, acquisition, results: dict, *, options, caches: di
     for lv, lin in lins.items():
         out[lv] = PoseUncertainty.unknown() if lin is None else covariance_from(lin, effects.get(lv))
         out[lv] = with_image_match(out[lv], results[lv])
-    # the image term's systematic error: its stage's calibrated factor for this system
+    # the image term's systematic error: its stage's calibrated factor for this system,
+    # and the models' where they come from a thick-sliced CT
     for lv, u in out.items():
         r = results[lv]
         if not (r.image_refined and np.isfinite(u.cov).all()):
             continue
+        models = models_factor(case, lv, centre_only=lv in centre_only)
         if lv in held:
-            factors = IMAGE_VARIANCE_FACTOR["reference", case.modality]
+            factors = np.maximum(IMAGE_VARIANCE_FACTOR["reference", case.modality], 1.0) * models
             axes = ["xyz".index(a) for a in r.image_match.held_axes]
             edges = PoseUncertainty.unknown() if held[lv] is None else covariance_from(held[lv], effects.get(lv))
             out[lv] = with_held_turns(u, edges, axes, factors=factors, held_factors=factors)
         else:
-            out[lv] = u.scaled(np.maximum(IMAGE_VARIANCE_FACTOR[r.image_method, case.modality], 1.0))
+            out[lv] = u.scaled(np.maximum(IMAGE_VARIANCE_FACTOR[r.image_method, case.modality], 1.0) * models)
     return out

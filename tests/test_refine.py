@@ -276,6 +276,8 @@ def test_models_from_a_thick_sliced_ct_are_matched_not_edge_refined(lumbar_eos_d
     """Under ``auto``, the models.json of ``spinereport models`` saying the models come from
     2.5 mm slices sends every level to the intensity match, with the reason in each
     level's note; from 0.8 mm slices the edges refine as on any models."""
+    from spinereport.uncertainty import IMAGE_VARIANCE_FACTOR, THICK_CT_MODELS_FACTOR
+
     d = _copy(lumbar_eos_dir, tmp_path / "case")
     _keep_levels(d, ["L3", "L4", "L5"])
     (d / "models" / "models.json").write_text(json.dumps(
@@ -288,6 +290,11 @@ def test_models_from_a_thick_sliced_ct_are_matched_not_edge_refined(lumbar_eos_d
         assert r.status == "ok" and r.image_refined, lv
         assert r.image_method == ("intensity" if thick else "edges"), lv
         assert ("not tried: the models come from a CT of 2.5 mm slices" in r.image_note) == thick, r.image_note
+        # the thick slices' shape error widens the SDs by the models' own factor
+        stage = np.maximum(IMAGE_VARIANCE_FACTOR[r.image_method, case.modality], 1.0)
+        kind = "reference" if lv == "L5" else "clicks"                # L5: the lumbar reference
+        models = np.maximum(THICK_CT_MODELS_FACTOR[case.modality, kind], 1.0) if thick else 1.0
+        np.testing.assert_allclose(r.uncertainty.image_scale, stage * models)
 
 
 def test_a_models_json_without_a_usable_ct_grid_is_ignored(lumbar_eos_dir, tmp_path):

@@ -196,3 +196,24 @@ def test_held_turns_take_the_other_fits_variance_and_move_the_rest():
     for other, comps in ((PoseUncertainty(V), []), (PoseUncertainty.unknown(), [0])):
         np.testing.assert_allclose(with_held_turns(PoseUncertainty(S), other, comps, factors=factors).cov,
                                    S * f2[:, None] * f2[None, :], rtol=1e-12)
+
+
+def test_models_from_a_thick_sliced_ct_widen_the_sds_by_kind_of_fit():
+    """Only models from a CT of thick slices take the models' factors; the reference, a
+    level with clicks and a centre-only level each take their own kind's."""
+    from types import SimpleNamespace
+
+    from spinereport.uncertainty import THICK_CT_MODELS_FACTOR, models_factor
+
+    def case(spacing):
+        return SimpleNamespace(models_ct_spacing_mm=spacing, modality="conventional",
+                               references={"thoracic": "T12", "lumbar": "L5"})
+
+    for spacing in (None, (0.7, 0.7, 0.8), (1.5, 1.5, 1.5)):
+        np.testing.assert_array_equal(models_factor(case(spacing), "L5"), np.ones(6))
+        np.testing.assert_array_equal(models_factor(case(spacing), "L3", centre_only=True), np.ones(6))
+    thick = case((0.7, 0.7, 2.5))
+    for level, centres, kind in (("L5", False, "reference"), ("T12", True, "reference"), ("L3", False, "clicks"),
+                                 ("L3", True, "centres")):
+        want = np.maximum(THICK_CT_MODELS_FACTOR["conventional", kind], 1.0)
+        np.testing.assert_allclose(models_factor(thick, level, centre_only=centres), want)
