@@ -269,10 +269,9 @@ def _add(row, res, dt, stage_cpu, case) -> None:
     levels' poses, in the fit's parameters; ``z_stage``: the same over the SDs without
     the models' factor, :func:`spinereport.uncertainty.models_factor`, and ``z_kinds``
     the kind of fit that factor is chosen by)."""
-    from spinereport.case import VIEWS
-    from spinereport.uncertainty import models_factor
+    from spinereport.uncertainty import fit_kind, models_factor
 
-    truth, refs = case.truth, set(case.references.values())
+    truth = case.truth
     draw_err = {r: [] for r in REGIONS}
     for region, st in res.regions.items():
         for lv in st.levels:
@@ -286,12 +285,11 @@ def _add(row, res, dt, stage_cpu, case) -> None:
     for lv, lr in res.levels.items():
         if lr.status == "ok" and lv in truth:
             z = pose_error(lr.pose, truth[lv]) / lr.pose_sd
-            centres = min(len(case.points[lv][v].contour) for v in VIEWS) < 3
-            own = np.sqrt(models_factor(case, lv, centre_only=centres)) if lr.image_refined else 1.0
+            own = np.sqrt(models_factor(case, lv)) if lr.image_refined else 1.0
             row["z_pose"].append(z.tolist())
             row["z_stage"].append((z * own).tolist())
             row["z_pose_levels"].append(lv)
-            row["z_kinds"].append("reference" if lv in refs else "centres" if centres else "clicks")
+            row["z_kinds"].append(fit_kind(case, lv))
     row["per_draw"].append({r: _rmse(v) for r, v in draw_err.items() if v})
     for lv, lr in res.levels.items():
         row["levels"] += 1

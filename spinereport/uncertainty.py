@@ -88,8 +88,8 @@ from .fitting import PoseCost, pose_from_params
 from .silhouette import outline_signed_distances
 
 __all__ = ["PoseUncertainty", "Linearisation", "fit_covariance", "linearise", "covariance_from",
-           "level_uncertainties", "models_factor", "with_image_match", "with_held_turns", "residual_sd",
-           "robust_sd", "sign_pairs", "sign_correlation", "design_effect",
+           "level_uncertainties", "centre_only", "fit_kind", "models_factor", "with_image_match",
+           "with_held_turns", "residual_sd", "robust_sd", "sign_pairs", "sign_correlation", "design_effect",
            "sign_design_effect", "propagate", "perturbed", "linear_cov", "sd_of",
            "GAUSS_DENSITY"]
 
@@ -489,17 +489,33 @@ THICK_CT_MODELS_FACTOR = {
 }
 
 
-def models_factor(case, level: str, *, centre_only: bool = False) -> np.ndarray:
+def centre_only(case, level: str) -> bool:
+    """Whether ``level`` was picked by its body centres alone (fewer than 3 contour
+    points in a view): its covariance is then the intensity match's alone."""
+    from .case import VIEWS
+
+    return min(len(case.points[level][v].contour) for v in VIEWS) < 3
+
+
+def fit_kind(case, level: str) -> str:
+    """The kind of fit that chooses ``level``'s :data:`THICK_CT_MODELS_FACTOR`: its
+    region's ``reference``, or another level fitted with its ``clicks`` or from its body
+    ``centres`` alone."""
+    if level in set(case.references.values()):
+        return "reference"
+    return "centres" if centre_only(case, level) else "clicks"
+
+
+def models_factor(case, level: str) -> np.ndarray:
     """``(6,)`` the :data:`THICK_CT_MODELS_FACTOR` of ``level`` of ``case`` (ones unless
-    the case's models come from a CT of thick slices); ``centre_only``: the level was
-    fitted from its body centres alone."""
+    the case's models come from a CT of thick slices)."""
     from ._ctedges import thick_slices
 
     sp = getattr(case, "models_ct_spacing_mm", None)
     if sp is None or not thick_slices(sp):
         return np.ones(6)
-    kind = "reference" if level in set(case.references.values()) else "centres" if centre_only else "clicks"
-    return np.maximum(np.asarray(THICK_CT_MODELS_FACTOR[case.modality, kind], dtype=np.float64), 1.0)
+    return np.maximum(np.asarray(THICK_CT_MODELS_FACTOR[case.modality, fit_kind(case, level)],
+                                 dtype=np.float64), 1.0)
 
 
 def with_image_match(u: PoseUncertainty, r) -> PoseUncertainty:
@@ -611,13 +627,12 @@ def level_uncertainties(case, acquisition, results: dict, *, options, caches: di
             pairs.setdefault(lv, {})[g] = sign_pairs(pts, signed)
         return lin
 
-    lins, held, pairs, centre_only = {}, {}, {}, set()
+    lins, held, pairs = {}, {}, {}
     for lv, r in results.items():
         if r.status != "ok" or r.pose is None:
             continue
-        if min(len(case.points[lv][v].contour) for v in VIEWS) < 3:   # a centre-only level: its match alone
+        if centre_only(case, lv):                # its match alone
             lins[lv] = None
-            centre_only.add(lv)
             continue
         lins[lv] = linearised(lv, r.pose, r.image_contour_px if r.image_refined else {})
         m = r.image_match
@@ -642,7 +657,7 @@ def level_uncertainties(case, acquisition, results: dict, *, options, caches: di
         r = results[lv]
         if not (r.image_refined and np.isfinite(u.cov).all()):
             continue
-        models = models_factor(case, lv, centre_only=lv in centre_only)
+        models = models_factor(case, lv)
         if lv in held:
             factors = np.maximum(IMAGE_VARIANCE_FACTOR["reference", case.modality], 1.0) * models
             axes = ["xyz".index(a) for a in r.image_match.held_axes]

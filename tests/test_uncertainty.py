@@ -205,15 +205,19 @@ def test_models_from_a_thick_sliced_ct_widen_the_sds_by_kind_of_fit():
 
     from spinereport.uncertainty import THICK_CT_MODELS_FACTOR, models_factor
 
-    def case(spacing):
+    def picks(n):
+        return {v: SimpleNamespace(contour=np.zeros((n, 2))) for v in ("frontal", "lateral")}
+
+    def case(spacing, centres=False):
+        n = 0 if centres else 20
         return SimpleNamespace(models_ct_spacing_mm=spacing, modality="conventional",
-                               references={"thoracic": "T12", "lumbar": "L5"})
+                               references={"thoracic": "T12", "lumbar": "L5"},
+                               points={lv: picks(n) for lv in ("L3", "L5", "T12")})
 
     for spacing in (None, (0.7, 0.7, 0.8), (1.5, 1.5, 1.5)):
         np.testing.assert_array_equal(models_factor(case(spacing), "L5"), np.ones(6))
-        np.testing.assert_array_equal(models_factor(case(spacing), "L3", centre_only=True), np.ones(6))
-    thick = case((0.7, 0.7, 2.5))
+        np.testing.assert_array_equal(models_factor(case(spacing, centres=True), "L3"), np.ones(6))
     for level, centres, kind in (("L5", False, "reference"), ("T12", True, "reference"), ("L3", False, "clicks"),
                                  ("L3", True, "centres")):
         want = np.maximum(THICK_CT_MODELS_FACTOR["conventional", kind], 1.0)
-        np.testing.assert_allclose(models_factor(thick, level, centre_only=centres), want)
+        np.testing.assert_allclose(models_factor(case((0.7, 0.7, 2.5), centres), level), want)
